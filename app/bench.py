@@ -1,0 +1,112 @@
+"""`python -m app bench`: search speed, STL scoring speed against rtamt, and tree memory."""
+
+from __future__ import annotations
+
+import time
+import tracemalloc
+from collections.abc import Callable
+
+import numpy as np
+
+from app.setup import build_setup
+from planner import airfield
+from planner.episode import fly_episode
+from planner.policy import Policy
+from planner.search import Search, SearchConfig
+from planner.stl import rtamt_robustness
+
+BENCH_SCENARIO = airfield.DEFAULT_SCENARIO
+HISTORY_SAMPLES = 300
+
+
+def bench_history() -> np.ndarray:
+    """A realistic 300-sample flown history: the first 15 decisions of a seeded heuristic landing."""
+    setup = build_setup(BENCH_SCENARIO, "heuristic", simulations=100)
+    ep = fly_episode(setup.scenario, setup.policy, setup.value, setup.library, setup.rules, setup.config,
+                     seed=7, max_steps=15)
+    trace = ep.trace
+    if trace.shape[0] < HISTORY_SAMPLES + 1:
+        raise RuntimeError("benchmark flight ended before 300 s")
+    return trace[: HISTORY_SAMPLES + 1]
+
+
+def search_rate(policy: Policy | None, history: np.ndarray, simulations: int, repeats: int,
+                policy_name: str = "heuristic") -> float:
+    setup = build_setup(BENCH_SCENARIO, policy_name, simulations=simulations)
+    search = Search(setup.scenario, policy or setup.policy, setup.value, setup.library, setup.rules.combined,
+                    setup.config)
+    search.run(history, seed=0)  # warm up
+    best = 0.0
+    for r in range(repeats):
+        t0 = time.perf_counter()
+        res = search.run(history, seed=r + 1)
+        dt = time.perf_counter() - t0
+        best = max(best, res.simulations / dt)
+    return best
+
+
+def children_timings(history: np.ndarray, repeats: int) -> dict[str, float]:
+    """Scoring all 30 children of the root after a 300-sample history: compiled vs rtamt, and agreement."""
+    setup = build_setup(BENCH_SCENARIO, "heuristic")
+    rule = setup.rules.combined
+    assert rule is not None
+    kids = setup.library.rollout(history[-1])  # (30, 20, 6)
+    summary = rule.summarize(history)
+    rule.children(summary, kids)
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        fast = rule.children(summary, kids)
+    fast_us = (time.perf_counter() - t0) / repeats * 1e6
+    # The same with the prefix summary rebuilt each time (what the first expansion of a decision costs).
+    t0 = time.perf_counter()
+    for _ in range(max(repeats // 10, 1)):
+        rule.children(rule.summarize(history), kids)
+    cold_us = (time.perf_counter() - t0) / max(repeats // 10, 1) * 1e6
+    names = rule.compiled.signal_names
+    t0 = time.perf_counter()
+    ref = []
+    for k in range(kids.shape[0]):
+        trace = np.concatenate([history, kids[k]], axis=0)
+        sig = rule.ruleset.signals(trace, names)
+        ref.append(rtamt_robustness(rule.text, {n: sig[n] for n in names}))
+    rtamt_us = (time.perf_counter() - t0) * 1e6
+    return {
+        "stl_children_us": fast_us,
+        "stl_children_cold_us": cold_us,
+        "rtamt_children_us": rtamt_us,
+        "stl_speedup_vs_rtamt": rtamt_us / fast_us,
+        "stl_max_abs_diff_vs_rtamt": float(np.max(np.abs(np.asarray(ref) - fast))),
+    }
+
+
+def tree_memory_mb(history: np.ndarray, simulations: int) -> float:
+    setup = build_setup(BENCH_SCENARIO, "heuristic", simulations=simulations)
+    search = Search(setup.scenario, setup.policy, setup.value, setup.library, setup.rules.combined,
+                    SearchConfig(simulations=simulations))
+    tracemalloc.start()
+    res = search.run(history, seed=0)
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    del res
+    return peak / 2**20
+
+
+def run_bench(quick: bool = False, progress: Callable[[str], None] | None = None) -> dict[str, object]:
+    say = progress or (lambda _msg: None)
+    say("flying a landing to get a 300-sample history")
+    history = bench_history()
+    sims = 500 if quick else 2000
+    repeats = 1 if quick else 3
+    say(f"search speed: {sims} simulations x {repeats}, landing {BENCH_SCENARIO}, STL term on")
+    by_policy = {name: search_rate(None, history, sims, repeats, name) for name in ("heuristic", "uniform")}
+    say("scoring 30 children: compiled evaluator vs rtamt")
+    out: dict[str, object] = {
+        "scenario": str(BENCH_SCENARIO),
+        "history_samples": HISTORY_SAMPLES,
+        "mcts_simulations_per_s": by_policy["heuristic"],
+        "mcts_simulations_per_s_by_policy": by_policy,
+    }
+    out.update(children_timings(history, 50 if quick else 300))
+    say("tree memory at 10,000 simulations")
+    out["tree_10k_simulations_peak_mb"] = tree_memory_mb(history, 2000 if quick else 10_000)
+    return out

@@ -1,0 +1,155 @@
+"""The evaluation of the paper's Table I: episodes per scenario cell, with and without the STL term."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+
+from app.setup import build_setup
+from planner import airfield
+from planner.episode import fly_episode
+from planner.errors import ConfigError
+
+#: z for a two-sided 95% interval.
+Z95 = 1.959963984540054
+
+
+@dataclass(frozen=True)
+class EpisodeJob:
+    scenario: str
+    policy: str
+    stl: bool
+    seed: int
+    simulations: int
+    max_steps: int
+    rules_path: str | None
+
+
+@dataclass(frozen=True)
+class EpisodeOutcome:
+    scenario: str
+    policy: str
+    stl: bool
+    seed: int
+    result: str
+    robustness: float
+    satisfied: bool
+    steps: int
+
+
+def run_job(job: EpisodeJob) -> EpisodeOutcome:
+    setup = build_setup(airfield.Scenario.parse(job.scenario), job.policy, job.rules_path, job.stl,
+                        simulations=job.simulations)
+    ep = fly_episode(setup.scenario, setup.policy, setup.value, setup.library, setup.rules, setup.config,
+                     seed=job.seed, max_steps=job.max_steps)
+    return EpisodeOutcome(job.scenario, job.policy, job.stl, job.seed, ep.result, ep.combined_robustness,
+                          ep.satisfied, ep.steps)
+
+
+def wilson_interval(successes: int, n: int) -> tuple[float, float]:
+    """95% Wilson score interval of a proportion."""
+    if n == 0:
+        return (math.nan, math.nan)
+    p = successes / n
+    denom = 1 + Z95**2 / n
+    centre = (p + Z95**2 / (2 * n)) / denom
+    half = Z95 * math.sqrt(p * (1 - p) / n + Z95**2 / (4 * n * n)) / denom
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def mean_interval(values: Sequence[float]) -> tuple[float, float, float]:
+    """Mean and normal-approximation 95% interval (nan when empty)."""
+    vals = [v for v in values if math.isfinite(v)]
+    if not vals:
+        return (math.nan, math.nan, math.nan)
+    m = sum(vals) / len(vals)
+    if len(vals) < 2:
+        return (m, math.nan, math.nan)
+    sd = math.sqrt(sum((v - m) ** 2 for v in vals) / (len(vals) - 1))
+    half = Z95 * sd / math.sqrt(len(vals))
+    return (m, m - half, m + half)
+
+
+def parse_cells(text: str | None) -> list[airfield.Scenario]:
+    """Cells from "W->R26,R08->N" or the groups "landing", "takeoff", "all" (the paper's table)."""
+    if text is None or text == "all":
+        return list(airfield.LANDING_SCENARIOS + airfield.TAKEOFF_SCENARIOS)
+    out: list[airfield.Scenario] = []
+    for part in text.split(","):
+        part = part.strip()
+        if part == "landing":
+            out += airfield.LANDING_SCENARIOS
+        elif part == "takeoff":
+            out += airfield.TAKEOFF_SCENARIOS
+        elif part:
+            out.append(airfield.Scenario.parse(part))
+    if not out:
+        raise ConfigError("--cells names no scenario")
+    return out
+
+
+@dataclass(frozen=True)
+class CellResult:
+    """One row of the table: a planner (policy, with or without STL) on one scenario."""
+
+    planner: str
+    policy: str
+    stl: bool
+    scenario: str
+    episodes: int
+    success_rate: float
+    success_ci95: tuple[float, float]
+    stl_score: float
+    stl_score_ci95: tuple[float, float]
+    mean_robustness: float
+    mean_robustness_ci95: tuple[float, float]
+    results: dict[str, int]
+
+
+def summarise(outcomes: Sequence[EpisodeOutcome], cells: Sequence[airfield.Scenario], policy: str,
+              stl_modes: Sequence[bool]) -> list[CellResult]:
+    rows: list[CellResult] = []
+    for stl in stl_modes:
+        for sc in cells:
+            mine = [o for o in outcomes if o.scenario == str(sc) and o.stl == stl]
+            n = len(mine)
+            succ = sum(o.result == "goal" for o in mine)
+            sat = sum(o.satisfied for o in mine)
+            mean, lo, hi = mean_interval([o.robustness for o in mine])
+            rows.append(CellResult(
+                planner=f"{policy}+MCTS" + ("+STL" if stl else ""), policy=policy, stl=stl, scenario=str(sc),
+                episodes=n, success_rate=succ / n if n else math.nan, success_ci95=wilson_interval(succ, n),
+                stl_score=sat / n if n else math.nan, stl_score_ci95=wilson_interval(sat, n),
+                mean_robustness=mean, mean_robustness_ci95=(lo, hi),
+                results={r: sum(o.result == r for o in mine) for r in sorted({o.result for o in mine})},
+            ))
+    return rows
+
+
+def evaluate(cells: Sequence[airfield.Scenario], policy: str, episodes: int, seed: int, workers: int,
+             simulations: int, max_steps: int, rules_path: str | None, stl_modes: Sequence[bool] = (False, True),
+             progress: Callable[[int, int], None] | None = None) -> list[CellResult]:
+    """Run every cell ``episodes`` times per STL mode; the same seeds are used with and without STL."""
+    if episodes < 1:
+        raise ConfigError(f"--episodes must be at least 1, got {episodes}")
+    if workers < 1:
+        raise ConfigError(f"--workers must be at least 1, got {workers}")
+    jobs = [EpisodeJob(str(sc), policy, stl, seed + k, simulations, max_steps, rules_path)
+            for stl in stl_modes for sc in cells for k in range(episodes)]
+    # Fail fast on a bad policy, rules file or scenario before starting processes.
+    build_setup(cells[0], policy, rules_path, True, simulations=simulations)
+    outcomes: list[EpisodeOutcome] = []
+    if workers == 1:
+        for job in jobs:
+            outcomes.append(run_job(job))
+            if progress:
+                progress(len(outcomes), len(jobs))
+    else:
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            for out in pool.map(run_job, jobs, chunksize=1):
+                outcomes.append(out)
+                if progress:
+                    progress(len(outcomes), len(jobs))
+    return summarise(outcomes, cells, policy, stl_modes)

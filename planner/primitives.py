@@ -1,0 +1,226 @@
+"""The motion-primitive library: 30 twenty-second primitives held as data, and the planner's rollouts.
+
+A primitive holds airspeed, vertical speed and bank angle constant for DURATION_S seconds. Its samples
+at t = 1, 2, ..., 20 s from the origin state (0, 0, 0, chi = 0) are generated once with
+``sim.kinematic.propagate``; a rollout from any state rotates them by the state's course and translates
+them (the model is invariant under rotation and translation, so this equals propagating from that state).
+
+Action order (the same in every variant, so an action index means the same everywhere):
+
+    index = 15 * speed_i + 5 * vs_i + turn_i
+    speed_i: 0 = 70 kt, 1 = 90 kt
+    vs_i:    0 = level, 1 = climb 500 ft/min, 2 = descend 500 ft/min
+    turn_i:  0 = straight, 1 = small left, 2 = small right, 3 = large left, 4 = large right
+
+Left is counter-clockwise (course increases), i.e. a negative bank in the kinematic model's right-positive
+convention. "paper": small/large = 45/90 degrees of heading change over the 20 s, with the bank that gives
+it (about 8/16 degrees at 70 kt, 10/20 at 90 kt). "authors": small/large = 7/15 degrees of bank, as in the
+authors' code (about 38/84 degrees of turn at 70 kt, 30/65 at 90 kt).
+"""
+
+from __future__ import annotations
+
+import functools
+import operator
+from dataclasses import dataclass
+from typing import Final, SupportsIndex
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from planner.airfield import FPM_TO_M_S, KT_TO_M_S, wrap_course_rad
+from planner.errors import ConfigError
+from sim.kinematic import (
+    CHI,
+    CONTROL_DIM,
+    STATE_DIM,
+    VS,
+    V,
+    X,
+    Y,
+    Z,
+    bank_for_turn_rate,
+    propagate,
+    turn_rate,
+)
+
+FloatArray = NDArray[np.float64]
+
+DURATION_S: Final = 20
+SAMPLE_DT_S: Final = 1.0
+#: Samples per primitive, at t = 1 .. DURATION_S s.
+N_SAMPLES: Final = int(round(DURATION_S / SAMPLE_DT_S))
+N_PRIMITIVES: Final = 30
+
+AIRSPEEDS_KT: Final = (70.0, 90.0)
+VERTICAL_SPEEDS_FPM: Final = (0.0, 500.0, -500.0)
+#: Paper variant: heading change over the primitive, deg, counter-clockwise positive, in turn_i order.
+PAPER_HEADING_CHANGES_DEG: Final = (0.0, 45.0, -45.0, 90.0, -90.0)
+#: Authors variant: bank angle, deg, right-wing-down positive (so left turns are negative), in turn_i order.
+AUTHORS_BANK_ANGLES_DEG: Final = (0.0, -7.0, 7.0, -15.0, 15.0)
+N_SPEEDS: Final = len(AIRSPEEDS_KT)
+N_VERTICAL_SPEEDS: Final = len(VERTICAL_SPEEDS_FPM)
+N_TURNS: Final = len(PAPER_HEADING_CHANGES_DEG)
+VARIANTS: Final = ("paper", "authors")
+DEFAULT_VARIANT: Final = "paper"
+
+_TURN_LABELS: Final = ("S", "L", "R", "L", "R")
+
+
+def action_index(speed_i: int, vs_i: int, turn_i: int) -> int:
+    """Action index of (speed_i, vs_i, turn_i) in the documented speed-major order."""
+    if not (0 <= speed_i < N_SPEEDS and 0 <= vs_i < N_VERTICAL_SPEEDS and 0 <= turn_i < N_TURNS):
+        raise ValueError(f"primitive indices out of range: speed {speed_i}, vs {vs_i}, turn {turn_i}")
+    return (speed_i * N_VERTICAL_SPEEDS + vs_i) * N_TURNS + turn_i
+
+
+@dataclass(frozen=True, eq=False)
+class PrimitiveLibrary:
+    """A library of A motion primitives as read-only arrays (A = 30 for the built-in variants).
+
+    names: A labels such as "70kt/+500fpm/L45"; airspeed_m_s, vs_m_s, bank_rad (right positive): (A,);
+    controls: (A, 3) = (v m/s, vs m/s, phi rad) for ``sim.kinematic.step``; heading_change_rad: (A,) course
+    change over the primitive (CCW positive, not wrapped); rel_samples: (A, N_SAMPLES, 6) states at
+    t = 1 .. N_SAMPLES s (SAMPLE_DT_S apart) from the origin state (0, 0, 0, chi = 0).
+    """
+
+    variant: str
+    names: tuple[str, ...]
+    airspeed_m_s: FloatArray
+    vs_m_s: FloatArray
+    bank_rad: FloatArray
+    controls: FloatArray
+    heading_change_rad: FloatArray
+    rel_samples: FloatArray
+
+    def __post_init__(self) -> None:
+        n = len(self.names)
+        expected = {
+            "airspeed_m_s": (n,),
+            "vs_m_s": (n,),
+            "bank_rad": (n,),
+            "controls": (n, CONTROL_DIM),
+            "heading_change_rad": (n,),
+            "rel_samples": (n, N_SAMPLES, STATE_DIM),
+        }
+        for field_name, shape in expected.items():
+            arr = np.array(getattr(self, field_name), dtype=float)  # a private copy, then frozen
+            if arr.shape != shape:
+                raise ValueError(f"PrimitiveLibrary.{field_name} must have shape {shape}, got {arr.shape}")
+            arr.setflags(write=False)
+            object.__setattr__(self, field_name, arr)
+        object.__setattr__(self, "names", tuple(self.names))
+
+    @property
+    def n_actions(self) -> int:
+        return len(self.names)
+
+    @property
+    def sample_times_s(self) -> FloatArray:
+        """(N_SAMPLES,) times of the samples from the primitive's start, s."""
+        return SAMPLE_DT_S * np.arange(1, N_SAMPLES + 1, dtype=float)
+
+    def index(self, name: str) -> int:
+        """Action index of a primitive name; ConfigError for an unknown name."""
+        try:
+            return self.names.index(name)
+        except ValueError:
+            raise ConfigError(f"unknown primitive {name!r} in the {self.variant} library") from None
+
+    def rollout(self, states: ArrayLike, wind: ArrayLike | None = None) -> FloatArray:
+        """Every primitive from every state: states (B, 6) -> (B, A, N_SAMPLES, 6).
+
+        Equal (to rounding) to
+        ``sim.kinematic.propagate(states[b], controls[a], N_SAMPLES, SAMPLE_DT_S, wind)`` for each b, a,
+        with CHI wrapped to [-pi, pi). Any leading shape works: (..., 6) -> (..., A, T, 6).
+        ``wind``: optional constant wind velocity (m/s, runway frame), (2,) or (B, 2).
+        """
+        return self._place(np.asarray(states, dtype=float), self.rel_samples, wind)
+
+    def rollout_one(self, state: ArrayLike, action: SupportsIndex, wind: ArrayLike | None = None) -> FloatArray:
+        """Primitive ``action`` from ``state`` (6,) -> (N_SAMPLES, 6) (or (..., 6) -> (..., N_SAMPLES, 6))."""
+        a = operator.index(action)
+        if not 0 <= a < self.n_actions:
+            raise ValueError(f"action must be in [0, {self.n_actions}), got {action!r}")
+        return self._place(np.asarray(state, dtype=float), self.rel_samples[a : a + 1], wind)[..., 0, :, :]
+
+    def _place(self, s: FloatArray, rel: FloatArray, wind: ArrayLike | None) -> FloatArray:
+        """Rotate by the start course and translate: s (..., 6), rel (A, T, 6) -> (..., A, T, 6)."""
+        if s.shape[-1:] != (STATE_DIM,):
+            raise ValueError(f"states must have last axis {STATE_DIM}, got shape {s.shape}")
+        start = s[..., None, None, :]  # (..., 1, 1, 6)
+        chi0 = start[..., CHI]
+        c, sn = np.cos(chi0), np.sin(chi0)
+        rx, ry = rel[..., X], rel[..., Y]
+        out = np.empty(s.shape[:-1] + rel.shape)
+        out[..., X] = start[..., X] + c * rx - sn * ry
+        out[..., Y] = start[..., Y] + sn * rx + c * ry
+        out[..., Z] = start[..., Z] + rel[..., Z]
+        out[..., CHI] = wrap_course_rad(chi0 + rel[..., CHI])
+        out[..., V] = rel[..., V]
+        out[..., VS] = rel[..., VS]
+        if wind is not None:
+            w = np.asarray(wind, dtype=float)
+            if w.shape[-1:] != (2,):
+                raise ValueError(f"wind must have last axis 2 (m/s along x, y), got shape {w.shape}")
+            t = self.sample_times_s
+            out[..., X] += w[..., 0, None, None] * t
+            out[..., Y] += w[..., 1, None, None] * t
+        return out
+
+
+def _build(variant: str, turn_labels: tuple[str, ...], bank_or_turn: str) -> PrimitiveLibrary:
+    speed_kt, vs_fpm, turn_i = np.meshgrid(
+        np.asarray(AIRSPEEDS_KT), np.asarray(VERTICAL_SPEEDS_FPM), np.arange(N_TURNS), indexing="ij"
+    )
+    speed_kt, vs_fpm, turn_i = speed_kt.ravel(), vs_fpm.ravel(), turn_i.ravel()  # speed-major order
+    v = speed_kt * KT_TO_M_S
+    vs = vs_fpm * FPM_TO_M_S
+    if bank_or_turn == "turn":
+        heading_change = np.radians(np.asarray(PAPER_HEADING_CHANGES_DEG)[turn_i])
+        bank = bank_for_turn_rate(v, vs, heading_change / DURATION_S)
+    else:
+        bank = np.radians(np.asarray(AUTHORS_BANK_ANGLES_DEG)[turn_i])
+        heading_change = turn_rate(v, vs, bank) * DURATION_S
+    bank, heading_change = bank + 0.0, heading_change + 0.0  # no -0.0 for the straight primitives
+    controls = np.stack([v, vs, bank], axis=-1)
+    origin = np.zeros((len(v), STATE_DIM))
+    origin[:, V], origin[:, VS] = v, vs
+    rel = propagate(origin, controls, N_SAMPLES, SAMPLE_DT_S)
+    names = tuple(
+        f"{s:.0f}kt/{'0' if z == 0 else f'{z:+.0f}'}fpm/{turn_labels[t]}"
+        for s, z, t in zip(speed_kt, vs_fpm, turn_i, strict=True)
+    )
+    return PrimitiveLibrary(
+        variant=variant,
+        names=names,
+        airspeed_m_s=v,
+        vs_m_s=vs,
+        bank_rad=bank,
+        controls=controls,
+        heading_change_rad=heading_change,
+        rel_samples=rel,
+    )
+
+
+@functools.cache
+def paper_library() -> PrimitiveLibrary:
+    """The paper's library: {70, 90} kt x {0, +-500} ft/min x heading change {0, +-45, +-90} deg in 20 s."""
+    labels = tuple(f"{lab}{abs(d):.0f}" for lab, d in zip(_TURN_LABELS, PAPER_HEADING_CHANGES_DEG, strict=True))
+    return _build("paper", labels, "turn")
+
+
+@functools.cache
+def authors_library() -> PrimitiveLibrary:
+    """The authors' code's library: the same speeds and vertical speeds, bank {0, +-7, +-15} deg."""
+    labels = tuple(f"{lab}{abs(d):.0f}bank" for lab, d in zip(_TURN_LABELS, AUTHORS_BANK_ANGLES_DEG, strict=True))
+    return _build("authors", labels, "bank")
+
+
+def build_library(variant: str = DEFAULT_VARIANT) -> PrimitiveLibrary:
+    """The library of a named variant ("paper" or "authors"); the same (immutable) object on every call."""
+    if variant == "paper":
+        return paper_library()
+    if variant == "authors":
+        return authors_library()
+    raise ConfigError(f"unknown primitive library {variant!r}; valid: {', '.join(VARIANTS)}")

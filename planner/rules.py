@@ -1,0 +1,391 @@
+"""Traffic-pattern rules as data: a TOML file of regions and STL rules, compiled once per scenario.
+
+File format (see ``planner/data/kbtp_rules.toml``, the default)::
+
+    [regions.downwind_26]            # a box in the runway frame; every bound names its unit
+    x_m = [-1000, 2500]
+    y_m = [-1800, -500]
+    alt_ft_msl = [1900, 2600]        # also alt_m_msl, agl_ft, agl_m
+
+    [rules.landing]
+    description = "..."
+    applies_to = "landing"           # "landing", "takeoff", "all", or a list of scenarios like ["W->R26", "*->R08"]
+    formula = "eventually(downwind_{runway} and eventually(base_{runway} and eventually(always(final_{runway}))))"
+
+A formula is rtamt syntax over the state signals (``STATE_SIGNALS``) and the region names. Placeholders are
+filled per scenario, so one rule serves every runway and direction: ``{runway}`` ("08" or "26": the landing
+runway, or the departure runway of a takeoff), ``{goal}``, ``{start}`` and ``{runway_heading_deg}`` (true bearing
+of the landing or departure direction).
+
+A region's signal is its signed margin in metres: the minimum over its bounds of (value - lower) and
+(upper - value), which is the robustness of the conjunction of its inequalities.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from string import Formatter
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from planner import airfield
+from planner.errors import RulesError
+from planner.stl import CompiledFormula, Summary, compile_formula
+from sim.kinematic import CHI, VS, V, X, Y, Z
+
+Array = NDArray[np.float64]
+
+#: State signals at 1 Hz: x, y (m, runway frame), alt (m MSL), agl (m above the field), heading (deg true),
+#: speed (m/s airspeed), vs (m/s, climb positive).
+STATE_SIGNALS = ("x", "y", "alt", "agl", "heading", "speed", "vs")
+
+#: Region bound keys -> (signal, metres per unit, offset added after scaling)
+_BOUND_KEYS: dict[str, tuple[str, float, float]] = {
+    "x_m": ("x", 1.0, 0.0),
+    "y_m": ("y", 1.0, 0.0),
+    "alt_m_msl": ("alt", 1.0, 0.0),
+    "alt_ft_msl": ("alt", airfield.FT_TO_M, 0.0),
+    "agl_m": ("alt", 1.0, airfield.FIELD_ELEVATION_M),
+    "agl_ft": ("alt", airfield.FT_TO_M, airfield.FIELD_ELEVATION_M),
+}
+#: Regions bound x, y and altitude MSL (height above the field is altitude less the field elevation).
+_REGION_AXES = ("x", "y", "alt")
+_PLACEHOLDERS = ("runway", "goal", "start", "runway_heading_deg")
+
+DEFAULT_RULES_NAME = "kbtp_rules.toml"
+
+
+@dataclass(frozen=True)
+class Region:
+    """A box in the runway frame. ``lower``/``upper`` are in metres per axis of ``_REGION_AXES`` (x, y, alt MSL;
+    +-inf when the region does not bound that axis)."""
+
+    name: str
+    lower: tuple[float, float, float]
+    upper: tuple[float, float, float]
+
+    def bounds(self) -> dict[str, tuple[float, float]]:
+        """The finite bounds by signal name, metres."""
+        return {ax: (lo, hi) for ax, lo, hi in zip(_REGION_AXES, self.lower, self.upper, strict=True)
+                if math.isfinite(lo) or math.isfinite(hi)}
+
+
+@dataclass(frozen=True)
+class Rule:
+    """One rule of a rules file, before its placeholders are filled."""
+
+    name: str
+    formula: str
+    applies_to: tuple[str, ...]
+    description: str = ""
+
+    def applies(self, scenario: airfield.Scenario) -> bool:
+        for pattern in self.applies_to:
+            if pattern == "all":
+                return True
+            if pattern == "landing" and scenario.is_landing:
+                return True
+            if pattern == "takeoff" and not scenario.is_landing:
+                return True
+            if "->" in pattern:
+                start, goal = pattern.split("->", 1)
+                if start in ("*", scenario.start) and goal in ("*", scenario.goal):
+                    return True
+        return False
+
+
+def scenario_fields(scenario: airfield.Scenario) -> dict[str, str]:
+    """Placeholder values for ``scenario``."""
+    runway = airfield.runway_in_use(scenario)
+    heading = airfield.RUNWAY_BEARING_DEG if runway == "08" else (airfield.RUNWAY_BEARING_DEG + 180.0) % 360.0
+    return {"runway": runway, "goal": scenario.goal, "start": scenario.start,
+            "runway_heading_deg": f"{heading:.1f}"}
+
+
+@dataclass(frozen=True)
+class RuleSet:
+    """Regions and rules read from one file (``source`` names it in messages)."""
+
+    source: str
+    regions: Mapping[str, Region]
+    rules: Mapping[str, Rule]
+    _box_cache: dict[tuple[str, ...], tuple[Array, Array]] = field(default_factory=dict, repr=False,
+                                                                    compare=False)
+
+    @property
+    def signal_names(self) -> tuple[str, ...]:
+        return STATE_SIGNALS + tuple(self.regions)
+
+    def instantiate(self, rule: Rule, scenario: airfield.Scenario) -> str:
+        """The rule's formula with the scenario's placeholders filled."""
+        fields = scenario_fields(scenario)
+        try:
+            return rule.formula.format_map(fields)
+        except (KeyError, IndexError, ValueError) as exc:
+            raise RulesError(f"{self.source}, rule '{rule.name}': bad placeholder in the formula ({exc}); "
+                             f"known placeholders: {', '.join('{' + p + '}' for p in _PLACEHOLDERS)}") from None
+
+    def rules_for(self, scenario: airfield.Scenario) -> list[Rule]:
+        return [r for r in self.rules.values() if r.applies(scenario)]
+
+    def compile_rule(self, rule: Rule, scenario: airfield.Scenario) -> CompiledRule:
+        text = self.instantiate(rule, scenario)
+        where = f"{self.source}, rule '{rule.name}' for {scenario}"
+        return CompiledRule(rule.name, text, compile_formula(text, self.signal_names, where), self)
+
+    def compile_formula_text(self, text: str, name: str = "formula") -> CompiledRule:
+        """A user's formula over the state signals and this file's regions."""
+        return CompiledRule(name, text, compile_formula(text, self.signal_names, name), self)
+
+    def compile_scenario(self, scenario: airfield.Scenario) -> ScenarioRules:
+        """Every rule that applies to ``scenario``, compiled, and their conjunction for the search."""
+        rules = [self.compile_rule(r, scenario) for r in self.rules_for(scenario)]
+        if not rules:
+            return ScenarioRules(scenario, (), None)
+        if len(rules) == 1:
+            combined = rules[0]
+        else:
+            text = " and ".join(f"({r.text})" for r in rules)
+            combined = CompiledRule("+".join(r.name for r in rules), text,
+                                    compile_formula(text, self.signal_names, f"{self.source}, {scenario}"), self)
+        return ScenarioRules(scenario, tuple(rules), combined)
+
+    def check(self, scenarios: Iterable[airfield.Scenario]) -> dict[str, int]:
+        """Compile every rule for every scenario it applies to; returns rule name -> number of scenarios.
+        Raises RulesError on the first problem; a rule that applies to no scenario is an error too."""
+        counts = {name: 0 for name in self.rules}
+        for sc in scenarios:
+            for rule in self.rules_for(sc):
+                self.compile_rule(rule, sc)
+                counts[rule.name] += 1
+        unused = [n for n, c in counts.items() if c == 0]
+        if unused:
+            raise RulesError(f"{self.source}, rule '{unused[0]}': applies to no scenario "
+                             "(check 'applies_to')")
+        return counts
+
+    # -- signals --------------------------------------------------------------------------------------------
+    def signals(self, samples: Array, names: Iterable[str] | None = None) -> dict[str, Array]:
+        """Signal arrays (..., T) from state samples (..., T, 6), for ``names`` (default: all)."""
+        wanted = list(self.signal_names if names is None else names)
+        out = state_signals(samples, [n for n in wanted if n in STATE_SIGNALS])
+        region_names = [n for n in wanted if n in self.regions]
+        if region_names:
+            margins = self.region_margins(samples, region_names)
+            out.update(zip(region_names, margins, strict=True))
+        unknown = [n for n in wanted if n not in out]
+        if unknown:
+            raise RulesError(f"{self.source}: unknown signal(s) {', '.join(unknown)}")
+        return out
+
+    def region_margins(self, samples: Array, names: Sequence[str]) -> Array:
+        """(R, ..., T) signed margins in metres of the named regions."""
+        s = np.asarray(samples, dtype=float)
+        centre, half = self._boxes(tuple(names))
+        # min over axes of min(v - lo, hi - v) = min over axes of (half - |v - centre|); axis by axis, since
+        # numpy reduces a length-3 last axis slowly.
+        m = half[:, 0] - np.abs(s[..., None, X] - centre[:, 0])  # (..., T, R)
+        for axis, col in ((1, Y), (2, Z)):
+            np.minimum(m, half[:, axis] - np.abs(s[..., None, col] - centre[:, axis]), out=m)
+        return np.moveaxis(m, -1, 0)
+
+    def _boxes(self, names: tuple[str, ...]) -> tuple[Array, Array]:
+        """(R, 3) centres and half-widths over (x, y, alt) of the named regions, cached."""
+        cache: dict[tuple[str, ...], tuple[Array, Array]] = self._box_cache
+        got = cache.get(names)
+        if got is None:
+            lo = np.array([self.regions[n].lower for n in names])
+            hi = np.array([self.regions[n].upper for n in names])
+            bounded = np.isfinite(lo)
+            centre = np.where(bounded, 0.5 * (lo + hi), 0.0)
+            half = np.where(bounded, 0.5 * (hi - lo), np.inf)
+            got = cache[names] = (centre, half)
+        return got
+
+
+def state_signals(samples: Array, names: Iterable[str] = STATE_SIGNALS) -> dict[str, Array]:
+    """State signals (..., T) from samples (..., T, 6) in the ``sim.kinematic`` layout."""
+    s = np.asarray(samples, dtype=float)
+    out: dict[str, Array] = {}
+    for n in names:
+        if n == "x":
+            out[n] = s[..., X]
+        elif n == "y":
+            out[n] = s[..., Y]
+        elif n == "alt":
+            out[n] = s[..., Z]
+        elif n == "agl":
+            out[n] = s[..., Z] - airfield.FIELD_ELEVATION_M
+        elif n == "heading":
+            out[n] = airfield.course_to_bearing_deg(s[..., CHI])
+        elif n == "speed":
+            out[n] = s[..., V]
+        elif n == "vs":
+            out[n] = s[..., VS]
+        else:
+            raise RulesError(f"unknown state signal '{n}' (known: {', '.join(STATE_SIGNALS)})")
+    return out
+
+
+@dataclass(frozen=True)
+class CompiledRule:
+    """One instantiated rule, compiled, with the signal computation it needs."""
+
+    name: str
+    text: str
+    compiled: CompiledFormula
+    ruleset: RuleSet
+
+    def leaves(self, samples: Array) -> Array:
+        """(L, ..., T) leaf values for state samples (..., T, 6)."""
+        return self.compiled.leaf_values(self.ruleset.signals(samples, self.compiled.signal_names))
+
+    def robustness(self, samples: Array) -> Array:
+        """Robustness (metres for region terms) at time 0 of each trace (..., T, 6) -> (...)."""
+        return self.compiled.robustness_leaves(self.leaves(samples))
+
+    def summarize(self, samples: Array) -> Summary:
+        """Prefix summary of one trace (T, 6)."""
+        return self.compiled.summarize(self.leaves(samples))
+
+    def extend(self, summary: Summary, samples: Array) -> Summary:
+        """Summary after appending samples (m, 6)."""
+        return self.compiled.extend(summary, self.leaves(samples))
+
+    def children(self, summary: Summary, samples: Array) -> Array:
+        """Robustness of prefix + each child, children (B, m, 6) -> (B,)."""
+        return self.compiled.children(summary, self.leaves(samples))
+
+
+@dataclass(frozen=True)
+class ScenarioRules:
+    """The rules of one scenario: each compiled on its own (for reports), and ``combined`` (their conjunction,
+    for the search); ``combined`` is None when no rule applies."""
+
+    scenario: airfield.Scenario
+    rules: tuple[CompiledRule, ...]
+    combined: CompiledRule | None
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Loading
+# ---------------------------------------------------------------------------------------------------------------
+
+
+def _parse_region(source: str, name: str, table: Any) -> Region:
+    where = f"{source}, region '{name}'"
+    if not isinstance(table, dict):
+        raise RulesError(f"{where}: must be a table of bounds like x_m = [lo, hi]")
+    if not name.isidentifier():
+        raise RulesError(f"{where}: a region name must be a plain identifier (letters, digits, _)")
+    if name in STATE_SIGNALS:
+        raise RulesError(f"{where}: the name is taken by a state signal")
+    lower = [-math.inf] * 3
+    upper = [math.inf] * 3
+    seen: dict[str, str] = {}
+    for key, value in table.items():
+        if key not in _BOUND_KEYS:
+            raise RulesError(f"{where}: unknown bound '{key}' (use one of {', '.join(_BOUND_KEYS)})")
+        signal, scale, offset = _BOUND_KEYS[key]
+        if signal in seen:
+            raise RulesError(f"{where}: '{key}' and '{seen[signal]}' both bound the altitude"
+                             if signal == "alt" else f"{where}: '{key}' is given twice")
+        seen[signal] = key
+        if (not isinstance(value, list) or len(value) != 2
+                or not all(isinstance(v, int | float) and not isinstance(v, bool) for v in value)):
+            raise RulesError(f"{where}: '{key}' must be [lower, upper] numbers, got {value!r}")
+        lo, hi = (float(v) * scale + offset for v in value)
+        if not (math.isfinite(lo) and math.isfinite(hi)) or lo >= hi:
+            raise RulesError(f"{where}: '{key}' must have finite lower < upper, got {value!r}")
+        i = _REGION_AXES.index(signal)
+        lower[i], upper[i] = lo, hi
+    if not seen:
+        raise RulesError(f"{where}: has no bounds")
+    return Region(name, (lower[0], lower[1], lower[2]), (upper[0], upper[1], upper[2]))
+
+
+def _parse_rule(source: str, name: str, table: Any) -> Rule:
+    where = f"{source}, rule '{name}'"
+    if not isinstance(table, dict):
+        raise RulesError(f"{where}: must be a table with 'formula' and 'applies_to'")
+    unknown = set(table) - {"formula", "applies_to", "description"}
+    if unknown:
+        raise RulesError(f"{where}: unknown key(s) {', '.join(sorted(unknown))} "
+                         "(use formula, applies_to, description)")
+    formula = table.get("formula")
+    if not isinstance(formula, str) or not formula.strip():
+        raise RulesError(f"{where}: 'formula' must be a non-empty string")
+    for _, field_name, _, _ in Formatter().parse(formula):
+        if field_name is not None and field_name not in _PLACEHOLDERS:
+            raise RulesError(f"{where}: unknown placeholder '{{{field_name}}}' "
+                             f"(known: {', '.join('{' + p + '}' for p in _PLACEHOLDERS)})")
+    applies = table.get("applies_to", "all")
+    patterns = [applies] if isinstance(applies, str) else applies
+    if not isinstance(patterns, list) or not all(isinstance(p, str) for p in patterns) or not patterns:
+        raise RulesError(f"{where}: 'applies_to' must be a string or a list of strings")
+    for p in patterns:
+        if p in ("landing", "takeoff", "all"):
+            continue
+        if "->" not in p:
+            raise RulesError(f"{where}: 'applies_to' entry '{p}' is not landing, takeoff, all or START->GOAL")
+        start, goal = p.split("->", 1)
+        if start != "*" and start not in airfield.START_NAMES:
+            raise RulesError(f"{where}: 'applies_to' entry '{p}': unknown start '{start}'")
+        if goal != "*" and goal not in airfield.GOAL_NAMES:
+            raise RulesError(f"{where}: 'applies_to' entry '{p}': unknown goal '{goal}'")
+    description = table.get("description", "")
+    if not isinstance(description, str):
+        raise RulesError(f"{where}: 'description' must be a string")
+    return Rule(name, formula, tuple(patterns), description)
+
+
+def parse_rules(text: str, source: str) -> RuleSet:
+    """Parse rules from TOML ``text``; ``source`` names the file in messages."""
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise RulesError(f"{source}: not valid TOML ({exc})") from None
+    unknown = set(doc) - {"regions", "rules", "meta"}
+    if unknown:
+        raise RulesError(f"{source}: unknown top-level table(s) {', '.join(sorted(unknown))} "
+                         "(use [regions.NAME] and [rules.NAME])")
+    regions_doc = doc.get("regions", {})
+    rules_doc = doc.get("rules", {})
+    if not isinstance(regions_doc, dict) or not isinstance(rules_doc, dict):
+        raise RulesError(f"{source}: 'regions' and 'rules' must be tables")
+    if not rules_doc:
+        raise RulesError(f"{source}: defines no rules")
+    regions = {name: _parse_region(source, name, t) for name, t in regions_doc.items()}
+    rules = {name: _parse_rule(source, name, t) for name, t in rules_doc.items()}
+    return RuleSet(source, regions, rules)
+
+
+def load_rules(path: str | Path | None = None) -> RuleSet:
+    """Read a rules file, or the default KBTP rules shipped in the package when ``path`` is None."""
+    if path is None:
+        text = resources.files("planner.data").joinpath(DEFAULT_RULES_NAME).read_text(encoding="utf-8")
+        return parse_rules(text, DEFAULT_RULES_NAME)
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise RulesError(f"{p}: cannot read the rules file ({exc.strerror or exc})") from None
+    except UnicodeDecodeError:
+        raise RulesError(f"{p}: the rules file is not UTF-8 text") from None
+    return parse_rules(text, str(p))
+
+
+def all_scenarios() -> list[airfield.Scenario]:
+    """Every start/goal combination a rule could be asked about (landing: outer start to runway; takeoff:
+    runway start to outer goal)."""
+    outer = [n for n in airfield.START_NAMES if n not in ("R08", "R26")]
+    out = [airfield.Scenario(s, g) for s in outer for g in ("R08", "R26")]
+    out += [airfield.Scenario(s, g) for s in ("R08", "R26") for g in outer]
+    return out

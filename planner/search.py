@@ -1,0 +1,385 @@
+"""Monte Carlo tree search over motion primitives with an STL-robustness term (the paper's Algorithm 2).
+
+Selection maximises
+
+    U(s, a) = Q(s, a) + c1 * P(s, a) * sqrt(N(s)) / (1 + N(s, a)) + c2 * H(s, a)
+
+where P is the policy's prior, Q the running mean of the values backed up through (s, a) (an unvisited edge
+counts as its node's own value), and H the running mean of the normalised robustness of the traces through
+(s, a): H = tanh(rho / robustness_scale_m), rho being the rule's robustness (metres for region terms) of the
+flown history + the path to s + the child's samples. tanh keeps H in (-1, 1) whatever the trace, so c2 weighs
+the rules against values in [fail_value, goal_value] the same way at every step.
+
+The tree is preallocated arrays (mctx-style): node i is the one created by simulation i (node 0 is the root),
+per node (N,) and per edge (N, A). Two histories that end at one point are different nodes.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Final
+
+import numpy as np
+from numpy.typing import NDArray
+
+from planner import airfield
+from planner.errors import ConfigError
+from planner.policy import Policy, ValueFunction
+from planner.primitives import PrimitiveLibrary
+from planner.rules import CompiledRule
+from planner.stl import Summary
+from sim.kinematic import STATE_DIM, X, Y, Z
+
+Array = NDArray[np.float64]
+
+ROOT_INDEX: Final = 0
+NO_PARENT: Final = -1
+UNEXPANDED: Final = -1
+#: Node count used when only a wall-clock budget bounds the search.
+DEFAULT_MAX_NODES: Final = 100_001
+
+
+@dataclass(frozen=True)
+class SearchConfig:
+    """Everything that shapes one search; validated on construction.
+
+    simulations: number of simulations (None: only the wall-clock budget bounds it); budget_s: wall-clock
+    deadline in seconds (anytime: the visit counts at the deadline are the answer); c1: exploration weight;
+    c2: weight of the STL term (0 = "without STL"); robustness_scale_m: rho at which H = tanh(1) ~ 0.76;
+    value_scale: multiplies the value function's [0, 1]; goal_value / fail_value: backed up for the wanted goal
+    and for any other goal, leaving the area or the ground; temperature: 1 samples the action in proportion to
+    the root visit counts (the paper), 0 takes the most visited.
+    """
+
+    simulations: int | None = 200
+    budget_s: float | None = None
+    c1: float = 1.0
+    c2: float = 1.0
+    robustness_scale_m: float = 200.0
+    value_scale: float = 1.0
+    goal_value: float = 1.0
+    fail_value: float = -1.0
+    temperature: float = 1.0
+    max_nodes: int = DEFAULT_MAX_NODES
+
+    def __post_init__(self) -> None:
+        if self.simulations is None and self.budget_s is None:
+            raise ConfigError("search needs a number of simulations or a wall-clock budget")
+        if self.simulations is not None and (not isinstance(self.simulations, int) or self.simulations < 1):
+            raise ConfigError(f"simulations must be a positive integer, got {self.simulations!r}")
+        if self.budget_s is not None and not (math.isfinite(self.budget_s) and self.budget_s > 0):
+            raise ConfigError(f"budget must be a positive number of seconds, got {self.budget_s!r}")
+        for name in ("c1", "c2", "value_scale"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ConfigError(f"{name} must be a finite number >= 0, got {v!r}")
+        if not (math.isfinite(self.robustness_scale_m) and self.robustness_scale_m > 0):
+            raise ConfigError(f"robustness_scale_m must be > 0, got {self.robustness_scale_m!r}")
+        if not self.fail_value < self.goal_value:
+            raise ConfigError("fail_value must be below goal_value")
+        if self.temperature not in (0.0, 1.0):
+            raise ConfigError(f"temperature must be 0 (most visited) or 1 (proportional), got {self.temperature}")
+        if self.max_nodes < 2:
+            raise ConfigError("max_nodes must be at least 2")
+
+    @property
+    def n_nodes(self) -> int:
+        """Nodes to preallocate: one per simulation plus the root."""
+        if self.simulations is not None:
+            return min(self.simulations + 1, self.max_nodes) if self.budget_s is not None else self.simulations + 1
+        return self.max_nodes
+
+
+@dataclass
+class Tree:
+    """The search tree as arrays. N nodes, A actions.
+
+    state (N, 6): node states (end of the primitive that led there); parent, action, depth (N,): links
+    (NO_PARENT / -1 at the root); node_value (N,): value estimate of the node; node_visits (N,);
+    visits (N, A), value_sum (N, A), prior (N, A), h_init (N, A) (normalised robustness of each child's trace),
+    h_sum (N, A), rho (N, A) (raw robustness of each child's trace, metres), child (N, A) (node index or
+    UNEXPANDED), child_event (N, A) (event code of the child's samples, airfield.EVENT_NONE when none),
+    child_state (N, A, 6); tiebreak (N, A): tiny seeded noise that breaks ties in U; fvisits (N, A): visits as
+    floats and base (N, A) = Q + c2 * H + tiebreak, both kept up to date by the backup so that selection is a
+    few vector operations.
+    """
+
+    state: Array
+    parent: NDArray[np.int64]
+    action: NDArray[np.int64]
+    depth: NDArray[np.int64]
+    node_value: Array
+    node_visits: NDArray[np.int64]
+    visits: NDArray[np.int64]
+    value_sum: Array
+    prior: Array
+    h_init: Array
+    h_sum: Array
+    rho: Array
+    child: NDArray[np.int64]
+    child_event: NDArray[np.int64]
+    child_state: Array
+    tiebreak: Array
+    fvisits: Array
+    base: Array
+    summaries: list[Summary | None] = field(default_factory=list)
+    size: int = 0
+
+    @classmethod
+    def allocate(cls, n_nodes: int, n_actions: int) -> Tree:
+        na = (n_nodes, n_actions)
+        return cls(
+            state=np.zeros((n_nodes, STATE_DIM)),
+            parent=np.full(n_nodes, NO_PARENT, dtype=np.int64),
+            action=np.full(n_nodes, -1, dtype=np.int64),
+            depth=np.zeros(n_nodes, dtype=np.int64),
+            node_value=np.zeros(n_nodes),
+            node_visits=np.zeros(n_nodes, dtype=np.int64),
+            visits=np.zeros(na, dtype=np.int64),
+            value_sum=np.zeros(na),
+            prior=np.zeros(na),
+            h_init=np.zeros(na),
+            h_sum=np.zeros(na),
+            rho=np.zeros(na),
+            child=np.full(na, UNEXPANDED, dtype=np.int64),
+            child_event=np.full(na, airfield.EVENT_NONE, dtype=np.int64),
+            child_state=np.zeros(na + (STATE_DIM,)),
+            tiebreak=np.zeros(na),
+            fvisits=np.zeros(na),
+            base=np.zeros(na),
+            summaries=[None] * n_nodes,
+        )
+
+    def q(self, node: int) -> Array:
+        """(A,) mean backed-up value per edge; unvisited edges count as the node's own value."""
+        n = self.visits[node]
+        return np.where(n > 0, self.value_sum[node] / np.maximum(n, 1), self.node_value[node])
+
+    def h(self, node: int) -> Array:
+        """(A,) mean normalised robustness per edge; unvisited edges use their own child's value."""
+        n = self.visits[node]
+        return np.where(n > 0, self.h_sum[node] / np.maximum(n, 1), self.h_init[node])
+
+
+@dataclass(frozen=True)
+class TreeSnapshot:
+    """A plain record of a tree for logs and plots. n nodes.
+
+    position (n, 3): x, y, z (m, runway frame, MSL); parent, action (n,) (-1 at the root); visits (n,);
+    q, prior, h (n,): of the edge into each node (0 at the root); root_u (A,): the selection score of each root
+    action at the end; root_visits, root_q, root_h, root_prior, root_rho (A,).
+    """
+
+    position: Array
+    parent: NDArray[np.int64]
+    action: NDArray[np.int64]
+    visits: NDArray[np.int64]
+    q: Array
+    prior: Array
+    h: Array
+    root_u: Array
+    root_visits: NDArray[np.int64]
+    root_q: Array
+    root_h: Array
+    root_prior: Array
+    root_rho: Array
+
+    def to_dict(self) -> dict[str, Any]:
+        def clean(a: NDArray[Any]) -> list[Any]:
+            return [None if isinstance(v, float) and not math.isfinite(v) else v for v in a.tolist()]
+
+        return {k: (clean(v) if v.ndim == 1 else [clean(r) for r in v]) for k, v in self.__dict__.items()}
+
+
+@dataclass(frozen=True)
+class SearchResult:
+    """What one decision produced. A = number of primitives.
+
+    action: the chosen primitive; visits, q, h, prior, rho (A,) at the root (rho: raw robustness of each root
+    child's trace, metres; nan without rules); simulations run; elapsed_s wall time; tree: the arrays.
+    """
+
+    action: int
+    visits: NDArray[np.int64]
+    q: Array
+    h: Array
+    prior: Array
+    rho: Array
+    simulations: int
+    elapsed_s: float
+    tree: Tree
+    config: SearchConfig
+
+    def snapshot(self) -> TreeSnapshot:
+        t = self.tree
+        n = t.size
+        par = t.parent[:n]
+        act = t.action[:n]
+        has_parent = par >= 0
+        pi = np.where(has_parent, par, 0)
+        ai = np.where(has_parent, act, 0)
+        edge_visits = np.where(has_parent, t.visits[pi, ai], t.node_visits[:n])
+        q = np.where(has_parent, t.value_sum[pi, ai] / np.maximum(t.visits[pi, ai], 1), 0.0)
+        h = np.where(has_parent, t.h_sum[pi, ai] / np.maximum(t.visits[pi, ai], 1), 0.0)
+        prior = np.where(has_parent, t.prior[pi, ai], 0.0)
+        return TreeSnapshot(
+            position=t.state[:n, [X, Y, Z]].copy(), parent=par.copy(), action=act.copy(), visits=edge_visits,
+            q=q, prior=prior, h=h, root_u=selection_scores(t, ROOT_INDEX, self.config),
+            root_visits=self.visits.copy(), root_q=self.q.copy(), root_h=self.h.copy(),
+            root_prior=self.prior.copy(), root_rho=self.rho.copy(),
+        )
+
+
+def selection_scores(tree: Tree, node: int, config: SearchConfig) -> Array:
+    """U(s, a) for every action of ``node``: (A,)."""
+    explore = config.c1 * tree.prior[node] * math.sqrt(max(tree.node_visits[node], 1)) / (1.0 + tree.visits[node])
+    u = tree.q(node) + explore
+    if config.c2 > 0:
+        u = u + config.c2 * tree.h(node)
+    return u
+
+
+class Search:
+    """One search problem: a scenario with its policy, value, rules and primitive library.
+
+    ``rule`` may be None (no STL term); with ``config.c2 == 0`` the rule is not evaluated inside the search but
+    the root children's robustness is still reported.
+    """
+
+    def __init__(self, scenario: airfield.Scenario, policy: Policy, value: ValueFunction,
+                 library: PrimitiveLibrary, rule: CompiledRule | None, config: SearchConfig,
+                 clock: Callable[[], float] = time.perf_counter) -> None:
+        self.scenario = scenario
+        self.policy = policy
+        self.value_fn = value
+        self.library = library
+        self.rule = rule
+        self.config = config
+        self.clock = clock
+        self.goal_code = scenario.goal_index
+
+    # -- the steps ------------------------------------------------------------------------------------------
+    def _leaf_value(self, event: int) -> float:
+        return self.config.goal_value if event == self.goal_code else self.config.fail_value
+
+    def _expand(self, tree: Tree, i: int, state: Array, segment: Array, summary: Summary | None,
+                rng: np.random.Generator, use_stl: bool) -> None:
+        """Fill node i: its children's samples, events, robustness, the prior and the node's value."""
+        cfg = self.config
+        tree.state[i] = state
+        kids = self.library.rollout(state)  # (A, T, 6)
+        events, _ = airfield.first_event(kids)
+        tree.child_event[i] = events
+        tree.child_state[i] = kids[:, -1, :]
+        if use_stl and self.rule is not None and summary is not None:
+            tree.summaries[i] = summary
+            rho = self.rule.children(summary, kids)
+            tree.rho[i] = rho
+            tree.h_init[i] = np.tanh(rho / cfg.robustness_scale_m)
+        else:
+            tree.rho[i] = np.nan
+        tree.prior[i] = self.policy.prior(segment, self.scenario, ends=tree.child_state[i])
+        tree.node_value[i] = cfg.value_scale * float(self.value_fn.value(state[None, :], self.scenario)[0])
+        tree.tiebreak[i] = rng.random(self.library.n_actions) * 1e-9
+        tree.base[i] = tree.node_value[i] + tree.tiebreak[i]
+        if use_stl and cfg.c2 > 0:
+            tree.base[i] += cfg.c2 * tree.h_init[i]
+
+    def _simulate(self, tree: Tree) -> tuple[list[tuple[int, int]], int, int]:
+        """Walk down by U from the root to an unexpanded or terminal edge: (path, node, action)."""
+        c1 = self.config.c1
+        base, prior, fvisits = tree.base, tree.prior, tree.fvisits
+        child, child_event, node_visits = tree.child, tree.child_event, tree.node_visits
+        node = ROOT_INDEX
+        path: list[tuple[int, int]] = []
+        while True:
+            k = c1 * math.sqrt(max(int(node_visits[node]), 1))
+            a = int(np.argmax(base[node] + k * prior[node] / (1.0 + fvisits[node])))
+            path.append((node, a))
+            if child_event[node, a] != airfield.EVENT_NONE:
+                return path, node, a
+            nxt = int(child[node, a])
+            if nxt == UNEXPANDED:
+                return path, node, a
+            node = nxt
+
+    def _backup(self, tree: Tree, path: list[tuple[int, int]], value: float, h: float) -> None:
+        c2 = self.config.c2
+        for node, a in path:
+            n = tree.visits[node, a] + 1
+            tree.visits[node, a] = n
+            tree.fvisits[node, a] = n
+            vs = tree.value_sum[node, a] + value
+            hs = tree.h_sum[node, a] + h
+            tree.value_sum[node, a] = vs
+            tree.h_sum[node, a] = hs
+            tree.base[node, a] = vs / n + c2 * hs / n + tree.tiebreak[node, a]
+            tree.node_visits[node] += 1
+
+    # -- the loop -------------------------------------------------------------------------------------------
+    def run(self, history: Array, seed: int | None = None) -> SearchResult:
+        """Search from the last state of ``history`` (T, 6) 1 Hz flown samples (T >= 1)."""
+        history = np.asarray(history, dtype=float)
+        if history.ndim != 2 or history.shape[1] != STATE_DIM or history.shape[0] < 1:
+            raise ConfigError(f"history must be (T >= 1, {STATE_DIM}) samples, got shape {history.shape}")
+        cfg = self.config
+        rng = np.random.default_rng(seed)
+        start = self.clock()
+        deadline = None if cfg.budget_s is None else start + cfg.budget_s
+        limit = cfg.simulations if cfg.simulations is not None else cfg.max_nodes - 1
+        limit = min(limit, cfg.n_nodes - 1)
+        tree = Tree.allocate(cfg.n_nodes, self.library.n_actions)
+        use_stl_inside = cfg.c2 > 0 and self.rule is not None
+        root_summary = self.rule.summarize(history) if self.rule is not None else None
+        # The root's children are always scored, so that a run without the STL term still reports robustness.
+        self._expand(tree, ROOT_INDEX, history[-1], history[-20:], root_summary, rng, self.rule is not None)
+        if not use_stl_inside:
+            tree.h_init[ROOT_INDEX] = 0.0
+            tree.base[ROOT_INDEX] = tree.node_value[ROOT_INDEX] + tree.tiebreak[ROOT_INDEX]
+        tree.size = 1
+        sims = 0
+        while sims < limit:
+            if deadline is not None and sims > 0 and self.clock() >= deadline:
+                break
+            path, node, a = self._simulate(tree)
+            event = int(tree.child_event[node, a])
+            h_leaf = float(tree.h_init[node, a]) if use_stl_inside else 0.0
+            if event != airfield.EVENT_NONE:
+                value = self._leaf_value(event)
+            else:
+                i = tree.size
+                tree.size += 1
+                tree.child[node, a] = i
+                tree.parent[i] = node
+                tree.action[i] = a
+                tree.depth[i] = tree.depth[node] + 1
+                segment = self.library.rollout_one(tree.state[node], a)
+                summary = None
+                if use_stl_inside:
+                    parent_summary = tree.summaries[node]
+                    assert parent_summary is not None
+                    summary = self.rule.extend(parent_summary, segment)  # type: ignore[union-attr]
+                self._expand(tree, i, tree.child_state[node, a], segment, summary, rng, use_stl_inside)
+                value = float(tree.node_value[i])
+            self._backup(tree, path, value, h_leaf)
+            sims += 1
+        elapsed = self.clock() - start
+        visits = tree.visits[ROOT_INDEX].copy()
+        action = self._act(tree, visits, rng)
+        return SearchResult(action=action, visits=visits, q=tree.q(ROOT_INDEX), h=tree.h(ROOT_INDEX),
+                            prior=tree.prior[ROOT_INDEX].copy(), rho=tree.rho[ROOT_INDEX].copy(),
+                            simulations=sims, elapsed_s=elapsed, tree=tree, config=cfg)
+
+    def _act(self, tree: Tree, visits: NDArray[np.int64], rng: np.random.Generator) -> int:
+        if visits.sum() == 0:
+            weights = tree.prior[ROOT_INDEX]
+        else:
+            weights = visits.astype(float)
+        if self.config.temperature == 0.0:
+            best = np.flatnonzero(weights == weights.max())
+            q = tree.q(ROOT_INDEX)[best]
+            return int(best[int(np.argmax(q))])
+        return int(rng.choice(weights.size, p=weights / weights.sum()))

@@ -1,0 +1,208 @@
+"""The paper's kinematic aircraft behind the ``AircraftBackend`` protocol, with a rate-limited autopilot.
+
+The dynamics are ``sim.kinematic.step`` (never re-implemented here); this module only decides the control
+(airspeed v, vertical speed vs, bank phi) held over each internal sub-step from the current ``Setpoint``:
+
+- airspeed approaches its target at ``limits.airspeed_accel_m_s2``;
+- vertical speed goes toward +-climb_rate until the target altitude, captured without overshoot
+  (``sim.autopilot.vs_command``), changing at most ``limits.vs_accel_m_s2``;
+- bank is the bank of the turn rate max_centripetal / v2D toward the target heading by the shortest way,
+  captured without overshoot (``sim.autopilot.bank_command``), limited to ``limits.max_bank_rad`` and changing
+  at most ``limits.roll_rate_rad_s``.
+
+The setpoint's heading is the nose heading (degrees true), i.e. the model's CHI, which is air-relative: with
+wind the course over ground differs. Wind is a constant runway-frame vector (m/s, the direction the air moves
+towards) plus optional seeded gusts (first-order Gauss-Markov noise per axis, off by default).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from planner.airfield import KT_TO_M_S, bearing_deg_to_course
+from planner.errors import FlightError
+from sim import kinematic
+from sim.autopilot import AutopilotLimits, bank_command, rate_limit, vs_command, wrap_pi
+from sim.backend import AircraftState, Setpoint
+
+#: Default internal integration step (s); ``step(dt)`` splits dt into equal sub-steps no longer than this.
+DEFAULT_SUBSTEP_S = 0.05
+#: Correlation time of the gust noise (s).
+GUST_CORRELATION_S = 3.0
+#: Indicative throttle for the telemetry only (the model has no engine): cruise setting at 70 kt level,
+#: plus slopes per m/s of airspeed and per m/s of climb.
+_THROTTLE_CRUISE = 0.55
+_THROTTLE_PER_M_S_AIRSPEED = 0.02
+_THROTTLE_PER_M_S_CLIMB = 0.12
+_THROTTLE_REF_AIRSPEED_M_S = 70.0 * KT_TO_M_S
+
+
+class KinematicBackend:
+    """The kinematic model flying a ``Setpoint``.
+
+    wind_m_s: constant wind (wx, wy) in the runway frame (m/s, direction the air moves towards);
+    gust_std_m_s: standard deviation of the gust noise per axis (m/s, 0 = off); seed: seed of the gust noise
+    (each ``reset`` restarts the same sequence); substep_s: internal integration step (s);
+    limits: the autopilot's limits.
+    """
+
+    def __init__(
+        self,
+        wind_m_s: tuple[float, float] = (0.0, 0.0),
+        gust_std_m_s: float = 0.0,
+        seed: int | None = None,
+        substep_s: float = DEFAULT_SUBSTEP_S,
+        limits: AutopilotLimits | None = None,
+    ) -> None:
+        wind = np.asarray(wind_m_s, dtype=float)
+        if wind.shape != (2,) or not np.all(np.isfinite(wind)):
+            raise ValueError(f"wind_m_s must be two finite numbers, got {wind_m_s!r}")
+        if not (math.isfinite(gust_std_m_s) and gust_std_m_s >= 0):
+            raise ValueError(f"gust_std_m_s must be finite and non-negative, got {gust_std_m_s!r}")
+        if not (math.isfinite(substep_s) and substep_s > 0):
+            raise ValueError(f"substep_s must be finite and positive, got {substep_s!r}")
+        self._wind = wind
+        self._gust_std = float(gust_std_m_s)
+        self._seed = seed
+        self._substep = float(substep_s)
+        self.limits = limits if limits is not None else AutopilotLimits()
+        self._rng = np.random.default_rng(seed)
+        self._gust = np.zeros(2)
+        self._x = np.zeros(kinematic.STATE_DIM)
+        self._phi = 0.0
+        self._time = 0.0
+        self._setpoint: Setpoint | None = None
+        self._target_course = 0.0
+        self._state: AircraftState | None = None
+
+    # -- protocol -------------------------------------------------------------------------------------------
+
+    def reset(self, initial: AircraftState, setpoint: Setpoint) -> AircraftState:
+        """Place the aircraft at ``initial`` (position, heading, airspeed, vs, roll) flying ``setpoint``."""
+        values = (initial.x_m, initial.y_m, initial.alt_m_msl, initial.heading_rad, initial.airspeed_m_s)
+        if not all(math.isfinite(v) for v in values + (initial.vs_m_s, initial.roll_rad)):
+            raise ValueError(f"initial state must be finite: {initial!r}")
+        if initial.airspeed_m_s <= 0 or abs(initial.vs_m_s) >= initial.airspeed_m_s:
+            raise ValueError(f"initial airspeed must be positive and exceed |vs|: {initial!r}")
+        self._x = np.array(
+            [
+                initial.x_m,
+                initial.y_m,
+                initial.alt_m_msl,
+                wrap_pi(initial.heading_rad),
+                initial.airspeed_m_s,
+                initial.vs_m_s,
+            ]
+        )
+        bank_limit = self.limits.max_bank_rad
+        self._phi = min(max(initial.roll_rad, -bank_limit), bank_limit)
+        self._time = 0.0
+        self._rng = np.random.default_rng(self._seed)
+        self._gust = np.zeros(2)
+        self._set_targets(setpoint)
+        self._state = self._make_state()
+        return self._state
+
+    def command(self, setpoint: Setpoint) -> None:
+        """Replace the targets; they take effect at the next ``step``."""
+        self._require_reset()
+        self._set_targets(setpoint)
+
+    def step(self, dt: float) -> AircraftState:
+        """Advance by ``dt`` s (> 0) in equal sub-steps of at most ``substep_s``; returns the new state."""
+        if not (math.isfinite(dt) and dt > 0):
+            raise ValueError(f"dt must be finite and positive, got {dt!r}")
+        self._require_reset()
+        n = max(1, math.ceil(dt / self._substep - 1e-9))
+        h = dt / n
+        for _ in range(n):
+            self._substep_once(h)
+        self._time += dt
+        self._state = self._make_state()
+        return self._state
+
+    @property
+    def state(self) -> AircraftState:
+        """The latest state (raises ``FlightError`` before the first ``reset``)."""
+        self._require_reset()
+        assert self._state is not None
+        return self._state
+
+    @property
+    def setpoint(self) -> Setpoint:
+        """The targets being flown."""
+        self._require_reset()
+        assert self._setpoint is not None
+        return self._setpoint
+
+    # -- internals ------------------------------------------------------------------------------------------
+
+    def _require_reset(self) -> None:
+        if self._state is None:
+            raise FlightError("the kinematic backend has not been reset yet")
+
+    def _set_targets(self, setpoint: Setpoint) -> None:
+        self._setpoint = setpoint
+        self._target_course = float(bearing_deg_to_course(setpoint.heading_deg))
+
+    def _control(self, h: float) -> np.ndarray:
+        """The (v, vs, phi) held over the next sub-step of ``h`` seconds, after the rate limits."""
+        sp = self._setpoint
+        assert sp is not None
+        lim = self.limits
+        v_now, vs_now = float(self._x[kinematic.V]), float(self._x[kinematic.VS])
+        v = rate_limit(v_now, sp.airspeed_m_s, lim.airspeed_accel_m_s2, h)
+        vs_target = vs_command(sp.alt_m_msl - float(self._x[kinematic.Z]), sp.climb_rate_m_s, lim)
+        vs = rate_limit(vs_now, vs_target, lim.vs_accel_m_s2, h)
+        # Keep the flight path physical (|vs| < v) even for absurd climb-rate setpoints.
+        vs = min(max(vs, -0.5 * v), 0.5 * v)
+        v2d = float(kinematic.horizontal_speed(v, vs))
+        error = wrap_pi(self._target_course - float(self._x[kinematic.CHI]))
+        phi_target = bank_command(error, sp.max_centripetal_m_s2, v2d, lim)
+        self._phi = rate_limit(self._phi, phi_target, lim.roll_rate_rad_s, h)
+        return np.array([v, vs, self._phi])
+
+    def _substep_once(self, h: float) -> None:
+        control = self._control(h)
+        wind = self._wind
+        if self._gust_std > 0:
+            decay = math.exp(-h / GUST_CORRELATION_S)
+            noise = self._rng.standard_normal(2)
+            self._gust = self._gust * decay + self._gust_std * math.sqrt(1.0 - decay * decay) * noise
+            wind = wind + self._gust
+        self._x = kinematic.step(self._x, control, h, wind)
+
+    def _current_wind(self) -> np.ndarray:
+        return self._wind + self._gust
+
+    def _make_state(self) -> AircraftState:
+        x = self._x
+        v, vs, chi = float(x[kinematic.V]), float(x[kinematic.VS]), float(x[kinematic.CHI])
+        v2d = float(kinematic.horizontal_speed(v, vs))
+        wind = self._current_wind()
+        gx = v2d * math.cos(chi) + float(wind[0])
+        gy = v2d * math.sin(chi) + float(wind[1])
+        ground = math.hypot(gx, gy)
+        course = math.atan2(gy, gx) if ground > 1e-9 else chi
+        throttle = (
+            _THROTTLE_CRUISE
+            + _THROTTLE_PER_M_S_AIRSPEED * (v - _THROTTLE_REF_AIRSPEED_M_S)
+            + _THROTTLE_PER_M_S_CLIMB * vs
+        )
+        return AircraftState(
+            time_s=self._time,
+            x_m=float(x[kinematic.X]),
+            y_m=float(x[kinematic.Y]),
+            alt_m_msl=float(x[kinematic.Z]),
+            course_rad=wrap_pi(course),
+            heading_rad=chi,
+            airspeed_m_s=v,
+            groundspeed_m_s=ground,
+            vs_m_s=vs,
+            roll_rad=self._phi,
+            # No angle of attack in this model: the pitch reported is the flight-path angle.
+            pitch_rad=math.asin(max(-1.0, min(1.0, vs / v))) if v > 0 else 0.0,
+            throttle=min(max(throttle, 0.0), 1.0),
+        )

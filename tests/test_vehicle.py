@@ -1,0 +1,634 @@
+"""The MAVLink vehicle (sim/vehicle.py): codec in memory, then loopback TCP/UDP, then ``python -m sim``."""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from typing import Any
+
+import pytest
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from planner import airfield
+from planner.errors import ConfigError
+from sim.backend import Setpoint
+from sim.vehicle import (
+    FLIGHT_SW_VERSION,
+    SET_MODE_ACK_COMMAND,
+    MemoryPeer,
+    PlaneMode,
+    Vehicle,
+    base_mode_for,
+    initial_conditions,
+    parse_listen_url,
+)
+
+Serve = Callable[..., Any]
+Connect = Callable[[str], Any]
+
+ACCEPTED = mavlink.MAV_RESULT_ACCEPTED
+DENIED = mavlink.MAV_RESULT_DENIED
+FAILED = mavlink.MAV_RESULT_FAILED
+UNSUPPORTED = mavlink.MAV_RESULT_UNSUPPORTED
+SPEED = mavlink.MAV_CMD_GUIDED_CHANGE_SPEED
+ALTITUDE = mavlink.MAV_CMD_GUIDED_CHANGE_ALTITUDE
+HEADING = mavlink.MAV_CMD_GUIDED_CHANGE_HEADING
+SET_MODE = mavlink.MAV_CMD_DO_SET_MODE
+CUSTOM = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+GUIDED_BIT = mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
+STABILIZE_BIT = mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED
+ARMED_BIT = mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+NAN = float("nan")
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _gcs() -> mavlink.MAVLink:
+    mav = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    mav.robust_parsing = True
+    return mav
+
+
+def _parse(gcs: mavlink.MAVLink, data: bytes) -> list[Any]:
+    return [m for m in gcs.parse_buffer(data) or [] if m.get_type() != "BAD_DATA"]
+
+
+def _memory_vehicle(backend: Any, start: str = "W") -> tuple[Vehicle, MemoryPeer, mavlink.MAVLink]:
+    initial, setpoint = initial_conditions(airfield.start_state(start))
+    vehicle = Vehicle(backend, initial, setpoint, listen="tcp:127.0.0.1:0")
+    vehicle.reset()
+    peer = MemoryPeer()
+    vehicle.attach(peer)
+    return vehicle, peer, _gcs()
+
+
+# --- in memory: the codec and the protocol without sockets ---------------------------------------------------
+
+
+def test_telemetry_encoding_in_memory(vehicle_stub_backend: Callable[[], Any]) -> None:
+    vehicle, peer, gcs = _memory_vehicle(vehicle_stub_backend(), "W")
+    vehicle.advance(100)  # 2 s of simulation time at 50 Hz
+    raw = peer.take()
+    assert raw[0] == 0xFD, "MAVLink 2 frames"
+    msgs = _parse(gcs, raw)
+    assert msgs and all(m.get_srcSystem() == 1 and m.get_srcComponent() == 1 for m in msgs)
+    assert all(m._header.incompat_flags == 0 for m in msgs)
+    by_type: dict[str, list[Any]] = {}
+    for m in msgs:
+        by_type.setdefault(m.get_type(), []).append(m)
+    # Streams start at the first tick (20 ms), then keep their rate on the 20 ms tick grid: 1 Hz heartbeat,
+    # 4 Hz position (every 0.25 s, so 240 and 260 ms apart in turn).
+    assert len(by_type["HEARTBEAT"]) == 3  # at 0.02, 1 and 2 s
+    stamps = [m.time_boot_ms for m in by_type["GLOBAL_POSITION_INT"]]
+    assert stamps == [20, 260, 500, 760, 1000, 1260, 1500, 1760, 2000]
+    for name in ("SYS_STATUS", "GPS_RAW_INT", "ATTITUDE", "VFR_HUD"):
+        assert by_type[name], name
+
+    hb = by_type["HEARTBEAT"][-1]
+    assert (hb.type, hb.autopilot, hb.custom_mode) == (1, 3, PlaneMode.FBWA)
+    assert hb.base_mode == CUSTOM | STABILIZE_BIT | ARMED_BIT
+    assert hb.system_status == mavlink.MAV_STATE_ACTIVE
+
+    # The last position report against the state it was made from (state at that tick).
+    gpi = by_type["GLOBAL_POSITION_INT"][-1]
+    s = vehicle.state
+    assert gpi.time_boot_ms == round(s.time_s * 1000) == 2000
+    lat, lon, alt = airfield.runway_to_geodetic(s.x_m, s.y_m, s.alt_m_msl)
+    assert gpi.lat == round(float(lat) * 1e7) and gpi.lon == round(float(lon) * 1e7)
+    assert gpi.alt == round(float(alt) * 1000)
+    assert gpi.relative_alt == round((s.alt_m_msl - airfield.FIELD_ELEVATION_M) * 1000)
+    bearing = float(airfield.course_to_bearing_deg(s.course_rad))
+    assert gpi.hdg == round(float(airfield.course_to_bearing_deg(s.heading_rad)) * 100) % 36000
+    assert gpi.vx == round(s.groundspeed_m_s * math.cos(math.radians(bearing)) * 100)
+    assert gpi.vy == round(s.groundspeed_m_s * math.sin(math.radians(bearing)) * 100)
+    assert gpi.vz == 0
+    # W start: west of the field, flying east (bearing 90) at 90 kt and pattern altitude.
+    assert gpi.lon < airfield.THRESHOLD_08_LON_DEG * 1e7
+    assert abs(gpi.hdg - 9000) <= 1
+    hud = by_type["VFR_HUD"][-1]
+    assert hud.airspeed == pytest.approx(airfield.OUTER_START_AIRSPEED_M_S, abs=1e-4)
+    assert hud.alt == pytest.approx(airfield.PATTERN_ALTITUDE_M_MSL, abs=1e-3)
+    assert hud.heading == 90 and hud.throttle == 60
+    att = by_type["ATTITUDE"][-1]
+    assert att.yaw == pytest.approx(math.radians(90.0), abs=1e-4)
+
+
+def test_climbing_start_reports_climb_in_memory(vehicle_stub_backend: Callable[[], Any]) -> None:
+    vehicle, peer, gcs = _memory_vehicle(vehicle_stub_backend(), "R08")
+    vehicle.advance(50)
+    gpi = [m for m in _parse(gcs, peer.take()) if m.get_type() == "GLOBAL_POSITION_INT"][-1]
+    assert vehicle.setpoint.alt_m_msl == pytest.approx(airfield.PATTERN_ALTITUDE_M_MSL)
+    assert vehicle.state.vs_m_s > 2.0
+    assert gpi.vz == round(-vehicle.state.vs_m_s * 100) < -200  # NED: climbing is negative vz
+    assert 0 < gpi.relative_alt < 100_000
+
+
+def test_heading_just_below_north_reports_north_in_memory(vehicle_stub_backend: Callable[[], Any]) -> None:
+    start = airfield.start_state("S")
+    start[3] = float(airfield.bearing_deg_to_course(359.998))
+    initial, setpoint = initial_conditions(start)
+    vehicle = Vehicle(vehicle_stub_backend(), initial, setpoint)
+    peer = MemoryPeer()
+    vehicle.attach(peer)
+    vehicle.advance(1)
+    msgs = {m.get_type(): m for m in _parse(_gcs(), peer.take())}
+    assert msgs["VFR_HUD"].heading == 0
+    assert msgs["GLOBAL_POSITION_INT"].hdg == 0
+    assert msgs["GPS_RAW_INT"].cog == 0
+    assert msgs["ATTITUDE"].yaw == pytest.approx(math.radians(-0.002), abs=1e-6)
+
+
+def test_command_round_trip_in_memory(vehicle_stub_backend: Callable[[], Any]) -> None:
+    backend = vehicle_stub_backend()
+    vehicle, peer, gcs = _memory_vehicle(backend)
+    vehicle.feed(peer, gcs.command_long_encode(1, 1, SET_MODE, 0, CUSTOM, PlaneMode.GUIDED, 0, 0, 0, 0, 0).pack(gcs))
+    gcs.seq += 1
+    vehicle.feed(peer, gcs.command_long_encode(1, 1, HEADING, 0, 1, 180.0, 2.0, 0, 0, 0, 0).pack(gcs))
+    acks = [m for m in _parse(gcs, peer.take()) if m.get_type() == "COMMAND_ACK"]
+    assert [(a.command, a.result) for a in acks] == [(SET_MODE, ACCEPTED), (HEADING, ACCEPTED)]
+    assert (acks[0].target_system, acks[0].target_component) == (255, 190)
+    assert vehicle.mode == PlaneMode.GUIDED
+    assert backend.commands[-1].heading_deg == 180.0
+    assert backend.commands[-1].max_centripetal_m_s2 == 2.0
+    vehicle.advance(50 * 40)  # 40 s at 3 deg/s covers the 90 degree turn
+    assert float(airfield.course_to_bearing_deg(vehicle.state.heading_rad)) == pytest.approx(180.0, abs=0.5)
+
+
+def test_garbage_is_dropped_in_memory(vehicle_stub_backend: Callable[[], Any]) -> None:
+    vehicle, peer, gcs = _memory_vehicle(vehicle_stub_backend())
+    good = gcs.command_long_encode(1, 1, mavlink.MAV_CMD_GET_HOME_POSITION, 0, 0, 0, 0, 0, 0, 0, 0).pack(gcs)
+    bad_crc = bytearray(good)
+    bad_crc[-1] ^= 0xFF
+    vehicle.feed(peer, bytes(bad_crc))
+    vehicle.feed(peer, good[:7])  # truncated: nothing yet
+    assert _parse(gcs, peer.take()) == []
+    vehicle.feed(peer, b"\x00" * 300)  # completes the truncated frame (bad CRC), then plain noise
+    vehicle.feed(peer, good)
+    types = [m.get_type() for m in _parse(gcs, peer.take())]
+    assert types == ["HOME_POSITION", "COMMAND_ACK"]
+
+
+def test_base_mode_bits() -> None:
+    assert base_mode_for(PlaneMode.MANUAL, True) == CUSTOM | mavlink.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED | ARMED_BIT
+    assert base_mode_for(PlaneMode.FBWA, False) == CUSTOM | STABILIZE_BIT
+    for mode in (PlaneMode.GUIDED, PlaneMode.AUTO, PlaneMode.RTL, PlaneMode.LOITER, PlaneMode.TAKEOFF):
+        assert base_mode_for(mode, True) == CUSTOM | GUIDED_BIT | STABILIZE_BIT | ARMED_BIT
+
+
+def test_parse_listen_url() -> None:
+    assert parse_listen_url("tcp:127.0.0.1:5760").kind == "tcp"
+    assert parse_listen_url("tcpin:0.0.0.0:0").host == "0.0.0.0"
+    spec = parse_listen_url("udpin:localhost:14551")
+    assert (spec.kind, spec.host, spec.port) == ("udp", "localhost", 14551)
+    assert parse_listen_url("tcp:5760").host == "127.0.0.1"
+    for bad in ("udpout:127.0.0.1:14550", "tcp:127.0.0.1:99999", "tcp:127.0.0.1:x", "serial:/dev/ttyS0", ""):
+        with pytest.raises(ConfigError):
+            parse_listen_url(bad)
+
+
+def test_constructor_rejects_bad_arguments(vehicle_stub_backend: Callable[[], Any]) -> None:
+    initial, setpoint = initial_conditions(airfield.start_state("N"))
+    for kwargs in ({"speedup": 0.0}, {"speedup": NAN}, {"tick_hz": -1.0}, {"mode": 99}):
+        with pytest.raises(ValueError):
+            Vehicle(vehicle_stub_backend(), initial, setpoint, **kwargs)
+    with pytest.raises(TypeError):
+        Vehicle(object(), initial, setpoint)  # type: ignore[arg-type]
+
+
+# --- loopback TCP --------------------------------------------------------------------------------------------
+
+
+def test_heartbeat_fields(vehicle_serve: Serve, vehicle_connect: Connect) -> None:
+    vehicle = vehicle_serve()
+    assert vehicle.url == f"tcp:127.0.0.1:{vehicle.port}" and vehicle.port > 0
+    client = vehicle_connect(vehicle.url)
+    hb = client.recv_match("HEARTBEAT")
+    assert hb is not None
+    assert hb.get_srcSystem() == 1 and hb.get_srcComponent() == 1
+    assert hb.get_msgbuf()[0] == 0xFD
+    assert hb.type == mavlink.MAV_TYPE_FIXED_WING
+    assert hb.autopilot == mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
+    assert hb.custom_mode == PlaneMode.FBWA
+    assert hb.base_mode == CUSTOM | STABILIZE_BIT | ARMED_BIT
+    assert hb.system_status == mavlink.MAV_STATE_ACTIVE
+    # 1 Hz in simulation time: at speedup 10, consecutive heartbeats are ~1 s of sim time apart.
+    stamps = []
+    for _ in range(3):
+        client.recv_match("HEARTBEAT")
+        gpi = client.recv_match("GLOBAL_POSITION_INT")
+        stamps.append(gpi.time_boot_ms)
+    assert all(900 <= b - a <= 1300 for a, b in zip(stamps, stamps[1:], strict=False)), stamps
+
+
+def test_mode_changes(vehicle_serve: Serve, vehicle_connect: Connect) -> None:
+    vehicle = vehicle_serve()
+    client = vehicle_connect(vehicle.url)
+    ack = client.command_long(SET_MODE, CUSTOM, PlaneMode.GUIDED)
+    assert ack is not None and ack.result == ACCEPTED
+    hb = client.recv_match("HEARTBEAT", lambda m: m.custom_mode == PlaneMode.GUIDED)
+    assert hb is not None and hb.base_mode == CUSTOM | GUIDED_BIT | STABILIZE_BIT | ARMED_BIT
+
+    # SET_MODE message, acknowledged with the SET_MODE message id as ArduPilot does.
+    client.clear()
+    client.send(client.mav.set_mode_encode(1, CUSTOM, PlaneMode.LOITER))
+    ack = client.recv_match("COMMAND_ACK", lambda m: m.command == SET_MODE_ACK_COMMAND)
+    assert ack is not None and ack.result == ACCEPTED
+    assert client.recv_match("HEARTBEAT", lambda m: m.custom_mode == PlaneMode.LOITER) is not None
+
+    for params in ((CUSTOM, 99), (CUSTOM, 2.5), (0, PlaneMode.GUIDED), (CUSTOM, NAN)):
+        ack = client.command_long(SET_MODE, *params)
+        assert ack is not None and ack.result == DENIED, params
+    assert vehicle.mode == PlaneMode.LOITER
+
+
+def test_leaving_guided_holds_current_state(vehicle_serve: Serve, vehicle_connect: Connect) -> None:
+    vehicle = vehicle_serve(speedup=20.0)
+    client = vehicle_connect(vehicle.url)
+    assert client.command_long(SET_MODE, CUSTOM, PlaneMode.GUIDED).result == ACCEPTED
+    assert client.command_long(HEADING, 1, 0.0, 3.0).result == ACCEPTED  # turn left from 090 toward 000
+    assert client.command_long(SPEED, 0, 30.0).result == ACCEPTED
+    # Wait (sim time, via telemetry) until the turn is under way, then leave GUIDED mid-turn.
+    assert client.recv_match("VFR_HUD", lambda m: m.heading <= 70) is not None
+    assert client.command_long(SET_MODE, CUSTOM, PlaneMode.RTL).result == ACCEPTED
+    hold: Setpoint = vehicle.backend.commands[-1]
+    assert 45.0 <= hold.heading_deg <= 72.0
+    assert hold.airspeed_m_s == pytest.approx(30.0)
+    assert hold.alt_m_msl == pytest.approx(airfield.PATTERN_ALTITUDE_M_MSL, abs=0.5)
+    time.sleep(0.3)  # ~6 s of sim time: the heading stays where it was held
+    hud = client.recv_match("VFR_HUD")
+    assert abs(hud.heading - hold.heading_deg) <= 1.0
+
+
+def test_setpoint_acks(vehicle_serve: Serve, vehicle_connect: Connect) -> None:
+    vehicle = vehicle_serve()
+    client = vehicle_connect(vehicle.url)
+    field = airfield.FIELD_ELEVATION_M
+
+    # Outside GUIDED every setpoint fails, valid or not.
+    assert client.command_long(SPEED, 0, 30.0).result == FAILED
+    assert client.command_int(ALTITUDE, 0, 0, 2.0, z=800.0).result == FAILED
+    assert client.command_long(HEADING, 1, 90.0, 2.0).result == FAILED
+    assert len(vehicle.backend.commands) == 1  # only reset's setpoint reached the backend
+
+    assert client.command_long(SET_MODE, CUSTOM, PlaneMode.GUIDED).result == ACCEPTED
+    n_commands = len(vehicle.backend.commands)
+    cases: list[tuple[str, Any, int]] = [
+        ("speed ok", lambda: client.command_long(SPEED, 0, 30.0), ACCEPTED),
+        ("speed ok int", lambda: client.command_int(SPEED, 0, 40.0), ACCEPTED),
+        ("speed high", lambda: client.command_long(SPEED, 0, 80.5), DENIED),
+        ("speed low", lambda: client.command_long(SPEED, 0, 19.9), DENIED),
+        ("speed nan", lambda: client.command_long(SPEED, 0, NAN), DENIED),
+        ("groundspeed", lambda: client.command_long(SPEED, 1, 30.0), DENIED),
+        ("alt ok", lambda: client.command_int(ALTITUDE, 0, 0, 2.0, z=800.0), ACCEPTED),
+        ("alt ok long p7", lambda: client.command_long(ALTITUDE, 0, 0, 3.0, 0, 0, 0, 900.0), ACCEPTED),
+        (
+            "alt relative",
+            lambda: client.command_int(ALTITUDE, 0, 0, 2.0, frame=mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, z=300.0),
+            ACCEPTED,
+        ),
+        ("alt below field", lambda: client.command_int(ALTITUDE, 0, 0, 2.0, z=field - 1.0), DENIED),
+        ("alt too high", lambda: client.command_int(ALTITUDE, 0, 0, 2.0, z=5001.0), DENIED),
+        ("alt nan", lambda: client.command_int(ALTITUDE, 0, 0, 2.0, z=NAN), DENIED),
+        ("alt rate 0", lambda: client.command_int(ALTITUDE, 0, 0, 0.0, z=800.0), DENIED),
+        (
+            "alt local frame",
+            lambda: client.command_int(ALTITUDE, 0, 0, 2.0, frame=mavlink.MAV_FRAME_LOCAL_NED, z=800.0),
+            DENIED,
+        ),
+        ("heading ok", lambda: client.command_long(HEADING, 1, 359.9, 2.0), ACCEPTED),
+        ("heading ok int", lambda: client.command_int(HEADING, 1, 0.0, 1.5), ACCEPTED),
+        ("heading 360", lambda: client.command_long(HEADING, 1, 360.0, 2.0), DENIED),
+        ("heading negative", lambda: client.command_long(HEADING, 1, -1.0, 2.0), DENIED),
+        ("heading nan", lambda: client.command_long(HEADING, 1, NAN, 2.0), DENIED),
+        ("heading inf accel", lambda: client.command_long(HEADING, 1, 90.0, math.inf), DENIED),
+        ("heading accel 0", lambda: client.command_long(HEADING, 1, 90.0, 0.0), DENIED),
+        ("heading type 2", lambda: client.command_long(HEADING, 2, 90.0, 2.0), DENIED),
+        ("unknown command", lambda: client.command_long(mavlink.MAV_CMD_DO_FLIGHTTERMINATION, 1), UNSUPPORTED),
+        ("unknown int", lambda: client.command_int(31999), UNSUPPORTED),
+    ]
+    for name, send, expected in cases:
+        ack = send()
+        assert ack is not None, name
+        assert ack.result == expected, (name, ack.result)
+    accepted = sum(1 for name, _, r in cases if r == ACCEPTED and "unknown" not in name)
+    assert len(vehicle.backend.commands) == n_commands + accepted
+    # The setpoints combine: the last speed, altitude and heading all hold together.
+    last = vehicle.backend.commands[-1]
+    assert last.airspeed_m_s == 40.0
+    assert last.alt_m_msl == pytest.approx(field + 300.0)
+    assert last.climb_rate_m_s == 2.0
+    assert (last.heading_deg, last.max_centripetal_m_s2) == (0.0, 1.5)
+    assert vehicle.setpoint == last
+
+
+def test_messages_for_other_systems_are_ignored(vehicle_serve: Serve, vehicle_connect: Connect) -> None:
+    vehicle = vehicle_serve()
+    client = vehicle_connect(vehicle.url)
+    client.clear()
+    for target in ((2, 1), (1, 5)):
+        client.send(client.mav.command_long_encode(*target, SET_MODE, 0, CUSTOM, PlaneMode.GUIDED, 0, 0, 0, 0, 0))
+        client.send(client.mav.param_request_list_encode(*target))
+    assert client.recv_match(("COMMAND_ACK", "PARAM_VALUE"), timeout=0.5) is None
+    assert vehicle.mode == PlaneMode.FBWA
+    client.clear()
+    client.send(client.mav.command_long_encode(0, 0, SET_MODE, 0, CUSTOM, PlaneMode.GUIDED, 0, 0, 0, 0, 0))
+    ack = client.recv_match("COMMAND_ACK")  # broadcast is for everyone
+    assert ack is not None and ack.result == ACCEPTED and vehicle.mode == PlaneMode.GUIDED
+
+
+def test_param_protocol(vehicle_serve: Serve, vehicle_connect: Connect) -> None:
+    vehicle = vehicle_serve()
+    client = vehicle_connect(vehicle.url)
+    client.clear()
+    client.send(client.mav.param_request_list_encode(1, 1))
+    first = client.recv_match("PARAM_VALUE")
+    assert first is not None
+    values = {first.param_index: first}
+    while len(values) < first.param_count:
+        m = client.recv_match("PARAM_VALUE")
+        assert m is not None, f"got {len(values)} of {first.param_count} parameters"
+        values[m.param_index] = m
+    assert sorted(values) == list(range(first.param_count))
+    assert all(m.param_count == first.param_count for m in values.values())
+    by_name = {m.param_id: m.param_value for m in values.values()}
+    assert by_name["SYSID_THISMAV"] == 1
+    assert (by_name["AIRSPEED_MIN"], by_name["AIRSPEED_MAX"]) == (20.0, 80.0)
+
+    client.clear()
+    client.send(client.mav.param_request_read_encode(1, 1, b"AIRSPEED_MAX", -1))
+    m = client.recv_match("PARAM_VALUE")
+    assert m is not None and m.param_id == "AIRSPEED_MAX" and m.param_value == 80.0
+    index = m.param_index
+    client.send(client.mav.param_request_read_encode(1, 1, b"", index))
+    assert client.recv_match("PARAM_VALUE").param_id == "AIRSPEED_MAX"
+
+    # PARAM_SET changes the limit the speed command is checked against.
+    client.clear()
+    client.send(client.mav.param_set_encode(1, 1, b"AIRSPEED_MAX", 60.0, mavlink.MAV_PARAM_TYPE_REAL32))
+    m = client.recv_match("PARAM_VALUE")
+    assert m is not None and (m.param_id, m.param_value) == ("AIRSPEED_MAX", 60.0)
+    assert client.command_long(SET_MODE, CUSTOM, PlaneMode.GUIDED).result == ACCEPTED
+    assert client.command_long(SPEED, 0, 70.0).result == DENIED
+    assert client.command_long(SPEED, 0, 55.0).result == ACCEPTED
+    # Refused sets answer with the value in force.
+    client.clear()
+    client.send(client.mav.param_set_encode(1, 1, b"SYSID_THISMAV", 7.0, mavlink.MAV_PARAM_TYPE_INT16))
+    m = client.recv_match("PARAM_VALUE")
+    assert m is not None and (m.param_id, m.param_value) == ("SYSID_THISMAV", 1.0)
+    client.clear()
+    client.send(client.mav.param_set_encode(1, 1, b"AIRSPEED_MIN", NAN, mavlink.MAV_PARAM_TYPE_REAL32))
+    m = client.recv_match("PARAM_VALUE")
+    assert m is not None and (m.param_id, m.param_value) == ("AIRSPEED_MIN", 20.0)
+
+
+def test_mission_protocol(vehicle_serve: Serve, vehicle_connect: Connect) -> None:
+    vehicle = vehicle_serve()
+    client = vehicle_connect(vehicle.url)
+    client.clear()
+    client.send(client.mav.mission_request_list_encode(1, 1, mavlink.MAV_MISSION_TYPE_MISSION))
+    count = client.recv_match("MISSION_COUNT")
+    assert count is not None and count.count == 0
+
+    # Upload three waypoints.
+    lat0, lon0 = int(airfield.THRESHOLD_08_LAT_DEG * 1e7), int(airfield.THRESHOLD_08_LON_DEG * 1e7)
+    client.clear()
+    client.send(client.mav.mission_count_encode(1, 1, 3, mavlink.MAV_MISSION_TYPE_MISSION))
+    for seq in range(3):
+        req = client.recv_match(("MISSION_REQUEST_INT", "MISSION_ACK"))
+        assert req is not None and req.get_type() == "MISSION_REQUEST_INT" and req.seq == seq
+        client.send(
+            client.mav.mission_item_int_encode(
+                1,
+                1,
+                seq,
+                mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+                mavlink.MAV_CMD_NAV_WAYPOINT,
+                0,
+                1,
+                0,
+                0,
+                0,
+                0,
+                lat0 + 1000 * seq,
+                lon0,
+                300.0 + seq,
+                mavlink.MAV_MISSION_TYPE_MISSION,
+            )
+        )
+    ack = client.recv_match("MISSION_ACK")
+    assert ack is not None and ack.type == mavlink.MAV_MISSION_ACCEPTED
+    assert [it.x for it in vehicle.mission] == [lat0, lat0 + 1000, lat0 + 2000]
+
+    client.clear()
+    client.send(client.mav.mission_request_list_encode(1, 1, mavlink.MAV_MISSION_TYPE_MISSION))
+    assert client.recv_match("MISSION_COUNT").count == 3
+    client.send(client.mav.mission_request_int_encode(1, 1, 2, mavlink.MAV_MISSION_TYPE_MISSION))
+    item = client.recv_match("MISSION_ITEM_INT")
+    assert item is not None and (item.seq, item.x, item.y, item.z) == (2, lat0 + 2000, lon0, 302.0)
+    # Fence and rally lists are empty.
+    client.send(client.mav.mission_request_list_encode(1, 1, mavlink.MAV_MISSION_TYPE_FENCE))
+    fence = client.recv_match("MISSION_COUNT")
+    assert fence is not None and (fence.count, fence.mission_type) == (0, mavlink.MAV_MISSION_TYPE_FENCE)
+
+
+def test_home_position_and_version(vehicle_serve: Serve, vehicle_connect: Connect) -> None:
+    vehicle = vehicle_serve()
+    client = vehicle_connect(vehicle.url)
+
+    def homes() -> list[Any]:
+        return [m for m in client.messages if m.get_type() == "HOME_POSITION"]
+
+    for ask in (
+        lambda: client.command_long(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_HOME_POSITION),
+        lambda: client.command_long(mavlink.MAV_CMD_GET_HOME_POSITION),
+    ):
+        before = len(homes())
+        ack = ask()
+        assert ack is not None and ack.result == ACCEPTED
+        assert len(homes()) == before + 1  # sent just before its ack
+        home = homes()[-1]
+        assert home.latitude == round(airfield.THRESHOLD_08_LAT_DEG * 1e7)
+        assert home.longitude == round(airfield.THRESHOLD_08_LON_DEG * 1e7)
+        assert home.altitude == round(airfield.FIELD_ELEVATION_M * 1000)
+
+    client.clear()
+    assert client.command_long(mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, 1).result == ACCEPTED
+    versions = [m for m in client.messages if m.get_type() == "AUTOPILOT_VERSION"]
+    assert versions and versions[-1].flight_sw_version == FLIGHT_SW_VERSION
+    assert versions[-1].capabilities & mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+    n = len(versions)
+    ack = client.command_long(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
+    assert ack.result == ACCEPTED
+    assert len([m for m in client.messages if m.get_type() == "AUTOPILOT_VERSION"]) == n + 1
+    assert client.command_long(mavlink.MAV_CMD_REQUEST_MESSAGE, 9999).result == DENIED
+
+
+def _stamps(client: Any, mtype: str, n: int) -> list[int]:
+    out = []
+    for _ in range(n):
+        m = client.recv_match(mtype)
+        assert m is not None, f"no {mtype}"
+        out.append(m.time_boot_ms)
+    return out
+
+
+def test_message_interval(vehicle_serve: Serve, vehicle_connect: Connect) -> None:
+    vehicle = vehicle_serve(speedup=10.0)
+    client = vehicle_connect(vehicle.url)
+    attitude = mavlink.MAVLINK_MSG_ID_ATTITUDE
+    ack = client.command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, attitude, 100_000)  # 10 Hz
+    assert ack is not None and ack.result == ACCEPTED
+    client.clear()
+    stamps = _stamps(client, "ATTITUDE", 6)
+    assert all(b - a == 100 for a, b in zip(stamps, stamps[1:], strict=False)), stamps
+
+    client.command_long(mavlink.MAV_CMD_GET_MESSAGE_INTERVAL, attitude)
+    interval = next(m for m in reversed(client.messages) if m.get_type() == "MESSAGE_INTERVAL")
+    assert (interval.message_id, interval.interval_us) == (attitude, 100_000)
+
+    assert client.command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, attitude, -1).result == ACCEPTED
+    client.clear()
+    assert client.recv_match("ATTITUDE", timeout=0.4) is None  # 4 s of sim time without one
+    assert client.recv_match("HEARTBEAT", timeout=1.0) is not None  # still alive
+
+    # REQUEST_DATA_STREAM: position at 2 Hz, then stop it; 0 restores the default rate.
+    client.send(client.mav.request_data_stream_encode(1, 1, mavlink.MAV_DATA_STREAM_POSITION, 2, 1))
+    time.sleep(0.1)
+    client.clear()
+    stamps = _stamps(client, "GLOBAL_POSITION_INT", 4)
+    assert all(b - a == 500 for a, b in zip(stamps, stamps[1:], strict=False)), stamps
+    client.send(client.mav.request_data_stream_encode(1, 1, mavlink.MAV_DATA_STREAM_POSITION, 2, 0))
+    time.sleep(0.1)
+    client.clear()
+    assert client.recv_match("GLOBAL_POSITION_INT", timeout=0.4) is None
+    assert client.command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, attitude, 0).result == ACCEPTED
+    stamps = _stamps(client, "ATTITUDE", 5)
+    assert all(b - a in (240, 260) for a, b in zip(stamps, stamps[1:], strict=False)), stamps
+    assert stamps[-1] - stamps[0] == 1000
+
+    for params in ((mavlink.MAVLINK_MSG_ID_HEARTBEAT, 100_000), (attitude, -2), (attitude, NAN), (12345, 1000)):
+        assert client.command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, *params).result == DENIED, params
+
+
+def test_speedup_runs_simulation_time_faster(vehicle_serve: Serve, vehicle_connect: Connect) -> None:
+    vehicle = vehicle_serve(speedup=20.0)
+    client = vehicle_connect(vehicle.url)
+    first = client.recv_match("GLOBAL_POSITION_INT")
+    t0 = time.monotonic()
+    time.sleep(1.0)
+    client.clear()
+    last = client.recv_match("GLOBAL_POSITION_INT")
+    wall = time.monotonic() - t0
+    sim = (last.time_boot_ms - first.time_boot_ms) / 1000.0
+    assert sim / wall == pytest.approx(20.0, rel=0.2)
+    assert vehicle.sim_time_s == pytest.approx(vehicle.state.time_s, abs=0.05)
+
+
+def test_reconnect_and_two_clients(vehicle_serve: Serve, vehicle_connect: Connect) -> None:
+    vehicle = vehicle_serve()
+    a = vehicle_connect(vehicle.url)
+    assert a.recv_match("HEARTBEAT") is not None
+    a.close()
+    b = vehicle_connect(vehicle.url)
+    c = vehicle_connect(vehicle.url)
+    assert b.recv_match("HEARTBEAT") is not None and c.recv_match("HEARTBEAT") is not None
+    assert b.command_long(SET_MODE, CUSTOM, PlaneMode.GUIDED).result == ACCEPTED
+    # The ack goes to the sender only; telemetry (the new mode) to both.
+    assert c.recv_match("HEARTBEAT", lambda m: m.custom_mode == PlaneMode.GUIDED) is not None
+    assert not any(m.get_type() == "COMMAND_ACK" for m in c.messages)
+    # A client vanishing mid-frame does not disturb the next one.
+    b.send_bytes(b"\xfd\x20\x00")
+    b.close()
+    d = vehicle_connect(vehicle.url)
+    assert d.command_long(mavlink.MAV_CMD_GET_HOME_POSITION).result == ACCEPTED
+
+
+def test_udp_listen(vehicle_serve: Serve, vehicle_connect: Connect) -> None:
+    vehicle = vehicle_serve(listen=["udpin:127.0.0.1:0", "tcp:127.0.0.1:0"])
+    assert vehicle.urls[0].startswith("udp:127.0.0.1:") and vehicle.urls[1].startswith("tcp:127.0.0.1:")
+    client = vehicle_connect(vehicle.urls[0])
+    assert client.recv_match("HEARTBEAT", timeout=0.5) is None  # it has not heard from us yet
+    client.send(client.mav.heartbeat_encode(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3))
+    assert client.recv_match("HEARTBEAT") is not None
+    assert client.command_long(SET_MODE, CUSTOM, PlaneMode.GUIDED).result == ACCEPTED
+    tcp = vehicle_connect(vehicle.urls[1])
+    assert tcp.recv_match("HEARTBEAT", lambda m: m.custom_mode == PlaneMode.GUIDED) is not None
+
+
+def test_stop_closes_the_port(vehicle_serve: Serve) -> None:
+    vehicle = vehicle_serve()
+    port = vehicle.port
+    vehicle.stop()
+    assert not vehicle.running
+    with pytest.raises(OSError):
+        socket.create_connection(("127.0.0.1", port), timeout=1.0).close()
+
+
+# --- python -m sim -------------------------------------------------------------------------------------------
+
+
+def _run_sim(*args: str, timeout: float = 20.0) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "sim", *args], capture_output=True, text=True, timeout=timeout, cwd=REPO
+    )
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["--model", "bogus"],
+        ["--model", "kinematic", "--listen", "udpout:127.0.0.1:14550"],
+        ["--model", "kinematic", "--speedup", "0"],
+        ["--model", "kinematic", "--speedup", "nan"],
+        ["--model", "kinematic", "--start", "XX"],
+        ["--model", "kinematic", "--seed", "one"],
+        ["--no-such-flag"],
+    ],
+)
+def test_cli_bad_arguments(args: list[str]) -> None:
+    result = _run_sim(*args)
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in result.stderr, result.stderr
+    assert result.stdout == ""
+
+
+def test_cli_serves_and_stops_on_sigterm(vehicle_connect: Connect) -> None:
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "sim",
+            "--model",
+            "kinematic",
+            "--listen",
+            "tcp:127.0.0.1:0",
+            "--start",
+            "N",
+            "--speedup",
+            "5",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=REPO,
+    )
+    try:
+        assert proc.stdout is not None
+        line = proc.stdout.readline().strip()  # readline returns at EOF too, if the process died
+        assert line.startswith("listening tcp:127.0.0.1:"), (line, proc.stderr.read() if proc.stderr else "")
+        client = vehicle_connect(line.split()[1])
+        gpi = client.recv_match("GLOBAL_POSITION_INT")
+        assert gpi is not None and gpi.lat > airfield.THRESHOLD_08_LAT_DEG * 1e7  # the N start is north
+        assert client.command_long(SET_MODE, CUSTOM, PlaneMode.GUIDED).result == ACCEPTED
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=10.0) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=10.0)
