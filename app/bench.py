@@ -10,7 +10,6 @@ import numpy as np
 
 from app.setup import build_setup
 from planner import airfield
-from planner.episode import fly_episode
 from planner.policy import Policy
 from planner.search import Search, SearchConfig
 from planner.stl import rtamt_robustness
@@ -20,14 +19,17 @@ HISTORY_SAMPLES = 300
 
 
 def bench_history() -> np.ndarray:
-    """A realistic 300-sample flown history: the first 15 decisions of a seeded heuristic landing."""
-    setup = build_setup(BENCH_SCENARIO, "heuristic", simulations=100)
-    ep = fly_episode(setup.scenario, setup.policy, setup.value, setup.library, setup.rules, setup.config,
-                     seed=7, max_steps=15)
-    trace = ep.trace
-    if trace.shape[0] < HISTORY_SAMPLES + 1:
-        raise RuntimeError("benchmark flight ended before 300 s")
-    return trace[: HISTORY_SAMPLES + 1]
+    """A 301-sample flown history for the landing scenario that keeps every goal out of the tree's reach, so
+    that every simulation expands a new node (the expensive case): from the south-west start, 15 primitives of
+    70 kt S-turns (left 90, right 90, ...) at pattern altitude, about 7 km from the field."""
+    setup = build_setup(BENCH_SCENARIO, "heuristic")
+    lib = setup.library
+    left = lib.index("70kt/0fpm/L90")
+    right = lib.index("70kt/0fpm/R90")
+    trace = [airfield.start_state(BENCH_SCENARIO.start)[None, :]]
+    for k in range(HISTORY_SAMPLES // 20):
+        trace.append(lib.rollout_one(trace[-1][-1], left if k % 2 == 0 else right))
+    return np.concatenate(trace, axis=0)
 
 
 def search_rate(policy: Policy | None, history: np.ndarray, simulations: int, repeats: int,

@@ -22,14 +22,15 @@ Array = NDArray[np.float64]
 
 @runtime_checkable
 class Policy(Protocol):
-    """``prior(history (T, 6) 1 Hz samples, newest last, T >= 1; scenario) -> (A,)`` probabilities.
+    """``prior(histories (B, T, 6), scenario, ends) -> (B, A)`` probabilities, one row per history.
 
-    ``ends`` (A, 6), when given, are the end states of every primitive flown from ``history[-1]``, which the
-    search has computed anyway; a policy may use them or ignore them."""
+    A history is 1 Hz samples of one aircraft, newest last (T >= 1). ``ends`` (B, A, 6), when given, are the end
+    states of every primitive flown from each history's last state, which the search has computed anyway; a
+    policy may use them or ignore them. Batched so that the search can ask for several nodes in one call."""
 
     name: str
 
-    def prior(self, history: Array, scenario: airfield.Scenario, ends: Array | None = None) -> Array: ...
+    def prior(self, histories: Array, scenario: airfield.Scenario, ends: Array | None = None) -> Array: ...
 
 
 @runtime_checkable
@@ -50,8 +51,8 @@ class UniformPolicy:
         self.library = library or build_library()
         self._p = np.full(self.library.n_actions, 1.0 / self.library.n_actions)
 
-    def prior(self, history: Array, scenario: airfield.Scenario, ends: Array | None = None) -> Array:
-        return self._p.copy()
+    def prior(self, histories: Array, scenario: airfield.Scenario, ends: Array | None = None) -> Array:
+        return np.broadcast_to(self._p, (np.shape(histories)[0], self._p.size)).copy()
 
 
 class HeuristicPolicy:
@@ -72,18 +73,19 @@ class HeuristicPolicy:
         self.epsilon = epsilon
         self._slow = self.library.airspeed_m_s <= self.library.airspeed_m_s.min() + 1e-9
 
-    def prior(self, history: Array, scenario: airfield.Scenario, ends: Array | None = None) -> Array:
-        state = np.asarray(history, dtype=float)[-1]
+    def prior(self, histories: Array, scenario: airfield.Scenario, ends: Array | None = None) -> Array:
+        states = np.asarray(histories, dtype=float)[:, -1, :]  # (B, 6)
         if ends is None:
-            ends = self.library.rollout(state)[:, -1, :]  # (A, 6)
-        point, alt = guide.target(state, scenario)
-        d = np.hypot(ends[:, X] - point[0], ends[:, Y] - point[1])
-        score = -(d - d.min()) / self.distance_scale_m - np.abs(ends[:, Z] - alt) / self.altitude_scale_m
+            ends = self.library.rollout(states)[:, :, -1, :]  # (B, A, 6)
+        point, alt = guide.target(states, scenario)  # (B, 2), (B,)
+        d = np.hypot(ends[..., X] - point[:, None, 0], ends[..., Y] - point[:, None, 1])
+        score = (-(d - d.min(axis=1, keepdims=True)) / self.distance_scale_m
+                 - np.abs(ends[..., Z] - alt[:, None]) / self.altitude_scale_m)
         if scenario.is_landing:
             score = score + 0.5 * self._slow  # pattern speed
-        p = np.exp(score - score.max())
-        p /= p.sum()
-        return (1.0 - self.epsilon) * p + self.epsilon / p.size
+        p = np.exp(score - score.max(axis=1, keepdims=True))
+        p /= p.sum(axis=1, keepdims=True)
+        return (1.0 - self.epsilon) * p + self.epsilon / p.shape[1]
 
 
 class ProgressValue:

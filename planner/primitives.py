@@ -144,6 +144,26 @@ class PrimitiveLibrary:
             raise ValueError(f"action must be in [0, {self.n_actions}), got {action!r}")
         return self._place(np.asarray(state, dtype=float), self.rel_samples[a : a + 1], wind)[..., 0, :, :]
 
+    def rollout_each(self, states: ArrayLike, actions: ArrayLike) -> FloatArray:
+        """Primitive ``actions[b]`` from ``states[b]``: states (B, 6), actions (B,) -> (B, N_SAMPLES, 6)."""
+        s = np.asarray(states, dtype=float)
+        a = np.asarray(actions, dtype=np.int64)
+        if s.ndim != 2 or s.shape[1] != STATE_DIM or a.shape != s.shape[:1]:
+            raise ValueError(f"states must be (B, {STATE_DIM}) and actions (B,), got {s.shape} and {a.shape}")
+        if a.size and (a.min() < 0 or a.max() >= self.n_actions):
+            raise ValueError(f"actions must be in [0, {self.n_actions})")
+        rel = self.rel_samples[a]  # (B, T, 6)
+        chi0 = s[:, None, CHI]
+        c, sn = np.cos(chi0), np.sin(chi0)
+        out = np.empty(rel.shape)
+        out[..., X] = s[:, None, X] + c * rel[..., X] - sn * rel[..., Y]
+        out[..., Y] = s[:, None, Y] + sn * rel[..., X] + c * rel[..., Y]
+        out[..., Z] = s[:, None, Z] + rel[..., Z]
+        out[..., CHI] = wrap_course_rad(chi0 + rel[..., CHI])
+        out[..., V] = rel[..., V]
+        out[..., VS] = rel[..., VS]
+        return out
+
     def _place(self, s: FloatArray, rel: FloatArray, wind: ArrayLike | None) -> FloatArray:
         """Rotate by the start course and translate: s (..., 6), rel (A, T, 6) -> (..., A, T, 6)."""
         if s.shape[-1:] != (STATE_DIM,):

@@ -51,7 +51,9 @@ class SearchConfig:
     c2: weight of the STL term (0 = "without STL"); robustness_scale_m: rho at which H = tanh(1) ~ 0.76;
     value_scale: multiplies the value function's [0, 1]; goal_value / fail_value: backed up for the wanted goal
     and for any other goal, leaving the area or the ground; temperature: 1 samples the action in proportion to
-    the root visit counts (the paper), 0 takes the most visited.
+    the root visit counts (the paper), 0 takes the most visited; batch: simulations selected one after another
+    with a virtual loss and then expanded together in one vectorised call (1 = strictly one at a time, the
+    paper's Algorithm 2; larger batches trade a little search quality for a lot of speed).
     """
 
     simulations: int | None = 200
@@ -63,6 +65,7 @@ class SearchConfig:
     goal_value: float = 1.0
     fail_value: float = -1.0
     temperature: float = 1.0
+    batch: int = 8
     max_nodes: int = DEFAULT_MAX_NODES
 
     def __post_init__(self) -> None:
@@ -82,6 +85,8 @@ class SearchConfig:
             raise ConfigError("fail_value must be below goal_value")
         if self.temperature not in (0.0, 1.0):
             raise ConfigError(f"temperature must be 0 (most visited) or 1 (proportional), got {self.temperature}")
+        if not isinstance(self.batch, int) or self.batch < 1:
+            raise ConfigError(f"batch must be a positive integer, got {self.batch!r}")
         if self.max_nodes < 2:
             raise ConfigError("max_nodes must be at least 2")
 
@@ -104,7 +109,9 @@ class Tree:
     UNEXPANDED), child_event (N, A) (event code of the child's samples, airfield.EVENT_NONE when none),
     child_state (N, A, 6); tiebreak (N, A): tiny seeded noise that breaks ties in U; fvisits (N, A): visits as
     floats and base (N, A) = Q + c2 * H + tiebreak, both kept up to date by the backup so that selection is a
-    few vector operations.
+    few vector operations. The rule's prefix summary of the trace ending at each node is either arrays, coef
+    (N, K) and tail (L, N, W) (``planner.stl.Summary`` with the node as batch axis), or, when the formula has no
+    incremental form, one Summary object per node in ``summaries``.
     """
 
     state: Array
@@ -125,6 +132,8 @@ class Tree:
     tiebreak: Array
     fvisits: Array
     base: Array
+    coef: Array | None = None
+    tail: Array | None = None
     summaries: list[Summary | None] = field(default_factory=list)
     size: int = 0
 
@@ -265,28 +274,41 @@ class Search:
     def _leaf_value(self, event: int) -> float:
         return self.config.goal_value if event == self.goal_code else self.config.fail_value
 
-    def _expand(self, tree: Tree, i: int, state: Array, segment: Array, summary: Summary | None,
-                rng: np.random.Generator, use_stl: bool) -> None:
-        """Fill node i: its children's samples, events, robustness, the prior and the node's value."""
+    def _expand(self, tree: Tree, idx: NDArray[np.int64], states: Array, histories: Array,
+                summaries: Summary | list[Summary | None] | None, rng: np.random.Generator, use_stl: bool) -> None:
+        """Fill the nodes ``idx`` (B,) at ``states`` (B, 6): their children's samples and events, the children's
+        robustness (from the nodes' prefix summaries), the prior from ``histories`` (B, T, 6) and the value."""
         cfg = self.config
-        tree.state[i] = state
-        kids = self.library.rollout(state)  # (A, T, 6)
+        kids = self.library.rollout(states)  # (B, A, T, 6)
         events, _ = airfield.first_event(kids)
-        tree.child_event[i] = events
-        tree.child_state[i] = kids[:, -1, :]
-        if use_stl and self.rule is not None and summary is not None:
-            tree.summaries[i] = summary
-            rho = self.rule.children(summary, kids)
-            tree.rho[i] = rho
-            tree.h_init[i] = np.tanh(rho / cfg.robustness_scale_m)
+        tree.state[idx] = states
+        tree.child_event[idx] = events
+        ends = kids[:, :, -1, :]
+        tree.child_state[idx] = ends
+        rule = self.rule
+        if use_stl and rule is not None and summaries is not None:
+            if isinstance(summaries, Summary):
+                assert tree.coef is not None and tree.tail is not None and summaries.coef is not None
+                tree.coef[idx] = summaries.coef
+                tree.tail[:, idx] = summaries.leaves
+                rho = rule.compiled.children(summaries, rule.leaves(kids))
+            else:
+                rho = np.empty(events.shape)
+                for b, (i, summary) in enumerate(zip(idx, summaries, strict=True)):
+                    assert summary is not None
+                    tree.summaries[int(i)] = summary
+                    rho[b] = rule.children(summary, kids[b])
+            tree.rho[idx] = rho
+            tree.h_init[idx] = np.tanh(rho / cfg.robustness_scale_m)
         else:
-            tree.rho[i] = np.nan
-        tree.prior[i] = self.policy.prior(segment, self.scenario, ends=tree.child_state[i])
-        tree.node_value[i] = cfg.value_scale * float(self.value_fn.value(state[None, :], self.scenario)[0])
-        tree.tiebreak[i] = rng.random(self.library.n_actions) * 1e-9
-        tree.base[i] = tree.node_value[i] + tree.tiebreak[i]
+            tree.rho[idx] = np.nan
+        tree.prior[idx] = self.policy.prior(histories, self.scenario, ends=ends)
+        tree.node_value[idx] = cfg.value_scale * self.value_fn.value(states, self.scenario)
+        tree.tiebreak[idx] = rng.random((idx.size, self.library.n_actions)) * 1e-9
+        base = tree.node_value[idx][:, None] + tree.tiebreak[idx]
         if use_stl and cfg.c2 > 0:
-            tree.base[i] += cfg.c2 * tree.h_init[i]
+            base = base + cfg.c2 * tree.h_init[idx]
+        tree.base[idx] = base
 
     def _simulate(self, tree: Tree) -> tuple[list[tuple[int, int]], int, int]:
         """Walk down by U from the root to an unexpanded or terminal edge: (path, node, action)."""
@@ -319,6 +341,34 @@ class Search:
             tree.base[node, a] = vs / n + c2 * hs / n + tree.tiebreak[node, a]
             tree.node_visits[node] += 1
 
+    def _virtual_loss(self, tree: Tree, path: list[tuple[int, int]],
+                      undo: list[tuple[int, int, int, float, float, float]]) -> None:
+        """Count ``path`` as visited once more, with its current mean values, until the batch is expanded, so
+        that the next selections of the batch see a smaller exploration bonus there; remember how to undo."""
+        for node, a in path:
+            n = int(tree.visits[node, a])
+            undo.append((node, a, n, float(tree.value_sum[node, a]), float(tree.h_sum[node, a]),
+                         float(tree.base[node, a])))
+            if n > 0:
+                tree.value_sum[node, a] *= (n + 1) / n
+                tree.h_sum[node, a] *= (n + 1) / n
+            else:  # an unvisited edge keeps the values it is selected with (node value, own robustness)
+                tree.value_sum[node, a] = tree.node_value[node]
+                tree.h_sum[node, a] = tree.h_init[node, a]
+            tree.visits[node, a] = n + 1
+            tree.fvisits[node, a] = n + 1
+            tree.node_visits[node] += 1
+
+    @staticmethod
+    def _undo(tree: Tree, undo: list[tuple[int, int, int, float, float, float]]) -> None:
+        for node, a, n, vs, hs, base in reversed(undo):
+            tree.visits[node, a] = n
+            tree.fvisits[node, a] = n
+            tree.value_sum[node, a] = vs
+            tree.h_sum[node, a] = hs
+            tree.base[node, a] = base
+            tree.node_visits[node] -= 1
+
     # -- the loop -------------------------------------------------------------------------------------------
     def run(self, history: Array, seed: int | None = None) -> SearchResult:
         """Search from the last state of ``history`` (T, 6) 1 Hz flown samples (T >= 1)."""
@@ -332,10 +382,20 @@ class Search:
         limit = cfg.simulations if cfg.simulations is not None else cfg.max_nodes - 1
         limit = min(limit, cfg.n_nodes - 1)
         tree = Tree.allocate(cfg.n_nodes, self.library.n_actions)
-        use_stl_inside = cfg.c2 > 0 and self.rule is not None
-        root_summary = self.rule.summarize(history) if self.rule is not None else None
+        rule = self.rule
+        use_stl_inside = cfg.c2 > 0 and rule is not None
+        root_summary = rule.summarize(history) if rule is not None else None
+        arrays = root_summary is not None and root_summary.coef is not None
+        if arrays and root_summary is not None and root_summary.coef is not None:
+            tree.coef = np.zeros((cfg.n_nodes,) + root_summary.coef.shape)
+            tree.tail = np.zeros((root_summary.leaves.shape[0], cfg.n_nodes) + root_summary.leaves.shape[1:])
+            root_batch: Summary | list[Summary | None] | None = Summary(
+                root_summary.length, root_summary.coef[None], root_summary.leaves[:, None])
+        else:
+            root_batch = [root_summary] if root_summary is not None else None
         # The root's children are always scored, so that a run without the STL term still reports robustness.
-        self._expand(tree, ROOT_INDEX, history[-1], history[-20:], root_summary, rng, self.rule is not None)
+        root_idx = np.array([ROOT_INDEX])
+        self._expand(tree, root_idx, history[-1][None], history[None, -20:], root_batch, rng, rule is not None)
         if not use_stl_inside:
             tree.h_init[ROOT_INDEX] = 0.0
             tree.base[ROOT_INDEX] = tree.node_value[ROOT_INDEX] + tree.tiebreak[ROOT_INDEX]
@@ -344,34 +404,61 @@ class Search:
         while sims < limit:
             if deadline is not None and sims > 0 and self.clock() >= deadline:
                 break
-            path, node, a = self._simulate(tree)
-            event = int(tree.child_event[node, a])
-            h_leaf = float(tree.h_init[node, a]) if use_stl_inside else 0.0
-            if event != airfield.EVENT_NONE:
-                value = self._leaf_value(event)
-            else:
-                i = tree.size
-                tree.size += 1
-                tree.child[node, a] = i
-                tree.parent[i] = node
-                tree.action[i] = a
-                tree.depth[i] = tree.depth[node] + 1
-                segment = self.library.rollout_one(tree.state[node], a)
-                summary = None
-                if use_stl_inside:
-                    parent_summary = tree.summaries[node]
-                    assert parent_summary is not None
-                    summary = self.rule.extend(parent_summary, segment)  # type: ignore[union-attr]
-                self._expand(tree, i, tree.child_state[node, a], segment, summary, rng, use_stl_inside)
-                value = float(tree.node_value[i])
-            self._backup(tree, path, value, h_leaf)
-            sims += 1
+            sims += self._batch(tree, min(cfg.batch, limit - sims), rng, use_stl_inside, arrays)
         elapsed = self.clock() - start
         visits = tree.visits[ROOT_INDEX].copy()
         action = self._act(tree, visits, rng)
         return SearchResult(action=action, visits=visits, q=tree.q(ROOT_INDEX), h=tree.h(ROOT_INDEX),
                             prior=tree.prior[ROOT_INDEX].copy(), rho=tree.rho[ROOT_INDEX].copy(),
                             simulations=sims, elapsed_s=elapsed, tree=tree, config=cfg)
+
+    def _batch(self, tree: Tree, k: int, rng: np.random.Generator, use_stl: bool, arrays: bool) -> int:
+        """Run ``k`` simulations: select k paths (virtual loss in between), expand their new nodes together,
+        then back every path up. Returns k."""
+        paths: list[tuple[list[tuple[int, int]], int, int]] = []
+        pending: dict[tuple[int, int], int] = {}
+        undo: list[tuple[int, int, int, float, float, float]] = []
+        for j in range(k):
+            path, node, a = self._simulate(tree)
+            paths.append((path, node, a))
+            if tree.child_event[node, a] == airfield.EVENT_NONE and (node, a) not in pending:
+                pending[(node, a)] = tree.size + len(pending)
+            if j < k - 1:
+                self._virtual_loss(tree, path, undo)
+        self._undo(tree, undo)
+        if pending:
+            parents = np.array([na[0] for na in pending], dtype=np.int64)
+            actions = np.array([na[1] for na in pending], dtype=np.int64)
+            idx = np.array(list(pending.values()), dtype=np.int64)
+            tree.size += idx.size
+            tree.child[parents, actions] = idx
+            tree.parent[idx] = parents
+            tree.action[idx] = actions
+            tree.depth[idx] = tree.depth[parents] + 1
+            segments = self.library.rollout_each(tree.state[parents], actions)  # (B, T, 6)
+            summaries: Summary | list[Summary | None] | None = None
+            rule = self.rule
+            if use_stl and rule is not None:
+                if arrays:
+                    assert tree.coef is not None and tree.tail is not None
+                    parent_summary = Summary(0, tree.coef[parents], tree.tail[:, parents])
+                    summaries = rule.compiled.extend(parent_summary, rule.leaves(segments))
+                else:
+                    summaries = []
+                    for p, seg in zip(parents, segments, strict=True):
+                        ps = tree.summaries[int(p)]
+                        assert ps is not None
+                        summaries.append(rule.extend(ps, seg))
+            self._expand(tree, idx, tree.child_state[parents, actions], segments, summaries, rng, use_stl)
+        for path, node, a in paths:
+            event = int(tree.child_event[node, a])
+            h_leaf = float(tree.h_init[node, a]) if use_stl else 0.0
+            if event != airfield.EVENT_NONE:
+                value = self._leaf_value(event)
+            else:
+                value = float(tree.node_value[tree.child[node, a]])
+            self._backup(tree, path, value, h_leaf)
+        return k
 
     def _act(self, tree: Tree, visits: NDArray[np.int64], rng: np.random.Generator) -> int:
         if visits.sum() == 0:

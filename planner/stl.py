@@ -502,30 +502,29 @@ class _Lattice:
         return out
 
     def rev_scan_min(self, f: Array) -> Array:
-        """out[t] = min over t' >= t of f[t'] along axis 0 (doubling scan)."""
+        """out[..., t, :] = min over t' >= t of f[..., t', :] (time on axis -2; doubling scan)."""
         out = f.copy()
-        n = out.shape[0]
+        n = out.shape[-2]
         shift = 1
         while shift < n:
-            out[: n - shift] = self.dmin(out[: n - shift], out[shift:])
+            out[..., : n - shift, :] = self.dmin(out[..., : n - shift, :], out[..., shift:, :])
             shift *= 2
         return out
 
     def evaluate(self, coef: Array, x: Array) -> Array:
-        """coef (K,), x (B, M) -> (B,)."""
+        """coef (..., K), x (..., B, M) -> (..., B)."""
         if self.m == 0:
-            return np.full(x.shape[0], coef[0])
-        xs = np.where(self.member[None, :, :], x[:, None, :], INF).min(axis=-1)
-        return np.minimum(xs, coef[None, :]).max(axis=-1)
+            return np.broadcast_to(coef[..., None, 0], x.shape[:-1]).copy()
+        xs = np.where(self.member, x[..., None, :], INF).min(axis=-1)  # (..., B, K)
+        return np.minimum(xs, coef[..., None, :]).max(axis=-1)
 
     def compose(self, coef: Array, g: Array) -> Array:
-        """f(g_1(Y), ..., g_M(Y)) for f = coef (K,) and g (M, K) polynomials in new variables Y."""
-        prods = np.empty((self.k, self.k))
-        prods[0] = -INF
-        prods[0, 0] = INF
+        """f(g_1(Y), ..., g_M(Y)) for f = coef (..., K) and g (..., M, K) polynomials in new variables Y."""
+        prods = np.full(coef.shape[:-1] + (self.k, self.k), -INF)
+        prods[..., 0, 0] = INF
         for subsets, rest, low in self.levels:
-            prods[subsets] = self.dmin(prods[rest], g[low])
-        return np.minimum(prods, coef[:, None]).max(axis=0)
+            prods[..., subsets, :] = self.dmin(prods[..., rest, :], g[..., low, :])
+        return np.minimum(prods, coef[..., :, None]).max(axis=-2)
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -535,16 +534,22 @@ class _Lattice:
 
 @dataclass
 class Summary:
-    """What a prefix of ``length`` samples contributes to every extension of it.
+    """What prefixes of ``length`` samples contribute to every extension of them; leading batch axes "..."
+    summarise several prefixes of one length at once.
 
-    ``coef`` is the (K,) lattice polynomial of the robustness at time 0 in the variables at the boundary
+    ``coef`` (..., K) is the lattice polynomial of the robustness at time 0 in the variables at the boundary
     ``length - W``, or None when the prefix is too short (or the formula is outside the fast fragment); then
-    ``leaves`` holds the whole prefix. Otherwise ``leaves`` holds the last W samples: (L, W) leaf values.
+    ``leaves`` (L, ..., length) holds the whole prefix. Otherwise ``leaves`` (L, ..., W) holds the last W samples.
     """
 
     length: int
     coef: Array | None
     leaves: Array
+
+    def select(self, index: int) -> Summary:
+        """The summary of one prefix of a batch (first batch axis)."""
+        coef = None if self.coef is None else self.coef[index]
+        return Summary(self.length, coef, self.leaves[:, index])
 
 
 class CompiledFormula:
@@ -621,7 +626,7 @@ class CompiledFormula:
 
     # -- prefix summaries (the search's fast path) -------------------------------------------------------------
     def summarize(self, leaves: Array) -> Summary:
-        """Summary of a prefix given its leaf values (L, n)."""
+        """Summary of prefixes given their leaf values (L, ..., n)."""
         leaves = np.asarray(leaves, dtype=float)
         n = leaves.shape[-1]
         boundary = n - self.window
@@ -630,91 +635,95 @@ class CompiledFormula:
         nodes: dict[int, Array] = {}
         _eval_numeric(self.root, list(leaves), nodes)
         sym = self._symbolic(self.root, nodes, boundary)
-        coef = sym[0] if sym.ndim == 2 else self._lat.const(sym[0])
-        return Summary(n, coef, leaves[:, n - self.window:] if self.window else leaves[:, n:])
+        coef = sym[..., 0, :] if sym.ndim == leaves.ndim else self._lat.const(sym[..., 0])
+        return Summary(n, coef, leaves[..., n - self.window:])
 
     def extend(self, summary: Summary, segment: Array) -> Summary:
-        """Summary of the prefix followed by ``segment`` (L, m) leaf values."""
+        """Summary of the prefixes followed by ``segment`` (L, ..., m) leaf values (batch axes as the summary's)."""
         segment = np.asarray(segment, dtype=float)
         n = summary.length + segment.shape[-1]
-        if summary.coef is None:
-            return self.summarize(np.concatenate([summary.leaves, segment], axis=-1))
         window = np.concatenate([summary.leaves, segment], axis=-1)
+        if summary.coef is None:
+            return self.summarize(window)
         m = segment.shape[-1]
+        if self._lat.m == 0:  # no unbounded operator: robustness at 0 was fixed once the prefix passed W
+            return Summary(n, summary.coef, window[..., window.shape[-1] - self.window:])
         nodes: dict[int, Array] = {}
         _eval_numeric(self.root, list(window), nodes)
-        g = np.empty((self._lat.m, self._lat.k))
         syms: dict[int, Array] = {}
         self._symbolic(self.root, nodes, m, syms)
-        for u in self._unbounded:
-            g[u.var] = syms[id(u)][0]
+        g = np.stack([syms[id(u)][..., 0, :] for u in self._unbounded], axis=-2)  # (..., M, K)
         coef = self._lat.compose(summary.coef, g)
-        return Summary(n, coef, window[:, window.shape[-1] - self.window:] if self.window else window[:, :0])
+        return Summary(n, coef, window[..., window.shape[-1] - self.window:])
 
     def children(self, summary: Summary, child_leaves: Array) -> Array:
-        """Robustness at time 0 of prefix + each child: child_leaves (L, B, m) -> (B,)."""
+        """Robustness at time 0 of prefix + each child: child_leaves (L, ..., B, m) -> (..., B), where "..." are
+        the summary's batch axes."""
         child_leaves = np.asarray(child_leaves, dtype=float)
-        n_leaves, batch, _ = child_leaves.shape
-        prefix = np.broadcast_to(summary.leaves[:, None, :], (n_leaves, batch, summary.leaves.shape[-1]))
+        prefix = np.broadcast_to(summary.leaves[..., None, :],
+                                 child_leaves.shape[:-1] + (summary.leaves.shape[-1],))
         window = np.concatenate([prefix, child_leaves], axis=-1)
         if summary.coef is None:
             return self.robustness_leaves(window)
         if self._lat.m == 0:
-            return np.full(batch, summary.coef[0])
+            return np.broadcast_to(summary.coef[..., None, 0], child_leaves.shape[1:-1]).copy()
         nodes: dict[int, Array] = {}
         _eval_numeric(self.root, list(window), nodes)
-        x = np.stack([nodes[id(u)][:, 0] for u in self._unbounded], axis=-1)
+        x = np.stack([nodes[id(u)][..., 0] for u in self._unbounded], axis=-1)  # (..., B, M)
         return self._lat.evaluate(summary.coef, x)
 
     def _symbolic(self, node: _Node, nodes: Mapping[int, Array], length: int,
                   record: dict[int, Array] | None = None) -> Array:
         """Value of ``node`` over the first ``length`` samples of the window as a polynomial in the variables
-        at ``length``: (length,) when it does not depend on them, else (length, K)."""
+        at ``length``: (..., length) when it does not depend on them, else (..., length, K)."""
         lat = self._lat
         if math.isfinite(node.horizon):
-            val = nodes[id(node)][:length]
+            val = nodes[id(node)][..., :length]
         elif node.op in ("and", "or"):
             a, b = (self._symbolic(c, nodes, length, record) for c in node.children)
-            if a.ndim == 1 and b.ndim == 2:
+            if a.ndim < b.ndim:
                 a, b = b, a
-            if b.ndim == 1:  # a polynomial with a constant: coefficient-wise
-                val = np.minimum(a, b[:, None]) if node.op == "and" else a.copy()
+            if b.ndim < a.ndim:  # a polynomial with a constant: coefficient-wise
+                val = np.minimum(a, b[..., None]) if node.op == "and" else a.copy()
                 if node.op == "or":
-                    val[:, 0] = np.maximum(val[:, 0], b)
+                    val[..., 0] = np.maximum(val[..., 0], b)
             else:
                 val = lat.dmin(a, b) if node.op == "and" else np.maximum(a, b)
         elif node.op in ("F", "G"):
             c = self._symbolic(node.children[0], nodes, length, record)
-            u = node.var
+            const = c.ndim == nodes[id(self.root)].ndim
+            bit = 1 << node.var
             if node.op == "F":
-                val = lat.const(_rev_cummax(c)) if c.ndim == 1 else _rev_cummax_rows(c)
-                val[:, 1 << u] = INF
-            elif c.ndim == 1:
-                val = np.full((length, lat.k), -INF)
-                val[:, 1 << u] = _rev_cummin(c)
+                val = lat.const(_rev_cummax(c)) if const else _rev_cummax_rows(c)
+                val[..., bit] = INF
+            elif const:
+                val = np.full(c.shape + (lat.k,), -INF)
+                val[..., bit] = _rev_cummin(c)
             else:
-                val = lat.min_var(lat.rev_scan_min(c), u)
+                val = lat.min_var(lat.rev_scan_min(c), node.var)
         else:  # unbounded U / R: sequential over the segment
             c = self._symbolic(node.children[0], nodes, length, record)
             d = self._symbolic(node.children[1], nodes, length, record)
-            cp = c if c.ndim == 2 else lat.const(c)
-            dp = d if d.ndim == 2 else lat.const(d)
-            val = np.empty((length, lat.k))
-            cur = lat.var(node.var)
+            ndim = nodes[id(self.root)].ndim
+            cp = lat.const(c) if c.ndim == ndim else c
+            dp = lat.const(d) if d.ndim == ndim else d
+            val = np.empty(cp.shape)
+            cur = lat.var(node.var, cp.shape[:-2])
             for t in range(length - 1, -1, -1):
                 if node.op == "U":
-                    cur = np.maximum(dp[t], lat.dmin(cp[t], cur))
+                    cur = np.maximum(dp[..., t, :], lat.dmin(cp[..., t, :], cur))
                 else:
-                    cur = lat.dmin(dp[t], np.maximum(cp[t], cur))
-                val[t] = cur
+                    cur = lat.dmin(dp[..., t, :], np.maximum(cp[..., t, :], cur))
+                val[..., t, :] = cur
         if record is not None:
             record[id(node)] = val
         return val
 
 
 def _rev_cummax_rows(a: Array) -> Array:
-    """Reverse cumulative max along axis 0 of a (T, K) array (coefficient-wise max is the lattice max)."""
-    return np.maximum.accumulate(a[::-1], axis=0)[::-1].copy()
+    """Reverse cumulative max along the time axis of a (..., T, K) polynomial signal (coefficient-wise max is
+    the lattice max)."""
+    return np.maximum.accumulate(a[..., ::-1, :], axis=-2)[..., ::-1, :].copy()
 
 
 def compile_formula(text: str, signals: Iterable[str], where: str = "formula") -> CompiledFormula:

@@ -187,3 +187,27 @@ def test_refusals_name_position_and_cause(text: str, message: str) -> None:
         parse_formula(text, SIGNALS, where="rules.toml, rule 'x'")
     assert str(info.value).startswith("rules.toml, rule 'x'")
     assert "expecting {" not in str(info.value)  # no raw ANTLR token lists
+
+
+@settings(max_examples=100, deadline=None, suppress_health_check=list(HealthCheck))
+@given(text=formulas(), seed=st.integers(0, 2**32 - 1), n=st.integers(12, 40))
+def test_batched_summaries_equal_one_by_one(text: str, seed: int, n: int) -> None:
+    """Summaries with batch axes (several tree nodes at once) give the values of the one-prefix path."""
+    compiled = compile_formula(text, SIGNALS)
+    rng = np.random.default_rng(seed)
+    batch, kids, m = 3, 4, 5
+    sig = {k: rng.normal(size=(batch, n)) for k in SIGNALS}
+    seg = {k: rng.normal(size=(batch, m)) for k in SIGNALS}
+    child = {k: rng.normal(size=(batch, kids, m)) for k in SIGNALS}
+    prefix_leaves = compiled.leaf_values(sig)  # (L, batch, n)
+    summary = compiled.extend(compiled.summarize(prefix_leaves), compiled.leaf_values(seg))
+    together = compiled.children(summary, compiled.leaf_values(child))  # (batch, kids)
+    for b in range(batch):
+        one = compiled.extend(compiled.summarize(prefix_leaves[:, b]), compiled.leaf_values(seg)[:, b])
+        assert np.allclose(compiled.children(one, compiled.leaf_values(child)[:, b]), together[b], atol=1e-12,
+                           rtol=0)
+        assert np.allclose(compiled.children(summary.select(b), compiled.leaf_values(child)[:, b]), together[b],
+                           atol=1e-12, rtol=0)
+        full = {k: np.concatenate([np.repeat(np.concatenate([sig[k][b], seg[k][b]])[None], kids, 0),
+                                   child[k][b]], axis=1) for k in SIGNALS}
+        assert np.allclose(compiled.robustness(full), together[b], atol=1e-9, rtol=0)

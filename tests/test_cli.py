@@ -1,0 +1,133 @@
+"""The command line: exit codes, one-sentence errors, JSON outputs."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from app.cli import main
+from planner import airfield
+from planner.primitives import build_library
+from planner.rules import load_rules
+from planner.stl import rtamt_robustness
+
+
+def _run(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "app", *args], capture_output=True, text=True, timeout=300)
+
+
+def _write_csv(path: Path, trace: np.ndarray) -> None:
+    rows = ["t,x,y,alt"] + [f"{i},{float(x)!r},{float(y)!r},{float(z)!r}" for i, (x, y, z) in enumerate(trace[:, :3])]
+    path.write_text("\n".join(rows) + "\n")
+
+
+def _flown_trace(n_prims: int = 4) -> np.ndarray:
+    lib = build_library()
+    trace = [airfield.start_state("SW")[None, :]]
+    for k in range(n_prims):
+        trace.append(lib.rollout_one(trace[-1][-1], [0, 3, 4, 16][k % 4]))
+    return np.concatenate(trace)
+
+
+def test_rules_eval_formula_agrees_with_rtamt(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    trace = _flown_trace()
+    csv = tmp_path / "t.csv"
+    _write_csv(csv, trace)
+    formula = "eventually(downwind_26 or (alt > 700 and y < -2000)) and always(agl > 10)"
+    assert main(["rules", "eval", "--trace", str(csv), "--formula", formula, "--json"]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    from planner.traces import states_from_positions
+
+    rs = load_rules()
+    states = states_from_positions(trace[:, :3])
+    sig = rs.signals(states, ["downwind_26", "alt", "y", "agl"])
+    expected = rtamt_robustness(formula, sig)
+    assert out["robustness"] == pytest.approx(expected, abs=1e-6)
+    assert out["satisfied"] == (expected > 0)
+
+
+def test_rules_eval_trajair_scene_with_id(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    trace = _flown_trace()
+    lines = []
+    for i, (x, y, z) in enumerate(trace[:, :3]):
+        lines.append(f"{i} 7 {x / 1000:.6f} {y / 1000:.6f} {z / 1000:.6f} 1.5 -0.5")
+        lines.append(f"{i} 9 0.0 {0.01 * i:.6f} 0.6 1.5 -0.5")
+    scene = tmp_path / "scene.txt"
+    scene.write_text("\n".join(lines) + "\n")
+    assert main(["rules", "eval", "--trace", str(scene), "--rule", "landing", "--id", "7", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out["samples"] == trace.shape[0] and out["robustness"] < 0  # no pattern flown
+    assert main(["rules", "eval", "--trace", str(scene), "--rule", "landing"]) == 2
+    assert "choose one with --id" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["rules", "eval", "--trace", "missing.csv", "--formula", "x > 0"], "missing.csv: no such file"),
+        (["rules", "eval", "--trace", "{csv}", "--formula", "eventually(x > 0"], "column 17: missing"),
+        (["rules", "eval", "--trace", "{csv}", "--formula", "once(x > 0)"], "operator 'once' is not supported"),
+        (["rules", "eval", "--trace", "{csv}", "--rule", "nope"], "no rule named 'nope'"),
+        (["rules", "check", "{bad}"], "bad.toml, region 'r': unknown bound 'z_m'"),
+        (["fly", "--start", "Q"], "unknown start 'Q'"),
+        (["fly", "--policy", "sorcery"], "unknown policy 'sorcery'"),
+    ],
+)
+def test_user_errors_exit_2_with_one_sentence(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                              args: list[str], message: str) -> None:
+    csv = tmp_path / "t.csv"
+    _write_csv(csv, _flown_trace(1))
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[regions.r]\nz_m = [0, 1]\n[rules.a]\nformula = 'r'\n")
+    args = [a.replace("{csv}", str(csv)).replace("{bad}", str(bad)) for a in args]
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err
+    assert len(err.splitlines()) == 1 and "Traceback" not in err
+
+
+def test_bad_csv_row_names_the_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    csv = tmp_path / "t.csv"
+    csv.write_text("t,x,y,alt\n0,1,2,600\n1,1,x,600\n")
+    assert main(["rules", "eval", "--trace", str(csv), "--formula", "x > 0"]) == 2
+    assert "t.csv, line 3: a field is not a number" in capsys.readouterr().err
+
+
+def test_usage_errors_exit_2() -> None:
+    assert _run("fly", "--simulations", "0").returncode == 2
+    assert _run("evaluate", "--episodes", "-1").returncode == 2
+
+
+def test_fly_json_last_line_and_exit_code() -> None:
+    proc = _run("fly", "--json", "--start", "SW", "--goal", "R26", "--simulations", "80", "--max-steps", "2")
+    assert proc.returncode == 1  # did not reach the goal in 2 decisions
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert out["result"] == "timeout" and out["steps"] == 2 and out["start"] == "SW" and out["goal"] == "R26"
+    assert out["sim_time_s"] == 40.0 and out["satisfied"] is False and isinstance(out["robustness"], float)
+
+
+def test_evaluate_json_shape(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["evaluate", "--cells", "SW->R26", "--episodes", "2", "--workers", "1", "--simulations", "30",
+                 "--max-steps", "3", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    cells = out["cells"]
+    assert [(c["scenario"], c["stl"]) for c in cells] == [("SW->R26", False), ("SW->R26", True)]
+    for c in cells:
+        assert c["episodes"] == 2 and 0 <= c["success_rate"] <= 1 and 0 <= c["stl_score"] <= 1
+        assert c["planner"] in ("heuristic+MCTS", "heuristic+MCTS+STL") and c["policy"] == "heuristic"
+        assert "mean_robustness" in c
+
+
+def test_bench_quick_json_keys() -> None:
+    proc = _run("bench", "--quick", "--json")
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    for key in ("mcts_simulations_per_s", "mcts_simulations_per_s_by_policy", "stl_children_us",
+                "rtamt_children_us", "stl_speedup_vs_rtamt"):
+        assert key in out
+    assert out["mcts_simulations_per_s"] > 0 and out["stl_max_abs_diff_vs_rtamt"] < 1e-9

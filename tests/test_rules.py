@@ -1,0 +1,153 @@
+"""Rules files: loading, refusals with file/rule/position, region semantics against rtamt, default rules."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from planner import airfield
+from planner.errors import RulesError
+from planner.rules import STATE_SIGNALS, all_scenarios, load_rules, parse_rules, state_signals
+from planner.stl import rtamt_robustness
+from sim.kinematic import STATE_DIM, Z
+
+GOOD = """
+[regions.box]
+x_m = [0, 100]
+y_m = [-50, 50]
+alt_ft_msl = [1500, 2500]
+
+[rules.inside]
+applies_to = "all"
+formula = "eventually(box)"
+"""
+
+
+def _trace(points: list[tuple[float, float, float]]) -> np.ndarray:
+    out = np.zeros((len(points), STATE_DIM))
+    out[:, :3] = points
+    out[:, 4] = 36.0
+    return out
+
+
+def test_default_rules_compile_for_every_scenario() -> None:
+    rs = load_rules()
+    counts = rs.check(all_scenarios())
+    assert counts == {"landing": 16, "departure": 16, "straight_out": 16}
+    landing = rs.compile_scenario(airfield.Scenario("W", "R26"))
+    assert [r.name for r in landing.rules] == ["landing"]
+    assert "downwind_26" in landing.combined.text  # type: ignore[union-attr]
+    takeoff = rs.compile_scenario(airfield.Scenario("R08", "S"))
+    assert {r.name for r in takeoff.rules} == {"departure", "straight_out"}
+    assert "gate_S" in takeoff.combined.text and "71.9" in takeoff.combined.text  # type: ignore[union-attr]
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("[rules.x]\nformula = 'eventually(box'\napplies_to = 'all'\n" + GOOD.split("[rules.inside]")[0],
+         r"r.toml, rule 'x' for .*: line 1, column 15: missing '\)'"),
+        (GOOD.replace("eventually(box)", "eventually(boxx)"), r"rule 'inside'.*unknown signal or region 'boxx'"),
+        (GOOD.replace("eventually(box)", "once(box)"), r"rule 'inside'.*operator 'once' is not supported"),
+        (GOOD.replace("x_m = [0, 100]", "x_m = [100, 0]"), r"region 'box': 'x_m' must have finite lower < upper"),
+        (GOOD.replace("x_m = [0, 100]", "x_km = [0, 1]"), r"region 'box': unknown bound 'x_km'"),
+        (GOOD.replace("x_m = [0, 100]", "x_m = [0, 'a']"), r"region 'box': 'x_m' must be \[lower, upper\]"),
+        (GOOD.replace("alt_ft_msl", "alt_m_msl = [1, 2]\nagl_ft"), r"both bound the altitude"),
+        (GOOD.replace('"all"', '"landings"'), r"'applies_to' entry 'landings'"),
+        (GOOD.replace('"all"', '["Q->R26"]'), r"unknown start 'Q'"),
+        (GOOD.replace("eventually(box)", "eventually(box_{rwy})"), r"unknown placeholder '\{rwy\}'"),
+        (GOOD + "\n[rules.inside2\n", r"r.toml: not valid TOML"),
+        ("[regions.box]\nx_m = [0, 1]\n", r"r.toml: defines no rules"),
+        (GOOD.replace("[regions.box]", "[regions.x]"), r"region 'x': the name is taken by a state signal"),
+    ],
+)
+def test_broken_rules_files_name_file_rule_and_cause(tmp_path: Path, text: str, message: str) -> None:
+    path = tmp_path / "r.toml"
+    path.write_text(text)
+    with pytest.raises(RulesError, match=message):
+        load_rules(path).check(all_scenarios())
+
+
+def test_missing_and_binary_files(tmp_path: Path) -> None:
+    with pytest.raises(RulesError, match="cannot read the rules file"):
+        load_rules(tmp_path / "nope.toml")
+    bad = tmp_path / "bin.toml"
+    bad.write_bytes(b"\xff\xfe\x00")
+    with pytest.raises(RulesError, match="not UTF-8"):
+        load_rules(bad)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.tuples(st.floats(-200, 300), st.floats(-120, 120), st.floats(400, 800)), min_size=2,
+                max_size=30))
+def test_region_signal_equals_the_conjunction_of_its_inequalities_in_rtamt(
+        points: list[tuple[float, float, float]]) -> None:
+    rs = parse_rules(GOOD, "r.toml")
+    trace = _trace(points)
+    margin = rs.region_margins(trace, ["box"])[0]
+    lo_alt, hi_alt = 1500 * 0.3048, 2500 * 0.3048
+    conj = (f"(x >= 0) and (x <= 100) and (y >= -50) and (y <= 50) and (alt >= {lo_alt!r}) "
+            f"and (alt <= {hi_alt!r})")
+    sig = state_signals(trace, ("x", "y", "alt"))
+    for t in range(len(points) - 1):
+        expected = rtamt_robustness(conj, {k: v[t:] for k, v in sig.items()})
+        assert margin[t] == pytest.approx(expected, abs=1e-9)
+    compiled = rs.compile_formula_text("eventually(box)")
+    assert float(compiled.robustness(trace)) == pytest.approx(margin.max(), abs=1e-12)
+
+
+def test_agl_bounds_are_altitude_bounds_above_the_field() -> None:
+    rs = parse_rules(GOOD.replace("alt_ft_msl = [1500, 2500]", "agl_m = [10, 20]"), "r.toml")
+    trace = _trace([(50, 0, airfield.FIELD_ELEVATION_M + 15)])
+    assert rs.region_margins(trace, ["box"])[0, 0] == pytest.approx(5.0)
+
+
+def test_state_signals_units() -> None:
+    trace = _trace([(1, 2, airfield.FIELD_ELEVATION_M + 100)])
+    trace[0, 3] = 0.0  # along +x
+    sig = state_signals(trace)
+    assert set(sig) == set(STATE_SIGNALS)
+    assert sig["agl"][0] == pytest.approx(100.0)
+    assert sig["heading"][0] == pytest.approx(airfield.RUNWAY_BEARING_DEG)
+    assert sig["speed"][0] == 36.0
+    assert trace[0, Z] == sig["alt"][0]
+
+
+def _pattern_trace(runway: str, legs: list[str]) -> np.ndarray:
+    """A trace visiting the centres of the named regions of the default rules, 5 samples each."""
+    rs = load_rules()
+    pts = []
+    for leg in legs:
+        r = rs.regions[f"{leg}_{runway}"]
+        c = [(lo + hi) / 2 for lo, hi in zip(r.lower, r.upper, strict=True)]
+        pts += [tuple(c)] * 5
+    return _trace(pts)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("runway", ["08", "26"])
+def test_landing_rule_accepts_the_pattern_and_refuses_shortcuts(runway: str) -> None:
+    rs = load_rules()
+    rule = rs.compile_scenario(airfield.Scenario("S", f"R{runway}")).combined
+    assert rule is not None
+    assert float(rule.robustness(_pattern_trace(runway, ["downwind", "base", "final"]))) > 0
+    assert float(rule.robustness(_pattern_trace(runway, ["final"]))) < 0  # straight in
+    assert float(rule.robustness(_pattern_trace(runway, ["base", "final"]))) < 0  # no downwind
+    assert float(rule.robustness(_pattern_trace(runway, ["downwind", "final"]))) < 0  # no base
+    # The other runway's pattern (the mirror image, i.e. right-hand traffic for this runway) fails.
+    other = "26" if runway == "08" else "08"
+    assert float(rule.robustness(_pattern_trace(other, ["downwind", "base", "final"]))) < 0
+
+
+def test_runway_08_boxes_mirror_runway_26() -> None:
+    rs = load_rules()
+    length = airfield.RUNWAY_LENGTH_M
+    for leg in ("downwind", "base", "final"):
+        a, b = rs.regions[f"{leg}_26"], rs.regions[f"{leg}_08"]
+        assert b.lower[0] == pytest.approx(length - a.upper[0], abs=1.0)
+        assert b.upper[0] == pytest.approx(length - a.lower[0], abs=1.0)
+        assert (b.lower[1], b.upper[1]) == (-a.upper[1], -a.lower[1])
+        assert (b.lower[2], b.upper[2]) == (a.lower[2], a.upper[2])

@@ -1,0 +1,165 @@
+"""The tree search: determinism, anytime budget, terminals, the STL term, the selection rule, a golden tree."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from planner import airfield
+from planner.errors import ConfigError
+from planner.policy import HeuristicPolicy, ProgressValue, UniformPolicy
+from planner.primitives import build_library
+from planner.rules import load_rules, parse_rules
+from planner.search import ROOT_INDEX, UNEXPANDED, Search, SearchConfig, selection_scores
+from sim.kinematic import CHI, STATE_DIM, V, X, Y, Z
+
+LIB = build_library()
+GOLDEN = Path(__file__).with_name("data") / "golden_tree.json"
+
+
+class ConstantValue:
+    name = "constant"
+
+    def value(self, states: np.ndarray, scenario: airfield.Scenario) -> np.ndarray:
+        return np.full(len(states), 0.5)
+
+
+def _state(x: float, y: float, alt: float, course_deg: float, v: float = 36.0) -> np.ndarray:
+    s = np.zeros(STATE_DIM)
+    s[X], s[Y], s[Z], s[CHI], s[V] = x, y, alt, math.radians(course_deg), v
+    return s
+
+
+def _landing_search(config: SearchConfig, policy: object | None = None) -> Search:
+    sc = airfield.Scenario("SW", "R26")
+    rules = load_rules().compile_scenario(sc)
+    return Search(sc, policy or HeuristicPolicy(LIB), ProgressValue(), LIB, rules.combined, config)  # type: ignore[arg-type]
+
+
+def test_same_seed_same_tree_and_different_seed_differs() -> None:
+    history = airfield.start_state("SW")[None, :]
+    for batch in (1, 8):
+        s = _landing_search(SearchConfig(simulations=150, batch=batch))
+        a, b, c = s.run(history, seed=3), s.run(history, seed=3), s.run(history, seed=4)
+        assert a.action == b.action
+        np.testing.assert_array_equal(a.visits, b.visits)
+        np.testing.assert_array_equal(a.tree.state[: a.tree.size], b.tree.state[: b.tree.size])
+        assert a.tree.size == b.tree.size
+        assert not np.array_equal(a.tree.tiebreak[: a.tree.size], c.tree.tiebreak[: c.tree.size])
+        assert a.visits.sum() == 150 and a.simulations == 150
+
+
+def test_anytime_budget_stops_at_the_deadline() -> None:
+    ticks = iter(np.arange(0.0, 1e6, 0.01))
+    s = _landing_search(SearchConfig(simulations=None, budget_s=0.255, batch=1), )
+    s.clock = lambda: float(next(ticks))
+    res = s.run(airfield.start_state("SW")[None, :], seed=0)
+    # One clock read at start, one per simulation: 0.26 s of ticks gives 25 simulations before the deadline.
+    assert 20 <= res.simulations <= 26
+    assert res.visits.sum() == res.simulations
+
+
+def test_config_validation() -> None:
+    with pytest.raises(ConfigError, match="simulations or a wall-clock budget"):
+        SearchConfig(simulations=None)
+    with pytest.raises(ConfigError, match="simulations must be a positive integer"):
+        SearchConfig(simulations=0)
+    with pytest.raises(ConfigError, match="temperature"):
+        SearchConfig(temperature=0.5)
+    with pytest.raises(ConfigError, match="c2 must be"):
+        SearchConfig(c2=-1)
+    with pytest.raises(ConfigError, match="history must be"):
+        _landing_search(SearchConfig(simulations=5)).run(np.zeros((0, 6)))
+
+
+def test_wanted_goal_is_terminal_with_the_top_value() -> None:
+    # 700 m before the 26 threshold on final, descending: some primitives reach the landing box.
+    state = _state(airfield.RUNWAY_LENGTH_M + 900, 0.0, airfield.FIELD_ELEVATION_M + 60, 180.0)
+    s = _landing_search(SearchConfig(simulations=300, temperature=0.0))
+    res = s.run(state[None, :], seed=0)
+    goal_edges = res.tree.child_event[ROOT_INDEX] == airfield.GOAL_R26
+    assert goal_edges.any()
+    assert goal_edges[res.action]
+    assert np.all(res.q[goal_edges & (res.visits > 0)] == pytest.approx(1.0))
+    assert np.all(res.tree.child[ROOT_INDEX][goal_edges] == UNEXPANDED)  # terminals make no node
+
+
+def test_other_goals_and_leaving_are_terminal_with_the_lowest_value() -> None:
+    # 8.3 km out, heading away: straight-ahead primitives cross the 9 km circle (a sector goal, not R26).
+    cx, cy = airfield.FIELD_CENTER_XY_M
+    state = _state(cx + 8300.0, cy, airfield.PATTERN_ALTITUDE_M_MSL, 0.0)
+    res = _landing_search(SearchConfig(simulations=300)).run(state[None, :], seed=0)
+    bad = res.tree.child_event[ROOT_INDEX] != airfield.EVENT_NONE
+    assert bad.any() and not bad.all()
+    assert np.all(res.q[bad & (res.visits > 0)] == pytest.approx(-1.0))
+    assert res.visits[bad].sum() < res.visits[~bad].sum()
+
+
+def test_the_stl_term_steers_toward_satisfying_children() -> None:
+    """Uniform prior and a constant value: only the rule 'always(y > 0)' separates left from right turns."""
+    rs = parse_rules("[rules.north]\napplies_to = 'all'\nformula = 'always(y > 0)'\n", "north.toml")
+    sc = airfield.Scenario("SW", "R26")
+    rule = rs.compile_scenario(sc).combined
+    state = _state(-3000.0, 30.0, airfield.PATTERN_ALTITUDE_M_MSL, 0.0)
+    left = np.array([LIB.heading_change_rad[a] > 0 for a in range(LIB.n_actions)])
+    right = np.array([LIB.heading_change_rad[a] < 0 for a in range(LIB.n_actions)])
+    shares = {}
+    for c2 in (0.0, 1.0):
+        s = Search(sc, UniformPolicy(LIB), ConstantValue(), LIB, rule, SearchConfig(simulations=600, c2=c2))
+        res = s.run(state[None, :], seed=1)
+        shares[c2] = res.visits[left].sum() / max(res.visits[right].sum(), 1)
+        assert np.all(res.rho[left] > 0) and np.all(res.rho[right] < 0)  # reported with and without c2
+    assert shares[0.0] == pytest.approx(1.0, rel=0.35)
+    assert shares[1.0] > 3.0 * shares[0.0]
+
+
+def test_selection_scores_follow_the_formula() -> None:
+    cfg = SearchConfig(simulations=80, c1=1.3, c2=0.7, batch=1)
+    res = _landing_search(cfg).run(airfield.start_state("SW")[None, :], seed=2)
+    t = res.tree
+    n = t.visits[ROOT_INDEX]
+    q = np.where(n > 0, t.value_sum[ROOT_INDEX] / np.maximum(n, 1), t.node_value[ROOT_INDEX])
+    h = np.where(n > 0, t.h_sum[ROOT_INDEX] / np.maximum(n, 1), t.h_init[ROOT_INDEX])
+    expected = q + 1.3 * t.prior[ROOT_INDEX] * math.sqrt(n.sum()) / (1 + n) + 0.7 * h
+    np.testing.assert_allclose(selection_scores(t, ROOT_INDEX, cfg), expected, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(t.h_init[ROOT_INDEX], np.tanh(t.rho[ROOT_INDEX] / cfg.robustness_scale_m))
+
+
+def test_snapshot_is_plain_data_and_consistent() -> None:
+    res = _landing_search(SearchConfig(simulations=60)).run(airfield.start_state("SW")[None, :], seed=0)
+    snap = res.snapshot()
+    d = snap.to_dict()
+    json.dumps(d)  # plain JSON
+    n = res.tree.size
+    assert len(d["position"]) == n and d["parent"][0] == -1
+    assert snap.visits[0] == res.visits.sum()
+    kids = np.flatnonzero(snap.parent == 0)
+    assert snap.visits[kids].sum() <= res.visits.sum()
+
+
+def _golden_run() -> dict[str, object]:
+    sc = airfield.Scenario("SW", "R26")
+    rule = load_rules().compile_scenario(sc).combined
+    s = Search(sc, UniformPolicy(LIB), ConstantValue(), LIB, rule, SearchConfig(simulations=25, batch=1))
+    res = s.run(airfield.start_state("SW")[None, :], seed=0)
+    snap = res.snapshot().to_dict()
+    return {"action": res.action, "parent": snap["parent"], "action_into": snap["action"],
+            "visits": snap["visits"], "root_visits": snap["root_visits"],
+            "position": [[round(v, 6) for v in p] for p in snap["position"]],  # type: ignore[attr-defined]
+            "root_rho": [round(v, 6) for v in snap["root_rho"]]}  # type: ignore[attr-defined]
+
+
+def test_golden_tree() -> None:
+    """A small sequential search kept as JSON: any change in selection, expansion or backup shows here.
+    Regenerate deliberately with `python tests/test_search.py` when the algorithm is meant to change."""
+    assert json.loads(GOLDEN.read_text()) == _golden_run()
+
+
+if __name__ == "__main__":
+    GOLDEN.parent.mkdir(exist_ok=True)
+    GOLDEN.write_text(json.dumps(_golden_run(), indent=1) + "\n")
+    print(f"wrote {GOLDEN}")
