@@ -48,7 +48,10 @@ def search_rate(policy: Policy | None, history: np.ndarray, simulations: int, re
 
 
 def children_timings(history: np.ndarray, repeats: int) -> dict[str, float]:
-    """Scoring all 30 children of the root after a 300-sample history: compiled vs rtamt, and agreement."""
+    """Scoring all 30 children of the root after a 300-sample history: compiled vs rtamt, and agreement.
+
+    ``stl_children_us`` includes computing the children's signals from their samples; the rtamt timings get the
+    signals ready-made."""
     setup = build_setup(BENCH_SCENARIO, "heuristic")
     rule = setup.rules.combined
     assert rule is not None
@@ -65,18 +68,37 @@ def children_timings(history: np.ndarray, repeats: int) -> dict[str, float]:
         rule.children(rule.summarize(history), kids)
     cold_us = (time.perf_counter() - t0) / max(repeats // 10, 1) * 1e6
     names = rule.compiled.signal_names
+    traces = [{n: v for n, v in rule.ruleset.signals(np.concatenate([history, kids[k]], axis=0), names).items()}
+              for k in range(kids.shape[0])]
+    # rtamt as the authors' code used it: a fresh specification (parse + evaluate) per child, which is also
+    # the safe way (a reused specification silently keeps variables left out of a later call) ...
     t0 = time.perf_counter()
-    ref = []
-    for k in range(kids.shape[0]):
-        trace = np.concatenate([history, kids[k]], axis=0)
-        sig = rule.ruleset.signals(trace, names)
-        ref.append(rtamt_robustness(rule.text, {n: sig[n] for n in names}))
+    ref = [rtamt_robustness(rule.text, sig) for sig in traces]
     rtamt_us = (time.perf_counter() - t0) * 1e6
+    # ... and at its fastest: one parsed specification, evaluated once per child.
+    import rtamt
+
+    spec = rtamt.StlDiscreteTimeSpecification(semantics=rtamt.Semantics.STANDARD)
+    for n in names:
+        spec.declare_var(n, "float")
+    spec.spec = rule.text
+    spec.parse()
+    datasets = []
+    for sig in traces:
+        data: dict[str, list[float]] = {"time": [float(i) for i in range(len(sig[names[0]]))]}
+        data.update({n: sig[n].tolist() for n in names})
+        datasets.append(data)
+    t0 = time.perf_counter()
+    for data in datasets:
+        spec.evaluate(data)
+    rtamt_eval_us = (time.perf_counter() - t0) * 1e6
     return {
         "stl_children_us": fast_us,
         "stl_children_cold_us": cold_us,
         "rtamt_children_us": rtamt_us,
+        "rtamt_children_eval_only_us": rtamt_eval_us,
         "stl_speedup_vs_rtamt": rtamt_us / fast_us,
+        "stl_speedup_vs_rtamt_eval_only": rtamt_eval_us / fast_us,
         "stl_max_abs_diff_vs_rtamt": float(np.max(np.abs(np.asarray(ref) - fast))),
     }
 

@@ -27,6 +27,7 @@ import math
 import tomllib
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
+from functools import cached_property
 from importlib import resources
 from pathlib import Path
 from string import Formatter
@@ -188,16 +189,19 @@ class RuleSet:
     def region_margins(self, samples: Array, names: Sequence[str]) -> Array:
         """(R, ..., T) signed margins in metres of the named regions."""
         s = np.asarray(samples, dtype=float)
-        centre, half = self._boxes(tuple(names))
-        # min over axes of min(v - lo, hi - v) = min over axes of (half - |v - centre|); axis by axis, since
-        # numpy reduces a length-3 last axis slowly.
-        m = half[:, 0] - np.abs(s[..., None, X] - centre[:, 0])  # (..., T, R)
-        for axis, col in ((1, Y), (2, Z)):
-            np.minimum(m, half[:, axis] - np.abs(s[..., None, col] - centre[:, axis]), out=m)
-        return np.moveaxis(m, -1, 0)
+        centre, half = self._boxes(tuple(names))  # (3, R, 1, ..., 1)
+        # min over axes of min(v - lo, hi - v) = min over axes of (half - |v - centre|), axis-first so that
+        # every operation runs over contiguous (R, ..., T) blocks
+        pos = np.moveaxis(s[..., X:Z + 1], -1, 0)  # (3, ..., T)
+        centre = centre.reshape(centre.shape[:2] + (1,) * (pos.ndim - 1))
+        half = half.reshape(centre.shape)
+        d = np.abs(pos[:, None] - centre)  # (3, R, ..., T)
+        np.subtract(half, d, out=d)
+        m = np.minimum(d[0], d[1])
+        return np.minimum(m, d[2], out=m)
 
     def _boxes(self, names: tuple[str, ...]) -> tuple[Array, Array]:
-        """(R, 3) centres and half-widths over (x, y, alt) of the named regions, cached."""
+        """(3, R) centres and half-widths per axis (x, y, alt) of the named regions, cached."""
         cache: dict[tuple[str, ...], tuple[Array, Array]] = self._box_cache
         got = cache.get(names)
         if got is None:
@@ -206,7 +210,7 @@ class RuleSet:
             bounded = np.isfinite(lo)
             centre = np.where(bounded, 0.5 * (lo + hi), 0.0)
             half = np.where(bounded, 0.5 * (hi - lo), np.inf)
-            got = cache[names] = (centre, half)
+            got = cache[names] = (np.ascontiguousarray(centre.T), np.ascontiguousarray(half.T))
         return got
 
 
@@ -243,8 +247,17 @@ class CompiledRule:
     compiled: CompiledFormula
     ruleset: RuleSet
 
+    @cached_property
+    def _region_atoms(self) -> tuple[str, ...] | None:
+        """The leaf regions when the formula reads bare region names only (its leaves are their margins)."""
+        atoms = self.compiled.atom_signals
+        return atoms if atoms is not None and all(a in self.ruleset.regions for a in atoms) else None
+
     def leaves(self, samples: Array) -> Array:
         """(L, ..., T) leaf values for state samples (..., T, 6)."""
+        atoms = self._region_atoms
+        if atoms is not None:
+            return self.ruleset.region_margins(samples, atoms)
         return self.compiled.leaf_values(self.ruleset.signals(samples, self.compiled.signal_names))
 
     def robustness(self, samples: Array) -> Array:

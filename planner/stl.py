@@ -341,6 +341,13 @@ def _nnf(f: Formula, negate: bool, leaves: list[_Leaf]) -> _Node:
     raise RulesError(f"internal: unexpected operator {op}")
 
 
+def _bare_signal(e: Expr) -> str:
+    """The signal name when ``e`` is ``name - 0`` (an atom), else ''."""
+    if e.op == "sub" and e.args[0].op == "var" and e.args[1].op == "const" and e.args[1].value == 0.0:
+        return e.args[0].name
+    return ""
+
+
 def _eval_expr(e: Expr, sig: Mapping[str, Array]) -> Array | float:
     if e.op == "var":
         return sig[e.name]
@@ -467,8 +474,8 @@ class _Lattice:
         self.pair_s = s_idx.ravel()[order]
         self.pair_t = t_idx.ravel()[order]
         self.offsets = np.searchsorted(union[order], ks)
-        #: (K, M) membership of variable u in subset S
-        self.member = ((ks[:, None] >> np.arange(max(m, 1))[None, :]) & 1).astype(bool)[:, :m]
+        #: the variables of each subset S
+        self.subset_vars = [tuple(u for u in range(m) if (int(k) >> u) & 1) for k in ks]
         # Subsets grouped by size, each with the subset minus its lowest variable and that variable, so that
         # compose() builds all products of one size in one batched call.
         sizes = np.array([bin(int(k)).count("1") for k in ks])
@@ -515,8 +522,16 @@ class _Lattice:
         """coef (..., K), x (..., B, M) -> (..., B)."""
         if self.m == 0:
             return np.broadcast_to(coef[..., None, 0], x.shape[:-1]).copy()
-        xs = np.where(self.member, x[..., None, :], INF).min(axis=-1)  # (..., B, K)
-        return np.minimum(xs, coef[..., None, :]).max(axis=-1)
+        # Only subsets with a finite coefficient somewhere contribute; they are few, and pairwise minima over
+        # their variables beat a reduction over a short axis.
+        active = np.flatnonzero((coef > -INF).reshape(-1, self.k).any(axis=0))
+        out = np.full(x.shape[:-1], -INF)
+        for s in active:
+            term = coef[..., s, None]
+            for u in self.subset_vars[s]:
+                term = np.minimum(term, x[..., u])
+            np.maximum(out, term, out=out)
+        return out
 
     def compose(self, coef: Array, g: Array) -> Array:
         """f(g_1(Y), ..., g_M(Y)) for f = coef (..., K) and g (..., M, K) polynomials in new variables Y."""
@@ -570,6 +585,12 @@ class CompiledFormula:
         for i, n in enumerate(self._unbounded):
             n.var = i
         self._lat = _Lattice(len(self._unbounded) if self.incremental else 0)
+        self._program = self._flatten()
+        #: When every leaf is a bare signal (e.g. a region name, robustness = its value), their names in leaf
+        #: order, so that callers can hand the signals over as leaves without arithmetic; else None.
+        self.atom_signals: tuple[str, ...] | None = None
+        if all(lf.sign == 1.0 and not lf.is_eq and _bare_signal(lf.expr_pos) for lf in self._leaves):
+            self.atom_signals = tuple(_bare_signal(lf.expr_pos) for lf in self._leaves)
 
     # -- structure ----------------------------------------------------------------------------------------------
     def _walk(self, n: _Node) -> Iterable[_Node]:
@@ -592,6 +613,60 @@ class CompiledFormula:
         else:
             n.horizon = child_h
         return ok
+
+    def _flatten(self) -> list[tuple[int, str, tuple[int, ...], tuple[int, int] | None, int]]:
+        """The NNF tree in post-order as (slot, op, child slots, interval, leaf) for a loop without recursion;
+        every node's slot is recorded in ``self._slot``."""
+        program: list[tuple[int, str, tuple[int, ...], tuple[int, int] | None, int]] = []
+        self._slot: dict[int, int] = {}
+
+        def visit(n: _Node) -> int:
+            kids = tuple(visit(c) for c in n.children)
+            slot = len(program)
+            program.append((slot, n.op, kids, n.interval, n.leaf))
+            self._slot[id(n)] = slot
+            return slot
+
+        visit(self.root)
+        self._var_slots = [self._slot[id(u)] for u in self._unbounded]
+        return program
+
+    def _start_values(self, leaves: Array) -> Array:
+        """(..., M) values at the window's first sample of the unbounded temporal nodes, from leaf values
+        (L, ..., T); the root, needed only there, is reduced rather than accumulated."""
+        # Signals are kept in reversed time (index -1 is the window's first sample), so that the unbounded
+        # operators are plain forward accumulations.
+        vals: list[Array] = []
+        root_slot = len(self._program) - 1
+        root_value: Array | None = None
+        reversed_leaves = leaves[..., ::-1]
+        for slot, op, kids, interval, leaf in self._program:
+            if op == "leaf":
+                v = reversed_leaves[leaf]
+            elif op == "and":
+                v = np.minimum(vals[kids[0]], vals[kids[1]])
+            elif op == "or":
+                v = np.maximum(vals[kids[0]], vals[kids[1]])
+            elif slot == root_slot and interval is None and op in ("F", "G"):
+                root_value = vals[kids[0]].max(axis=-1) if op == "F" else vals[kids[0]].min(axis=-1)
+                break
+            elif interval is None and op == "F":
+                v = np.maximum.accumulate(vals[kids[0]], axis=-1)
+            elif interval is None and op == "G":
+                v = np.minimum.accumulate(vals[kids[0]], axis=-1)
+            else:  # bounded operators and until: the general evaluator, in forward time
+                v = _eval_numeric(self._node_at(slot), list(leaves))[..., ::-1]
+            vals.append(v)
+        out = np.empty(leaves.shape[1:-1] + (len(self._var_slots),))
+        for i, slot in enumerate(self._var_slots):
+            out[..., i] = root_value if (slot == root_slot and root_value is not None) else vals[slot][..., -1]
+        return out
+
+    def _node_at(self, slot: int) -> _Node:
+        for n in self._walk(self.root):
+            if self._slot[id(n)] == slot:
+                return n
+        raise KeyError(slot)
 
     # -- leaf signals -------------------------------------------------------------------------------------------
     def leaf_values(self, signals: Mapping[str, Array]) -> Array:
@@ -660,17 +735,17 @@ class CompiledFormula:
         """Robustness at time 0 of prefix + each child: child_leaves (L, ..., B, m) -> (..., B), where "..." are
         the summary's batch axes."""
         child_leaves = np.asarray(child_leaves, dtype=float)
-        prefix = np.broadcast_to(summary.leaves[..., None, :],
-                                 child_leaves.shape[:-1] + (summary.leaves.shape[-1],))
-        window = np.concatenate([prefix, child_leaves], axis=-1)
+        if summary.leaves.shape[-1] == 0:
+            window = child_leaves
+        else:
+            prefix = np.broadcast_to(summary.leaves[..., None, :],
+                                     child_leaves.shape[:-1] + (summary.leaves.shape[-1],))
+            window = np.concatenate([prefix, child_leaves], axis=-1)
         if summary.coef is None:
             return self.robustness_leaves(window)
         if self._lat.m == 0:
             return np.broadcast_to(summary.coef[..., None, 0], child_leaves.shape[1:-1]).copy()
-        nodes: dict[int, Array] = {}
-        _eval_numeric(self.root, list(window), nodes)
-        x = np.stack([nodes[id(u)][..., 0] for u in self._unbounded], axis=-1)  # (..., B, M)
-        return self._lat.evaluate(summary.coef, x)
+        return self._lat.evaluate(summary.coef, self._start_values(window))
 
     def _symbolic(self, node: _Node, nodes: Mapping[int, Array], length: int,
                   record: dict[int, Array] | None = None) -> Array:
