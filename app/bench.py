@@ -35,7 +35,7 @@ def bench_history() -> np.ndarray:
 def search_rate(policy: Policy | None, history: np.ndarray, simulations: int, repeats: int,
                 policy_name: str = "heuristic") -> float:
     setup = build_setup(BENCH_SCENARIO, policy_name, simulations=simulations)
-    search = Search(setup.scenario, policy or setup.policy, setup.value, setup.library, setup.rules.combined,
+    search = Search(setup.scenario, policy or setup.policy, setup.value, setup.library, setup.rules.rules,
                     setup.config)
     search.run(history, seed=0)  # warm up
     best = 0.0
@@ -105,7 +105,7 @@ def children_timings(history: np.ndarray, repeats: int) -> dict[str, float]:
 
 def tree_memory_mb(history: np.ndarray, simulations: int) -> float:
     setup = build_setup(BENCH_SCENARIO, "heuristic", simulations=simulations)
-    search = Search(setup.scenario, setup.policy, setup.value, setup.library, setup.rules.combined,
+    search = Search(setup.scenario, setup.policy, setup.value, setup.library, setup.rules.rules,
                     SearchConfig(simulations=simulations))
     tracemalloc.start()
     res = search.run(history, seed=0)

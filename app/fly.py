@@ -1,75 +1,110 @@
-"""`python -m app fly`: fly one scenario and report it."""
+"""`python -m app fly`: start (or connect to) a simulated aircraft and fly one scenario over MAVLink."""
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import sys
+from datetime import datetime
+from pathlib import Path
 from typing import Any
 
+from app.link import Link
+from app.loop import FlightLoop, FlightOutcome
 from app.setup import build_setup, scenario_from
-from planner import airfield
-from planner.episode import Decision, Episode, fly_episode
-from planner.errors import ConfigError
+from app.simproc import SimulatorProcess
+from logs.recorder import Recorder, default_log_path
+from planner.errors import LinkError
+
+RUNS_DIR = "runs"
+CONNECT_TIMEOUT_S = 10.0
 
 
-def describe(ep: Episode) -> str:
-    goal = ep.scenario.goal
-    if ep.result == "goal":
-        head = f"reached {goal} after {ep.steps} decisions ({ep.sim_time_s:.0f} s of flight)"
-    elif ep.result == "timeout":
-        head = f"did not reach {goal} within {ep.steps} decisions ({ep.sim_time_s:.0f} s)"
-    elif ep.result == "wrong_goal":
-        head = f"left toward {ep.event} instead of {goal} after {ep.steps} decisions"
+def describe(out: FlightOutcome) -> str:
+    goal = out.scenario.goal
+    if out.result == "goal":
+        head = f"reached {goal} after {out.steps} decisions ({out.sim_time_s:.0f} s of flight)"
+    elif out.result == "timeout":
+        head = f"did not reach {goal} within {out.steps} decisions ({out.sim_time_s:.0f} s)"
+    elif out.result == "wrong_goal":
+        head = f"left toward {out.event} instead of {goal} after {out.steps} decisions"
+    elif out.result == "link_lost":
+        head = f"lost the link to the vehicle after {out.steps} decisions ({out.message})"
     else:
-        head = f"flight ended ({ep.result.replace('_', ' ')}) after {ep.steps} decisions"
-    rules = ", ".join(f"{k} {v:.1f} m ({'satisfied' if v > 0 else 'violated'})" for k, v in ep.robustness.items())
-    return f"{ep.scenario}: {head}; rules: {rules or 'none apply'}"
+        head = f"flight ended ({out.result.replace('_', ' ')}) after {out.steps} decisions"
+    rules = ", ".join(f"{k} {v:.1f} m ({'satisfied' if v > 0 else 'violated'})" for k, v in out.robustness.items())
+    return f"{out.scenario}: {head}; rules: {rules or 'none apply'}"
 
 
-def episode_json(ep: Episode, log_path: str | None) -> dict[str, Any]:
-    rho = ep.combined_robustness
+def outcome_json(out: FlightOutcome, log_path: str | None) -> dict[str, Any]:
+    rho = out.combined_robustness
     return {
-        "result": ep.result,
-        "start": ep.scenario.start,
-        "goal": ep.scenario.goal,
-        "steps": ep.steps,
-        "sim_time_s": ep.sim_time_s,
+        "result": out.result,
+        "start": out.scenario.start,
+        "goal": out.scenario.goal,
+        "steps": out.steps,
+        "sim_time_s": out.sim_time_s,
         "robustness": rho if math.isfinite(rho) else None,
-        "robustness_by_rule": ep.robustness,
-        "satisfied": ep.satisfied,
+        "robustness_by_rule": out.robustness,
+        "satisfied": out.satisfied,
+        "late_boundaries": out.late_boundaries,
         "log": log_path,
     }
 
 
 def fly(args: argparse.Namespace) -> int:
-    from app.cli import EXIT_NOT_REACHED, EXIT_OK, print_json
+    from app.cli import EXIT_LINK, EXIT_NOT_REACHED, EXIT_OK, print_json
 
-    if args.sim != "kinematic" or args.connect or args.gcs or args.log:
-        raise ConfigError("this version flies in-process with the kinematic model only: "
-                          "--sim jsbsim, --connect, --gcs and --log need the MAVLink loop")
+    if args.gcs:
+        from planner.errors import ConfigError
+
+        raise ConfigError("--gcs is not available yet in this version")
     scenario = scenario_from(args.start, args.goal)
     setup = build_setup(scenario, args.policy, args.rules, not args.no_stl,
                         simulations=args.simulations if args.simulations or args.budget else 200,
                         budget_s=args.budget)
-    lib = setup.library
-    out = sys.stderr if args.json else sys.stdout
-    print(f"flying {scenario} in-process (kinematic model), policy {setup.policy.name}, "
-          f"{'with' if setup.config.c2 > 0 else 'without'} the STL term", file=out, flush=True)
+    out_stream = sys.stderr if args.json else sys.stdout
 
-    def report(d: Decision) -> None:
-        r = d.result
-        a = r.action
-        rho = r.rho[a]
-        print(f"  step {d.step + 1:2d}  {lib.names[a]:<18} visits {int(r.visits[a]):4d}/{r.simulations}  "
-              f"{r.elapsed_s * 1000:6.0f} ms  child robustness {rho:8.1f} m", file=out, flush=True)
+    def say(message: str) -> None:
+        print(message, file=out_stream, flush=True)
 
-    ep = fly_episode(scenario, setup.policy, setup.value, lib, setup.rules, setup.config, seed=args.seed,
-                     max_steps=args.max_steps, on_decision=report)
-    print(describe(ep), file=out, flush=True)
+    log_path = Path(args.log) if args.log else default_log_path(RUNS_DIR, scenario, datetime.now())
+    sim: SimulatorProcess | None = None
+    try:
+        if args.connect:
+            url = args.connect
+            say(f"connecting to {url}")
+        else:
+            sim = SimulatorProcess(args.sim, scenario.start, speedup=args.speedup, seed=args.seed)
+            say(f"starting the {args.sim} simulator (speed-up {args.speedup:g})")
+            url = sim.start()
+            say(f"simulator pid {sim.pid} serving {url}")
+        with Link.open(url, timeout_s=CONNECT_TIMEOUT_S) as link, Recorder(log_path) as rec:
+            link.wait_heartbeat(timeout_s=CONNECT_TIMEOUT_S)
+            rec.config({
+                "scenario": str(scenario), "sim": "connect" if args.connect else args.sim, "url": url,
+                "policy": setup.policy.name, "value": setup.value.name, "rules": setup.ruleset.source,
+                "rule_formulas": {r.name: r.text for r in setup.rules.rules}, "seed": args.seed,
+                "speedup": args.speedup, "max_steps": args.max_steps,
+                "search": dataclasses.asdict(setup.config), "primitives": setup.library.variant,
+            })
+            say(f"flying {scenario}: policy {setup.policy.name}, "
+                f"{'with' if setup.config.c2 > 0 else 'without'} the STL term, log {log_path}")
+            loop = FlightLoop(link, setup, seed=args.seed, max_steps=args.max_steps, recorder=rec, say=say)
+            outcome = loop.run()
+    except LinkError as exc:
+        if args.json:
+            print_json({"result": "link_lost", "start": scenario.start, "goal": scenario.goal, "steps": 0,
+                        "sim_time_s": 0.0, "robustness": None, "satisfied": False,
+                        "log": str(log_path) if log_path.exists() else None, "error": str(exc)})
+        raise
+    finally:
+        if sim is not None:
+            sim.stop()
+    say(describe(outcome))
     if args.json:
-        print_json(episode_json(ep, None))
-    return EXIT_OK if ep.success else EXIT_NOT_REACHED
-
-
-__all__ = ["fly", "describe", "episode_json", "airfield"]
+        print_json(outcome_json(outcome, str(log_path)))
+    if outcome.result == "link_lost":
+        return EXIT_LINK
+    return EXIT_OK if outcome.success else EXIT_NOT_REACHED

@@ -48,7 +48,7 @@ def scenario_from(start: str | None, goal: str | None) -> airfield.Scenario:
 
 def build_setup(scenario: airfield.Scenario, policy: str = DEFAULT_POLICY, rules_path: str | None = None,
                 stl: bool = True, simulations: int | None = DEFAULT_SIMULATIONS, budget_s: float | None = None,
-                temperature: float = 1.0, c1: float = 1.0, c2: float = 1.0) -> PlannerSetup:
+                temperature: float = 1.0, c1: float = 0.5, c2: float = 1.0) -> PlannerSetup:
     library = build_library()
     ruleset = load_rules(rules_path)
     rules = ruleset.compile_scenario(scenario)

@@ -108,7 +108,7 @@ def fly_episode(
     if max_steps < 1:
         raise ConfigError(f"max_steps must be at least 1, got {max_steps}")
     rng = np.random.default_rng(seed)
-    search = Search(scenario, policy, value, library, rules.combined, config)
+    search = Search(scenario, policy, value, library, rules.rules, config)
     trace = airfield.start_state(scenario.start)[None, :]
     decisions: list[Decision] = []
     result, event = RESULT_TIMEOUT, "none"

@@ -63,8 +63,8 @@ class HeuristicPolicy:
 
     name = "heuristic"
 
-    def __init__(self, library: PrimitiveLibrary | None = None, distance_scale_m: float = 250.0,
-                 altitude_scale_m: float = 25.0, epsilon: float = 0.05) -> None:
+    def __init__(self, library: PrimitiveLibrary | None = None, distance_scale_m: float = 120.0,
+                 altitude_scale_m: float = 25.0, epsilon: float = 0.02) -> None:
         if distance_scale_m <= 0 or altitude_scale_m <= 0 or not 0.0 <= epsilon <= 1.0:
             raise ConfigError("heuristic prior: scales must be > 0 and epsilon in [0, 1]")
         self.library = library or build_library()

@@ -9,6 +9,7 @@ File format (see ``planner/data/kbtp_rules.toml``, the default)::
 
     [rules.landing]
     description = "..."
+    robustness_scale = 200           # optional: a meaningful margin in the robustness' units (m here)
     applies_to = "landing"           # "landing", "takeoff", "all", or a list of scenarios like ["W->R26", "*->R08"]
     formula = "eventually(downwind_{runway} and eventually(base_{runway} and eventually(always(final_{runway}))))"
 
@@ -86,6 +87,9 @@ class Rule:
     formula: str
     applies_to: tuple[str, ...]
     description: str = ""
+    #: A meaningful margin in the units of the formula's robustness (m for regions, degrees for headings): the
+    #: search normalises the rule's robustness as tanh(rho / robustness_scale). None: the search's default.
+    robustness_scale: float | None = None
 
     def applies(self, scenario: airfield.Scenario) -> bool:
         for pattern in self.applies_to:
@@ -139,7 +143,8 @@ class RuleSet:
     def compile_rule(self, rule: Rule, scenario: airfield.Scenario) -> CompiledRule:
         text = self.instantiate(rule, scenario)
         where = f"{self.source}, rule '{rule.name}' for {scenario}"
-        return CompiledRule(rule.name, text, compile_formula(text, self.signal_names, where), self)
+        return CompiledRule(rule.name, text, compile_formula(text, self.signal_names, where), self,
+                            rule.robustness_scale)
 
     def compile_formula_text(self, text: str, name: str = "formula") -> CompiledRule:
         """A user's formula over the state signals and this file's regions."""
@@ -246,6 +251,7 @@ class CompiledRule:
     text: str
     compiled: CompiledFormula
     ruleset: RuleSet
+    robustness_scale: float | None = None
 
     @cached_property
     def _region_atoms(self) -> tuple[str, ...] | None:
@@ -328,10 +334,14 @@ def _parse_rule(source: str, name: str, table: Any) -> Rule:
     where = f"{source}, rule '{name}'"
     if not isinstance(table, dict):
         raise RulesError(f"{where}: must be a table with 'formula' and 'applies_to'")
-    unknown = set(table) - {"formula", "applies_to", "description"}
+    unknown = set(table) - {"formula", "applies_to", "description", "robustness_scale"}
     if unknown:
         raise RulesError(f"{where}: unknown key(s) {', '.join(sorted(unknown))} "
-                         "(use formula, applies_to, description)")
+                         "(use formula, applies_to, description, robustness_scale)")
+    scale = table.get("robustness_scale")
+    if scale is not None and (isinstance(scale, bool) or not isinstance(scale, int | float)
+                              or not math.isfinite(scale) or scale <= 0):
+        raise RulesError(f"{where}: 'robustness_scale' must be a positive number, got {scale!r}")
     formula = table.get("formula")
     if not isinstance(formula, str) or not formula.strip():
         raise RulesError(f"{where}: 'formula' must be a non-empty string")
@@ -356,7 +366,7 @@ def _parse_rule(source: str, name: str, table: Any) -> Rule:
     description = table.get("description", "")
     if not isinstance(description, str):
         raise RulesError(f"{where}: 'description' must be a string")
-    return Rule(name, formula, tuple(patterns), description)
+    return Rule(name, formula, tuple(patterns), description, None if scale is None else float(scale))
 
 
 def parse_rules(text: str, source: str) -> RuleSet:

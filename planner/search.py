@@ -6,9 +6,12 @@ Selection maximises
 
 where P is the policy's prior, Q the running mean of the values backed up through (s, a) (an unvisited edge
 counts as its node's own value), and H the running mean of the normalised robustness of the traces through
-(s, a): H = tanh(rho / robustness_scale_m), rho being the rule's robustness (metres for region terms) of the
-flown history + the path to s + the child's samples. tanh keeps H in (-1, 1) whatever the trace, so c2 weighs
-the rules against values in [fail_value, goal_value] the same way at every step.
+(s, a): H = the mean over the scenario's rules of tanh(rho_r / scale_r), rho_r being rule r's robustness
+(metres for region terms) of the flown history + the path to s + the child's samples, and scale_r the rule's
+``robustness_scale`` from the rules file (default ``robustness_scale_m``, 200 m). tanh keeps H
+in (-1, 1) whatever the trace, so c2 weighs the rules against values in [fail_value, goal_value] the same way
+at every step; the mean (rather than the robustness of the conjunction) keeps every rule visible when one of
+them is far from satisfied.
 
 The tree is preallocated arrays (mctx-style): node i is the one created by simulation i (node 0 is the root),
 per node (N,) and per edge (N, A). Two histories that end at one point are different nodes.
@@ -18,7 +21,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Final
 
@@ -58,7 +61,7 @@ class SearchConfig:
 
     simulations: int | None = 200
     budget_s: float | None = None
-    c1: float = 1.0
+    c1: float = 0.5
     c2: float = 1.0
     robustness_scale_m: float = 200.0
     value_scale: float = 1.0
@@ -98,6 +101,53 @@ class SearchConfig:
         return self.max_nodes
 
 
+class RuleTrack:
+    """The prefix summaries of one rule for every node: arrays coef (N, K) and tail (L, N, W) (a
+    ``planner.stl.Summary`` with the node as batch axis) when the formula is incremental and the history long
+    enough, else one Summary object per node."""
+
+    def __init__(self, rule: CompiledRule, history: Array, n_nodes: int) -> None:
+        self.rule = rule
+        root = rule.summarize(history)
+        self.arrays = root.coef is not None
+        self.objects: list[Summary | None] = []
+        if root.coef is not None:
+            self.coef = np.zeros((n_nodes,) + root.coef.shape)
+            self.tail = np.zeros((root.leaves.shape[0], n_nodes) + root.leaves.shape[1:])
+            self.coef[ROOT_INDEX] = root.coef
+            self.tail[:, ROOT_INDEX] = root.leaves
+        else:
+            self.objects = [None] * n_nodes
+            self.objects[ROOT_INDEX] = root
+
+    def _batch(self, idx: NDArray[np.int64]) -> Summary:
+        return Summary(0, self.coef[idx], self.tail[:, idx])
+
+    def extend(self, parents: NDArray[np.int64], idx: NDArray[np.int64], segments: Array) -> None:
+        """Summaries of the new nodes ``idx`` (B,): their parents' followed by ``segments`` (B, T, 6)."""
+        if self.arrays:
+            new = self.rule.compiled.extend(self._batch(parents), self.rule.leaves(segments))
+            assert new.coef is not None
+            self.coef[idx] = new.coef
+            self.tail[:, idx] = new.leaves
+            return
+        for p, i, seg in zip(parents, idx, segments, strict=True):
+            parent = self.objects[int(p)]
+            assert parent is not None
+            self.objects[int(i)] = self.rule.extend(parent, seg)
+
+    def children(self, idx: NDArray[np.int64], kids: Array) -> Array:
+        """(B, A) robustness of each node's trace followed by each child's samples ``kids`` (B, A, T, 6)."""
+        if self.arrays:
+            return self.rule.compiled.children(self._batch(idx), self.rule.leaves(kids))
+        out = np.empty(kids.shape[:2])
+        for b, i in enumerate(idx):
+            summary = self.objects[int(i)]
+            assert summary is not None
+            out[b] = self.rule.children(summary, kids[b])
+        return out
+
+
 @dataclass
 class Tree:
     """The search tree as arrays. N nodes, A actions.
@@ -109,9 +159,7 @@ class Tree:
     UNEXPANDED), child_event (N, A) (event code of the child's samples, airfield.EVENT_NONE when none),
     child_state (N, A, 6); tiebreak (N, A): tiny seeded noise that breaks ties in U; fvisits (N, A): visits as
     floats and base (N, A) = Q + c2 * H + tiebreak, both kept up to date by the backup so that selection is a
-    few vector operations. The rule's prefix summary of the trace ending at each node is either arrays, coef
-    (N, K) and tail (L, N, W) (``planner.stl.Summary`` with the node as batch axis), or, when the formula has no
-    incremental form, one Summary object per node in ``summaries``.
+    few vector operations. ``tracks`` keep, per rule, the prefix summary of the trace ending at each node.
     """
 
     state: Array
@@ -132,9 +180,7 @@ class Tree:
     tiebreak: Array
     fvisits: Array
     base: Array
-    coef: Array | None = None
-    tail: Array | None = None
-    summaries: list[Summary | None] = field(default_factory=list)
+    tracks: list[RuleTrack] = field(default_factory=list)
     size: int = 0
 
     @classmethod
@@ -159,7 +205,6 @@ class Tree:
             tiebreak=np.zeros(na),
             fvisits=np.zeros(na),
             base=np.zeros(na),
-            summaries=[None] * n_nodes,
         )
 
     def q(self, node: int) -> Array:
@@ -208,7 +253,8 @@ class SearchResult:
     """What one decision produced. A = number of primitives.
 
     action: the chosen primitive; visits, q, h, prior, rho (A,) at the root (rho: raw robustness of each root
-    child's trace, metres; nan without rules); simulations run; elapsed_s wall time; tree: the arrays.
+    child's trace under the conjunction of the rules, metres; nan without rules); rho_by_rule: rule name ->
+    (A,) the same per rule; simulations run; elapsed_s wall time; tree: the arrays.
     """
 
     action: int
@@ -217,6 +263,7 @@ class SearchResult:
     h: Array
     prior: Array
     rho: Array
+    rho_by_rule: dict[str, Array]
     simulations: int
     elapsed_s: float
     tree: Tree
@@ -254,18 +301,18 @@ def selection_scores(tree: Tree, node: int, config: SearchConfig) -> Array:
 class Search:
     """One search problem: a scenario with its policy, value, rules and primitive library.
 
-    ``rule`` may be None (no STL term); with ``config.c2 == 0`` the rule is not evaluated inside the search but
-    the root children's robustness is still reported.
+    ``rules`` may be empty (no STL term); with ``config.c2 == 0`` the rules are not evaluated inside the search
+    but the root children's robustness is still reported.
     """
 
     def __init__(self, scenario: airfield.Scenario, policy: Policy, value: ValueFunction,
-                 library: PrimitiveLibrary, rule: CompiledRule | None, config: SearchConfig,
+                 library: PrimitiveLibrary, rules: Sequence[CompiledRule], config: SearchConfig,
                  clock: Callable[[], float] = time.perf_counter) -> None:
         self.scenario = scenario
         self.policy = policy
         self.value_fn = value
         self.library = library
-        self.rule = rule
+        self.rules = tuple(rules)
         self.config = config
         self.clock = clock
         self.goal_code = scenario.goal_index
@@ -275,9 +322,10 @@ class Search:
         return self.config.goal_value if event == self.goal_code else self.config.fail_value
 
     def _expand(self, tree: Tree, idx: NDArray[np.int64], states: Array, histories: Array,
-                summaries: Summary | list[Summary | None] | None, rng: np.random.Generator, use_stl: bool) -> None:
+                rng: np.random.Generator, use_stl: bool) -> Array | None:
         """Fill the nodes ``idx`` (B,) at ``states`` (B, 6): their children's samples and events, the children's
-        robustness (from the nodes' prefix summaries), the prior from ``histories`` (B, T, 6) and the value."""
+        robustness (from the nodes' prefix summaries in ``tree.tracks``), the prior from ``histories``
+        (B, T, 6) and the value. Returns the (R, B, A) robustness per rule when ``use_stl``."""
         cfg = self.config
         kids = self.library.rollout(states)  # (B, A, T, 6)
         events, _ = airfield.first_event(kids)
@@ -285,21 +333,12 @@ class Search:
         tree.child_event[idx] = events
         ends = kids[:, :, -1, :]
         tree.child_state[idx] = ends
-        rule = self.rule
-        if use_stl and rule is not None and summaries is not None:
-            if isinstance(summaries, Summary):
-                assert tree.coef is not None and tree.tail is not None and summaries.coef is not None
-                tree.coef[idx] = summaries.coef
-                tree.tail[:, idx] = summaries.leaves
-                rho = rule.compiled.children(summaries, rule.leaves(kids))
-            else:
-                rho = np.empty(events.shape)
-                for b, (i, summary) in enumerate(zip(idx, summaries, strict=True)):
-                    assert summary is not None
-                    tree.summaries[int(i)] = summary
-                    rho[b] = rule.children(summary, kids[b])
-            tree.rho[idx] = rho
-            tree.h_init[idx] = np.tanh(rho / cfg.robustness_scale_m)
+        by_rule = None
+        if use_stl and tree.tracks:
+            by_rule = np.stack([track.children(idx, kids) for track in tree.tracks])
+            tree.rho[idx] = by_rule.min(axis=0)
+            scales = np.array([r.robustness_scale or cfg.robustness_scale_m for r in self.rules])
+            tree.h_init[idx] = np.tanh(by_rule / scales[:, None, None]).mean(axis=0)
         else:
             tree.rho[idx] = np.nan
         tree.prior[idx] = self.policy.prior(histories, self.scenario, ends=ends)
@@ -309,6 +348,7 @@ class Search:
         if use_stl and cfg.c2 > 0:
             base = base + cfg.c2 * tree.h_init[idx]
         tree.base[idx] = base
+        return by_rule
 
     def _simulate(self, tree: Tree) -> tuple[list[tuple[int, int]], int, int]:
         """Walk down by U from the root to an unexpanded or terminal edge: (path, node, action)."""
@@ -382,20 +422,11 @@ class Search:
         limit = cfg.simulations if cfg.simulations is not None else cfg.max_nodes - 1
         limit = min(limit, cfg.n_nodes - 1)
         tree = Tree.allocate(cfg.n_nodes, self.library.n_actions)
-        rule = self.rule
-        use_stl_inside = cfg.c2 > 0 and rule is not None
-        root_summary = rule.summarize(history) if rule is not None else None
-        arrays = root_summary is not None and root_summary.coef is not None
-        if arrays and root_summary is not None and root_summary.coef is not None:
-            tree.coef = np.zeros((cfg.n_nodes,) + root_summary.coef.shape)
-            tree.tail = np.zeros((root_summary.leaves.shape[0], cfg.n_nodes) + root_summary.leaves.shape[1:])
-            root_batch: Summary | list[Summary | None] | None = Summary(
-                root_summary.length, root_summary.coef[None], root_summary.leaves[:, None])
-        else:
-            root_batch = [root_summary] if root_summary is not None else None
+        use_stl_inside = cfg.c2 > 0 and bool(self.rules)
+        tree.tracks = [RuleTrack(rule, history, cfg.n_nodes) for rule in self.rules]
         # The root's children are always scored, so that a run without the STL term still reports robustness.
-        root_idx = np.array([ROOT_INDEX])
-        self._expand(tree, root_idx, history[-1][None], history[None, -20:], root_batch, rng, rule is not None)
+        root_rho = self._expand(tree, np.array([ROOT_INDEX]), history[-1][None], history[None, -20:], rng,
+                                bool(self.rules))
         if not use_stl_inside:
             tree.h_init[ROOT_INDEX] = 0.0
             tree.base[ROOT_INDEX] = tree.node_value[ROOT_INDEX] + tree.tiebreak[ROOT_INDEX]
@@ -404,15 +435,17 @@ class Search:
         while sims < limit:
             if deadline is not None and sims > 0 and self.clock() >= deadline:
                 break
-            sims += self._batch(tree, min(cfg.batch, limit - sims), rng, use_stl_inside, arrays)
+            sims += self._batch(tree, min(cfg.batch, limit - sims), rng, use_stl_inside)
         elapsed = self.clock() - start
         visits = tree.visits[ROOT_INDEX].copy()
         action = self._act(tree, visits, rng)
+        rho_by_rule = ({r.name: root_rho[k, 0].copy() for k, r in enumerate(self.rules)}
+                       if root_rho is not None else {})
         return SearchResult(action=action, visits=visits, q=tree.q(ROOT_INDEX), h=tree.h(ROOT_INDEX),
                             prior=tree.prior[ROOT_INDEX].copy(), rho=tree.rho[ROOT_INDEX].copy(),
-                            simulations=sims, elapsed_s=elapsed, tree=tree, config=cfg)
+                            rho_by_rule=rho_by_rule, simulations=sims, elapsed_s=elapsed, tree=tree, config=cfg)
 
-    def _batch(self, tree: Tree, k: int, rng: np.random.Generator, use_stl: bool, arrays: bool) -> int:
+    def _batch(self, tree: Tree, k: int, rng: np.random.Generator, use_stl: bool) -> int:
         """Run ``k`` simulations: select k paths (virtual loss in between), expand their new nodes together,
         then back every path up. Returns k."""
         paths: list[tuple[list[tuple[int, int]], int, int]] = []
@@ -436,20 +469,10 @@ class Search:
             tree.action[idx] = actions
             tree.depth[idx] = tree.depth[parents] + 1
             segments = self.library.rollout_each(tree.state[parents], actions)  # (B, T, 6)
-            summaries: Summary | list[Summary | None] | None = None
-            rule = self.rule
-            if use_stl and rule is not None:
-                if arrays:
-                    assert tree.coef is not None and tree.tail is not None
-                    parent_summary = Summary(0, tree.coef[parents], tree.tail[:, parents])
-                    summaries = rule.compiled.extend(parent_summary, rule.leaves(segments))
-                else:
-                    summaries = []
-                    for p, seg in zip(parents, segments, strict=True):
-                        ps = tree.summaries[int(p)]
-                        assert ps is not None
-                        summaries.append(rule.extend(ps, seg))
-            self._expand(tree, idx, tree.child_state[parents, actions], segments, summaries, rng, use_stl)
+            if use_stl:
+                for track in tree.tracks:
+                    track.extend(parents, idx, segments)
+            self._expand(tree, idx, tree.child_state[parents, actions], segments, rng, use_stl)
         for path, node, a in paths:
             event = int(tree.child_event[node, a])
             h_leaf = float(tree.h_init[node, a]) if use_stl else 0.0

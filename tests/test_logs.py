@@ -51,7 +51,7 @@ class FakeClock:
 def logs_planner() -> tuple[PrimitiveLibrary, ScenarioRules, Search]:
     library = build_library()
     rules = load_rules().compile_scenario(SCENARIO)
-    search = Search(SCENARIO, make_policy("heuristic", library), ProgressValue(), library, rules.combined,
+    search = Search(SCENARIO, make_policy("heuristic", library), ProgressValue(), library, rules.rules,
                     SearchConfig(simulations=24, batch=4))
     return library, rules, search
 
@@ -229,7 +229,7 @@ def test_metadata_round_trip(logs_flight: tuple[bytes, Written, list[tuple[int, 
     log = read_flight(io.BytesIO(logs_flight[0]))
     cfg = log.config
     assert cfg["scenario"] == "W->R26" and cfg["seed"] == "7"
-    assert cfg["search.simulations"] == "24" and cfg["search.budget_s"] == "null" and cfg["search.c1"] == "1.0"
+    assert cfg["search.simulations"] == "24" and cfg["search.budget_s"] == "null" and cfg["search.c1"] == "0.5"
     assert set(log.metadata) == {"config"}
     assert all(isinstance(v, str) for v in cfg.values())
     flat = t.flatten_metadata({"a": {"b": {"c": True}}, "l": (1, np.int64(2)), "x": np.nan, "s": "text"})

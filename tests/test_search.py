@@ -37,7 +37,7 @@ def _state(x: float, y: float, alt: float, course_deg: float, v: float = 36.0) -
 def _landing_search(config: SearchConfig, policy: object | None = None) -> Search:
     sc = airfield.Scenario("SW", "R26")
     rules = load_rules().compile_scenario(sc)
-    return Search(sc, policy or HeuristicPolicy(LIB), ProgressValue(), LIB, rules.combined, config)  # type: ignore[arg-type]
+    return Search(sc, policy or HeuristicPolicy(LIB), ProgressValue(), LIB, rules.rules, config)  # type: ignore[arg-type]
 
 
 def test_same_seed_same_tree_and_different_seed_differs() -> None:
@@ -103,13 +103,13 @@ def test_the_stl_term_steers_toward_satisfying_children() -> None:
     """Uniform prior and a constant value: only the rule 'always(y > 0)' separates left from right turns."""
     rs = parse_rules("[rules.north]\napplies_to = 'all'\nformula = 'always(y > 0)'\n", "north.toml")
     sc = airfield.Scenario("SW", "R26")
-    rule = rs.compile_scenario(sc).combined
+    rules = rs.compile_scenario(sc).rules
     state = _state(-3000.0, 30.0, airfield.PATTERN_ALTITUDE_M_MSL, 0.0)
     left = np.array([LIB.heading_change_rad[a] > 0 for a in range(LIB.n_actions)])
     right = np.array([LIB.heading_change_rad[a] < 0 for a in range(LIB.n_actions)])
     shares = {}
     for c2 in (0.0, 1.0):
-        s = Search(sc, UniformPolicy(LIB), ConstantValue(), LIB, rule, SearchConfig(simulations=600, c2=c2))
+        s = Search(sc, UniformPolicy(LIB), ConstantValue(), LIB, rules, SearchConfig(simulations=600, c2=c2))
         res = s.run(state[None, :], seed=1)
         shares[c2] = res.visits[left].sum() / max(res.visits[right].sum(), 1)
         assert np.all(res.rho[left] > 0) and np.all(res.rho[right] < 0)  # reported with and without c2
@@ -143,8 +143,8 @@ def test_snapshot_is_plain_data_and_consistent() -> None:
 
 def _golden_run() -> dict[str, object]:
     sc = airfield.Scenario("SW", "R26")
-    rule = load_rules().compile_scenario(sc).combined
-    s = Search(sc, UniformPolicy(LIB), ConstantValue(), LIB, rule, SearchConfig(simulations=25, batch=1))
+    rules = load_rules().compile_scenario(sc).rules
+    s = Search(sc, UniformPolicy(LIB), ConstantValue(), LIB, rules, SearchConfig(simulations=25, batch=1))
     res = s.run(airfield.start_state("SW")[None, :], seed=0)
     snap = res.snapshot().to_dict()
     return {"action": res.action, "parent": snap["parent"], "action_into": snap["action"],
