@@ -122,7 +122,8 @@ def run_bench(quick: bool = False, progress: Callable[[str], None] | None = None
     sims = 500 if quick else 2000
     repeats = 1 if quick else 3
     say(f"search speed: {sims} simulations x {repeats}, landing {BENCH_SCENARIO}, STL term on")
-    by_policy = {name: search_rate(None, history, sims, repeats, name) for name in ("heuristic", "uniform")}
+    by_policy = {name: search_rate(None, history, sims, repeats, name)
+                 for name in ("heuristic", "uniform", "bc", "goalgail")}
     say("scoring 30 children: compiled evaluator vs rtamt")
     out: dict[str, object] = {
         "scenario": str(BENCH_SCENARIO),

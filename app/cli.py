@@ -15,6 +15,7 @@ import sys
 from collections.abc import Sequence
 from typing import Any
 
+from app.setup import DEFAULT_SIMULATIONS
 from planner.errors import ConfigError, FlightError, LinkError
 
 log = logging.getLogger("app")
@@ -104,7 +105,8 @@ def build_parser() -> argparse.ArgumentParser:
     fly.add_argument("--goal", help="goal: R08 R26 (landing) or N ... NW (departure sector); default R26")
     _add_planner_options(fly)
     budget = fly.add_mutually_exclusive_group()
-    budget.add_argument("--simulations", type=_positive_int, help="simulations per decision (default 200)")
+    budget.add_argument("--simulations", type=_positive_int,
+                        help=f"simulations per decision (default {DEFAULT_SIMULATIONS})")
     budget.add_argument("--budget", type=_positive_float, metavar="SECONDS",
                         help="wall-clock planning budget per decision instead of a simulation count")
     fly.add_argument("--speedup", type=_positive_float, default=1.0, help="simulation speed-up (default 1)")
@@ -117,7 +119,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--episodes", type=_positive_int, default=10, help="episodes per cell and mode (default 10)")
     ev.add_argument("--cells", help="comma-separated scenarios (W->R26,R08->N) or landing, takeoff, all")
     ev.add_argument("--workers", type=_positive_int, default=2, help="parallel processes (default 2)")
-    ev.add_argument("--simulations", type=_positive_int, default=200, help="simulations per decision")
+    ev.add_argument("--simulations", type=_positive_int, default=DEFAULT_SIMULATIONS,
+                    help=f"simulations per decision (default {DEFAULT_SIMULATIONS})")
     ev.add_argument("--max-steps", type=_positive_int, default=30, help="decisions per episode (default 30)")
     ev.add_argument("--stl", choices=("both", "on", "off"), default="both",
                     help="run with the STL term, without it, or both (default)")
@@ -129,6 +132,35 @@ def build_parser() -> argparse.ArgumentParser:
     bench = sub.add_parser("bench", help="search and STL speed on this machine")
     bench.add_argument("--quick", action="store_true", help="fewer repetitions (for a smoke test)")
     bench.add_argument("--json", action="store_true", help="print one JSON object as the last line")
+
+    rp = sub.add_parser("replay", help="summarise, plot or re-stream a recorded flight (MCAP)")
+    rp.add_argument("file", metavar="FILE", help="the flight's MCAP file (a cut-short file is recovered)")
+    rp.add_argument("--steps", action="store_true", help="print a per-decision timeline")
+    rp.add_argument("--plot", metavar="PNG", help="write a plot: path, regions, runway, a tree, robustness")
+    rp.add_argument("--decision", type=_positive_int, metavar="K",
+                    help="decision whose tree --plot draws (1 = first, as fly numbers them; default the middle)")
+    rp.add_argument("--gcs", metavar="URL",
+                    help="re-stream the flight to a ground station, e.g. udpout:127.0.0.1:14550")
+    rp.add_argument("--speed", type=_positive_float, default=1.0, metavar="K",
+                    help="re-streaming speed, K times real time (default 1)")
+    rp.add_argument("--json", action="store_true", help="print one JSON object as the last line")
+
+    tr = sub.add_parser("train", help="train a learned policy (bc or goalgail) on demonstrations")
+    tr.add_argument("--algo", choices=("bc", "goalgail"), required=True, help="behaviour cloning or GoalGAIL")
+    tr.add_argument("--data", metavar="DIR",
+                    help="TrajAir scenes (its train/ subtree if it has one); default: the embedded set")
+    tr.add_argument("--out", metavar="PATH", help="checkpoint to write (default runs/<algo>.pt)")
+    tr.add_argument("--epochs", type=_positive_int, help="training epochs (default 30)")
+    tr.add_argument("--seed", type=_nonneg_int, default=0, help="random seed (default 0)")
+    tr.add_argument("--json", action="store_true", help="print one JSON object as the last line")
+
+    dm = sub.add_parser("demos", help="demonstration sets: generate synthetic KBTP traffic in TrajAir format")
+    dsub = dm.add_subparsers(dest="demos_command", required=True, metavar="SUBCOMMAND")
+    gen = dsub.add_parser("generate", help="fly the stochastic pilot model and write TrajAir scenes")
+    gen.add_argument("--out", required=True, metavar="DIR", help="directory to write (processed_data/, manifest)")
+    gen.add_argument("--days", type=_positive_int, help="days of traffic (default: the embedded set's)")
+    gen.add_argument("--seed", type=_nonneg_int, help="random seed (default: the embedded set's)")
+    gen.add_argument("--json", action="store_true", help="print one JSON object as the last line")
 
     rules = sub.add_parser("rules", help="check rules files and evaluate rules on traces")
     rsub = rules.add_subparsers(dest="rules_command", required=True, metavar="SUBCOMMAND")
@@ -262,7 +294,26 @@ def cmd_fly(args: argparse.Namespace) -> int:
     return fly(args)
 
 
-COMMANDS = {"fly": cmd_fly, "evaluate": cmd_evaluate, "bench": cmd_bench}
+def cmd_replay(args: argparse.Namespace) -> int:
+    from app.replay import replay
+
+    return replay(args)
+
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from app.train_cmd import run_train
+
+    return run_train(args)
+
+def cmd_demos(args: argparse.Namespace) -> int:
+    from app.demos_cmd import run_demos
+
+    return run_demos(args)
+
+
+COMMANDS = {"fly": cmd_fly, "evaluate": cmd_evaluate, "bench": cmd_bench, "replay": cmd_replay, "train": cmd_train,
+            "demos": cmd_demos}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

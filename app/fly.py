@@ -6,13 +6,15 @@ import argparse
 import dataclasses
 import math
 import sys
+from contextlib import ExitStack
 from datetime import datetime
 from pathlib import Path
 from typing import Any
 
+from app.gcs import GroundStation, check_url
 from app.link import Link
 from app.loop import FlightLoop, FlightOutcome
-from app.setup import build_setup, scenario_from
+from app.setup import DEFAULT_SIMULATIONS, build_setup, scenario_from
 from app.simproc import SimulatorProcess
 from logs.recorder import Recorder, default_log_path
 from planner.errors import LinkError
@@ -29,6 +31,8 @@ def describe(out: FlightOutcome) -> str:
         head = f"did not reach {goal} within {out.steps} decisions ({out.sim_time_s:.0f} s)"
     elif out.result == "wrong_goal":
         head = f"left toward {out.event} instead of {goal} after {out.steps} decisions"
+    elif out.result == "taken_over":
+        head = f"the planner stopped commanding after {out.steps} decisions ({out.message})"
     elif out.result == "link_lost":
         head = f"lost the link to the vehicle after {out.steps} decisions ({out.message})"
     else:
@@ -57,12 +61,10 @@ def fly(args: argparse.Namespace) -> int:
     from app.cli import EXIT_LINK, EXIT_NOT_REACHED, EXIT_OK, print_json
 
     if args.gcs:
-        from planner.errors import ConfigError
-
-        raise ConfigError("--gcs is not available yet in this version")
+        check_url(args.gcs)  # a bad --gcs URL is a usage error, found before anything starts
     scenario = scenario_from(args.start, args.goal)
-    setup = build_setup(scenario, args.policy, args.rules, not args.no_stl,
-                        simulations=args.simulations if args.simulations or args.budget else 200,
+    simulations = None if args.budget else (args.simulations or DEFAULT_SIMULATIONS)
+    setup = build_setup(scenario, args.policy, args.rules, not args.no_stl, simulations=simulations,
                         budget_s=args.budget)
     out_stream = sys.stderr if args.json else sys.stdout
 
@@ -80,8 +82,13 @@ def fly(args: argparse.Namespace) -> int:
             say(f"starting the {args.sim} simulator (speed-up {args.speedup:g})")
             url = sim.start()
             say(f"simulator pid {sim.pid} serving {url}")
-        with Link.open(url, timeout_s=CONNECT_TIMEOUT_S) as link, Recorder(log_path) as rec:
+        with Link.open(url, timeout_s=CONNECT_TIMEOUT_S) as link, Recorder(log_path) as rec, ExitStack() as stack:
             link.wait_heartbeat(timeout_s=CONNECT_TIMEOUT_S)
+            station = None
+            if args.gcs:
+                station = stack.enter_context(GroundStation.open(
+                    args.gcs, link, setup.library.names, rules=[r.name for r in setup.rules.rules]))
+                say(f"ground station {args.gcs}: forwarding the vehicle, with the plan as a mission")
             rec.config({
                 "scenario": str(scenario), "sim": "connect" if args.connect else args.sim, "url": url,
                 "policy": setup.policy.name, "value": setup.value.name, "rules": setup.ruleset.source,
@@ -89,9 +96,13 @@ def fly(args: argparse.Namespace) -> int:
                 "speedup": args.speedup, "max_steps": args.max_steps,
                 "search": dataclasses.asdict(setup.config), "primitives": setup.library.variant,
             })
+            rec.enable_foxglove(setup.ruleset.regions, [r.text for r in setup.rules.rules])
             say(f"flying {scenario}: policy {setup.policy.name}, "
                 f"{'with' if setup.config.c2 > 0 else 'without'} the STL term, log {log_path}")
-            loop = FlightLoop(link, setup, seed=args.seed, max_steps=args.max_steps, recorder=rec, say=say)
+            loop = FlightLoop(link, setup, seed=args.seed, max_steps=args.max_steps, recorder=rec, say=say,
+                              observers=[station] if station is not None else [])
+            if station is not None:
+                station.bind(loop.request_stop)
             outcome = loop.run()
     except LinkError as exc:
         if args.json:

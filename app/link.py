@@ -844,7 +844,8 @@ class Link:
             )
 
     def _run(self) -> None:
-        next_heartbeat = time.monotonic()
+        # With heartbeat_hz = 0 (a link that serves a ground station) no heartbeat is ever sent.
+        next_heartbeat = time.monotonic() if math.isfinite(self._heartbeat_period_s) else math.inf
         try:
             while not self._stop.is_set():
                 now = time.monotonic()

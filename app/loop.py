@@ -18,8 +18,9 @@ from __future__ import annotations
 
 import logging
 import math
+import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -44,6 +45,8 @@ Array = NDArray[np.float64]
 
 #: Telemetry rate asked of the vehicle (simulation time), so that a boundary is seen within 0.1 s.
 STREAM_RATE_HZ = 10.0
+#: Result when someone else (a ground station) switched the vehicle out of GUIDED.
+RESULT_TAKEN_OVER = "taken_over"
 #: Wall-time limits.
 HEARTBEAT_TIMEOUT_S = 10.0
 MODE_TIMEOUT_S = 5.0
@@ -57,6 +60,15 @@ class RecorderLike(Protocol):
     def robustness(self, message: Any) -> None: ...
     def command(self, message: Any) -> None: ...
     def event(self, message: Any) -> None: ...
+
+
+class FlightObserver(Protocol):
+    """Something that watches the flight (e.g. a ground-station link): told of every decision and event."""
+
+    def on_decision(self, step: int, boundary_s: float, result: SearchResult, predicted: Array,
+                    flown_robustness: dict[str, float]) -> None: ...
+
+    def on_event(self, kind: str, message: str) -> None: ...
 
 
 class _NoRecorder:
@@ -126,8 +138,15 @@ class FlightLoop:
 
     def __init__(self, link: Link, setup: PlannerSetup, seed: int, max_steps: int,
                  recorder: RecorderLike | None = None, say: Callable[[str], None] = lambda _m: None,
-                 wall_clock: Callable[[], float] = time.time) -> None:
+                 wall_clock: Callable[[], float] = time.time,
+                 observers: Sequence[FlightObserver] = ()) -> None:
         self.link = link
+        self.observers = list(observers)
+        self._stop_reason = ""
+        self._stop_lock = threading.Lock()
+        self._guided_seen = False
+        self.steps = 0
+        self.late = 0
         self.setup = setup
         self.rec: RecorderLike = recorder or _NoRecorder()
         self.say = say
@@ -141,12 +160,32 @@ class FlightLoop:
         self.latest: VehicleState | None = None
         self.event_code = airfield.EVENT_NONE
 
+    def request_stop(self, reason: str) -> None:
+        """Stop commanding (thread-safe): e.g. a ground station took control. The loop ends at once with
+        result ``taken_over`` and sends nothing more."""
+        with self._stop_lock:
+            if not self._stop_reason:
+                self._stop_reason = reason
+
+    @property
+    def stopped(self) -> bool:
+        return bool(self._stop_reason)
+
+    def _event(self, sim_time_s: float, kind: str, message: str, detail: dict[str, Any] | None = None) -> None:
+        self.rec.event(topics.event_message(sim_time_s, kind, message, detail))
+        for obs in self.observers:
+            obs.on_event(kind, message)
+
     # -- telemetry ------------------------------------------------------------------------------------------
     def _ingest(self, states: list[VehicleState]) -> None:
         """Record every telemetry sample; keep the 1 Hz history; judge events on the flown samples."""
         for s in states:
             self.rec.state(state_record(s))
             self.latest = s
+            if s.mode == "GUIDED":
+                self._guided_seen = True
+            elif self._guided_seen and not self.stopped:
+                self.request_stop(f"the vehicle left GUIDED for {s.mode}")
             if self.event_code != airfield.EVENT_NONE:
                 continue
             while s.sim_time_s >= self.t0 + len(self.samples) - 1e-9:
@@ -159,7 +198,7 @@ class FlightLoop:
 
     def _wait_until(self, sim_time_s: float) -> bool:
         """Ingest telemetry until it reaches ``sim_time_s``; False if an event ended the flight first."""
-        while self.event_code == airfield.EVENT_NONE:
+        while self.event_code == airfield.EVENT_NONE and not self.stopped:
             if self.latest is not None and self.latest.sim_time_s >= sim_time_s:
                 return True
             after = self.latest.sim_time_s if self.latest is not None else -math.inf
@@ -190,10 +229,10 @@ class FlightLoop:
 
     # -- decisions ------------------------------------------------------------------------------------------
     def _plan(self, history: Array) -> SearchResult:
-        return self.search.run(history, seed=int(self.rng.integers(2**63)))
+        return self.search.run(history, seed=int(self.rng.integers(2**63)), stop=lambda: self.stopped)
 
     def _record_decision(self, step: int, boundary_s: float, res: SearchResult, start: Array,
-                         predicted: Array, flown: Array) -> None:
+                         predicted: Array, flown: Array) -> dict[str, float]:
         lib = self.setup.library
         self.rec.tree(topics.tree_message(step, boundary_s, res.snapshot()))
         kids = lib.rollout(start)
@@ -204,59 +243,74 @@ class FlightLoop:
         flown_rho = judge(self.setup.rules, flown) if flown.shape[0] else {}
         self.rec.robustness(topics.robustness_message(step, boundary_s, flown_rho, children))
         self.rec.decision(topics.decision_message(step, boundary_s, res, lib.names[res.action], start, predicted))
+        return flown_rho
 
     def _history(self, upto_s: float) -> Array:
         n = int(math.floor(upto_s - self.t0 + 1e-9)) + 1
         return np.array(self.samples[: max(1, min(n, len(self.samples)))])
 
     # -- the flight -----------------------------------------------------------------------------------------
-    def run(self) -> FlightOutcome:
+    def _fly(self) -> None:
+        """Fly until an event, a stop request or the last step; counts decisions in ``self.steps`` and
+        boundaries sent more than 0.5 s late in ``self.late``."""
         sc = self.setup.scenario
         lib = self.setup.library
         link = self.link
-        steps = 0
-        late = 0
+        link.request_streams(STREAM_RATE_HZ)
+        if self.stopped:  # a ground station took control before the flight began
+            return
+        res_mode = link.set_mode("GUIDED", timeout_s=MODE_TIMEOUT_S)
+        if not res_mode.ok:
+            raise LinkError(f"the vehicle refused GUIDED mode ({res_mode.result})")
+        first = link.wait_state(timeout_s=STATE_TIMEOUT_S)
+        link.drain_states()
+        self.t0 = first.sim_time_s
+        self._ingest([first])
+        self._event(self.t0, topics.EVENT_START, f"flying {sc}",
+                    {"scenario": str(sc), "start": sc.start, "goal": sc.goal})
+        # Decision 0 is made on the spot; every later one while the previous primitive flies.
+        res = self._plan(np.array(self.samples))
+        # The vehicle flew on while decision 0 was planned: take in that telemetry, so that boundary 0 and
+        # the setpoint's stamp are the moment it is really sent (not the first sample's time).
+        self._ingest(link.drain_states())
+        boundary0 = self.latest.sim_time_s if self.latest is not None else self.t0
+        for step in range(self.max_steps):
+            boundary = boundary0 + DURATION_S * step
+            if (step > 0 and not self._wait_until(boundary)) or self.stopped:
+                return
+            sent_at, _ = self._send(res.action)
+            if sent_at - boundary > 0.5:
+                self.late += 1
+            self.steps = step + 1
+            assert self.latest is not None
+            start = state_vector(self.latest)
+            predicted = lib.rollout_one(start, res.action)
+            flown = self._history(sent_at)
+            flown_rho = self._record_decision(step, boundary, res, start, predicted, flown)
+            for obs in self.observers:
+                obs.on_decision(step, boundary, res, predicted, flown_rho)
+            self.say(f"  step {step + 1:2d}  t={boundary - self.t0:6.0f} s  {lib.names[res.action]:<18} "
+                     f"visits {int(res.visits[res.action]):4d}/{res.simulations}  {res.elapsed_s * 1000:6.0f} ms  "
+                     f"child robustness {res.rho[res.action]:8.1f} m")
+            if step + 1 < self.max_steps:
+                res = self._plan(np.concatenate([flown, predicted], axis=0))
+        self._wait_until(boundary0 + DURATION_S * self.max_steps)
+
+    def run(self) -> FlightOutcome:
+        sc = self.setup.scenario
         try:
-            link.request_streams(STREAM_RATE_HZ)
-            res_mode = link.set_mode("GUIDED", timeout_s=MODE_TIMEOUT_S)
-            if not res_mode.ok:
-                raise LinkError(f"the vehicle refused GUIDED mode ({res_mode.result})")
-            first = link.wait_state(timeout_s=STATE_TIMEOUT_S)
-            link.drain_states()
-            self.t0 = first.sim_time_s
-            self._ingest([first])
-            self.rec.event(topics.event_message(self.t0, topics.EVENT_START, f"flying {sc}",
-                                                {"scenario": str(sc), "start": sc.start, "goal": sc.goal}))
-            # Decision 0 is made on the spot; every later one while the previous primitive flies.
-            res = self._plan(np.array(self.samples))
-            boundary0 = self.latest.sim_time_s if self.latest is not None else self.t0
-            for step in range(self.max_steps):
-                boundary = boundary0 + DURATION_S * step
-                if step > 0 and not self._wait_until(boundary):
-                    break
-                sent_at, _ = self._send(res.action)
-                if sent_at - boundary > 0.5:
-                    late += 1
-                steps = step + 1
-                assert self.latest is not None
-                start = state_vector(self.latest)
-                predicted = lib.rollout_one(start, res.action)
-                flown = self._history(sent_at)
-                self._record_decision(step, boundary, res, start, predicted, flown)
-                r = res
-                self.say(f"  step {step + 1:2d}  t={boundary - self.t0:6.0f} s  {lib.names[r.action]:<18} "
-                         f"visits {int(r.visits[r.action]):4d}/{r.simulations}  {r.elapsed_s * 1000:6.0f} ms  "
-                         f"child robustness {r.rho[r.action]:8.1f} m")
-                if step + 1 < self.max_steps:
-                    res = self._plan(np.concatenate([flown, predicted], axis=0))
-            else:
-                self._wait_until(boundary0 + DURATION_S * self.max_steps)
+            self._fly()
+            message = ""
             if self.event_code != airfield.EVENT_NONE:
                 result = result_of_event(self.event_code, sc.goal_index)
                 event = airfield.event_name(self.event_code)
+            elif self.stopped:
+                result, event, message = RESULT_TAKEN_OVER, "none", self._stop_reason
+                self.say(f"  planner stopped: {self._stop_reason}")
+                t_now = self.latest.sim_time_s if self.latest is not None else 0.0
+                self._event(t_now, topics.EVENT_MODE_CHANGE, self._stop_reason)
             else:
                 result, event = RESULT_TIMEOUT, "none"
-            message = ""
         except LinkError as exc:
             result, event, message = RESULT_LINK_LOST, "none", str(exc)
         trace = np.array(self.samples) if self.samples else np.zeros((0, STATE_DIM))
@@ -264,14 +318,14 @@ class FlightLoop:
             code, idx = airfield.first_event(trace[1:])
             if int(idx) >= 0:
                 trace = trace[: int(idx) + 2]
-        outcome = FlightOutcome(sc, result, event, steps, trace, judge(self.setup.rules, trace) if trace.size
-                                else {}, message, late)
+        outcome = FlightOutcome(sc, result, event, self.steps, trace, judge(self.setup.rules, trace) if trace.size
+                                else {}, message, self.late)
         t_end = self.latest.sim_time_s if self.latest is not None else 0.0
         if result == "goal":
-            self.rec.event(topics.event_message(t_end, topics.EVENT_GOAL, f"reached {sc.goal}"))
+            self._event(t_end, topics.EVENT_GOAL, f"reached {sc.goal}")
         if result == RESULT_LINK_LOST:
-            self.rec.event(topics.event_message(t_end, topics.EVENT_LINK_LOST, message))
-        self.rec.event(topics.event_message(t_end, topics.EVENT_END, f"flight ended: {result}", {
-            "result": result, "event": event, "steps": steps, "robustness": outcome.robustness,
-            "satisfied": outcome.satisfied, "late_boundaries": late}))
+            self._event(t_end, topics.EVENT_LINK_LOST, message)
+        self._event(t_end, topics.EVENT_END, f"flight ended: {result}", {
+            "result": result, "event": event, "steps": self.steps, "robustness": outcome.robustness,
+            "satisfied": outcome.satisfied, "late_boundaries": self.late})
         return outcome

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -14,7 +15,7 @@ from planner.search import SearchConfig
 
 POLICY_NAMES = ("bc", "goalgail", "heuristic", "uniform")
 DEFAULT_POLICY = "heuristic"
-DEFAULT_SIMULATIONS = 200
+DEFAULT_SIMULATIONS = 500
 
 
 @dataclass(frozen=True)
@@ -30,14 +31,48 @@ class PlannerSetup:
     config: SearchConfig
 
 
+#: Threads torch may use for a learned prior: its batches are small (<= 8 histories), where more threads only
+#: add overhead, and evaluate runs several processes on a shared machine.
+LEARNED_POLICY_THREADS = 1
+
+
 def load_policy(spec: str, library: PrimitiveLibrary) -> Policy:
-    """A policy by name (heuristic, uniform; bc, goalgail once trained weights ship) or a checkpoint path."""
+    """A policy by name (heuristic, uniform, or bc / goalgail with the default weights shipped in
+    ``planner/data``) or the path of a checkpoint written by ``python -m app train``."""
     if spec in ("heuristic", "uniform"):
         return make_policy(spec, library)
-    if spec in ("bc", "goalgail") or Path(spec).suffix == ".pt":
-        raise ConfigError(f"policy {spec!r}: learned policies are not available in this version; "
-                          "use --policy heuristic or --policy uniform")
+    if spec in ("bc", "goalgail") or Path(spec).suffix == ".pt" or Path(spec).is_file():
+        import torch
+
+        from planner.learned import load_policy as load_learned
+
+        torch.set_num_threads(LEARNED_POLICY_THREADS)
+        return load_learned(spec, library)
     raise ConfigError(f"unknown policy {spec!r}; choose one of {', '.join(POLICY_NAMES)} or a checkpoint path")
+
+
+VALUE_NAMES = ("progress", "costmap")
+#: The leaf value: "progress" (the geometric guide's goal progress) or "costmap" (visit frequency of the embedded
+#: demonstrations, DESIGN section 8; built on first use into the cache directory).
+DEFAULT_VALUE = "progress"
+
+
+def cache_dir() -> Path:
+    """Where the embedded demonstration set and its cost map are generated on first use:
+    $XDG_CACHE_HOME/follow-the-rules, else ~/.cache/follow-the-rules."""
+    base = os.environ.get("XDG_CACHE_HOME")
+    return (Path(base) if base else Path.home() / ".cache") / "follow-the-rules"
+
+
+def load_value(name: str) -> ValueFunction:
+    """The leaf value function by name (VALUE_NAMES)."""
+    if name == "progress":
+        return ProgressValue()
+    if name == "costmap":
+        from planner.costmap import default_costmap
+
+        return default_costmap(cache_dir())
+    raise ConfigError(f"unknown value function {name!r}; choose one of {', '.join(VALUE_NAMES)}")
 
 
 def scenario_from(start: str | None, goal: str | None) -> airfield.Scenario:
@@ -48,10 +83,11 @@ def scenario_from(start: str | None, goal: str | None) -> airfield.Scenario:
 
 def build_setup(scenario: airfield.Scenario, policy: str = DEFAULT_POLICY, rules_path: str | None = None,
                 stl: bool = True, simulations: int | None = DEFAULT_SIMULATIONS, budget_s: float | None = None,
-                temperature: float = 1.0, c1: float = 0.5, c2: float = 1.0) -> PlannerSetup:
+                temperature: float = 1.0, c1: float = 0.5, c2: float = 1.0,
+                value: str = DEFAULT_VALUE) -> PlannerSetup:
     library = build_library()
     ruleset = load_rules(rules_path)
     rules = ruleset.compile_scenario(scenario)
     config = SearchConfig(simulations=simulations, budget_s=budget_s, c1=c1, c2=c2 if stl else 0.0,
                           temperature=temperature)
-    return PlannerSetup(scenario, library, load_policy(policy, library), ProgressValue(), ruleset, rules, config)
+    return PlannerSetup(scenario, library, load_policy(policy, library), load_value(value), ruleset, rules, config)

@@ -9,6 +9,13 @@ Crash safety: messages collect in an in-memory chunk; ``flush`` writes the chunk
 ``decision``, ``event`` and ``metadata`` flush by themselves, so a killed process loses at most what was
 recorded since the last decision. Record a decision's tree and robustness before its decision message and
 one flush covers all three. ``logs.reader.read_flight`` recovers a file that never got its summary.
+
+Foxglove views (``logs.topics.FOXGLOVE_TOPICS``, protobuf): ``enable_foxglove(regions, formulas)`` registers
+their channels and draws the rule regions and the runway (``/scene/regions``) and the frame transform (``/tf``);
+from then on ``state`` also writes a foxglove.LocationFix (``/map/position``), ``tree`` a foxglove.SceneUpdate
+(``/scene/tree``) and ``event`` a foxglove.Log (``/flight/log``), each at the log time of its JSON message.
+The regions and the transform are static: they take the log time of the first message recorded after the call
+(the flight's start, whatever the vehicle's clock reads then), or of the last one before it.
 """
 
 from __future__ import annotations
@@ -17,7 +24,7 @@ import dataclasses
 import json
 import os
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from datetime import datetime
 from pathlib import Path
 from types import TracebackType
@@ -26,6 +33,7 @@ from typing import IO, Any, Protocol
 import numpy as np
 from mcap.writer import CompressionType, Writer
 
+from logs import foxglove as fg
 from logs import topics as t
 
 #: Chunks are written when they pass this size even without a flush (bytes, uncompressed).
@@ -100,6 +108,10 @@ class Recorder:
         self._channels: dict[str, int] = {}
         self._sequence: dict[str, int] = {}
         self._closed = False
+        self._foxglove = False
+        #: Static Foxglove messages waiting for the flight's first log time: (topic, builder of log time s).
+        self._pending: list[tuple[str, Callable[[float], Any]]] = []
+        self._last_log_ns: int | None = None
 
     # -- lifecycle ------------------------------------------------------------------------------------------
     def start(self) -> Recorder:
@@ -126,6 +138,7 @@ class Recorder:
         self._closed = True
         try:
             if self._writer is not None:
+                self._emit_pending(self._last_log_ns or 0)
                 self._writer.finish()
                 assert self._stream is not None
                 self._stream.flush()
@@ -146,8 +159,13 @@ class Recorder:
 
     @property
     def counts(self) -> dict[str, int]:
-        """Messages recorded so far, per topic."""
+        """Messages recorded so far, per topic (the Foxglove topics once enabled)."""
         return dict(self._sequence)
+
+    @property
+    def foxglove(self) -> bool:
+        """True once ``enable_foxglove`` was called."""
+        return self._foxglove
 
     def flush(self) -> None:
         """Write everything recorded so far to the output and flush it (no fsync)."""
@@ -164,18 +182,64 @@ class Recorder:
     def write(self, topic: str, message: Any) -> None:
         """Record ``message`` (mapping or dataclass with ``sim_time_s``) on ``topic`` (a name in logs.topics)."""
         writer = self._live()
-        channel = self._channels.get(topic)
+        channel = self._channels.get(topic) if topic in t.TOPICS_BY_NAME else None
         if channel is None:
-            raise ValueError(f"unknown topic {topic!r}; topics: {', '.join(self._channels)}")
+            raise ValueError(f"unknown topic {topic!r}; topics: {', '.join(t.TOPICS_BY_NAME)}")
         log_time = t.sim_time_ns(_sim_time_of(message))
-        sequence = self._sequence[topic]
-        writer.add_message(channel, log_time=log_time, data=encode_json(message),
-                           publish_time=self._wall_clock_ns(), sequence=sequence)
-        self._sequence[topic] = sequence + 1
+        self._emit_pending(log_time)
+        self._add(writer, topic, channel, log_time, encode_json(message))
 
+    def _add(self, writer: Writer, topic: str, channel: int, log_time: int, data: bytes) -> None:
+        sequence = self._sequence[topic]
+        writer.add_message(channel, log_time=log_time, data=data, publish_time=self._wall_clock_ns(),
+                           sequence=sequence)
+        self._sequence[topic] = sequence + 1
+        self._last_log_ns = log_time
+
+    def _write_proto(self, topic: str, message: Any, log_time: int) -> None:
+        """Add a protobuf ``message`` on the Foxglove ``topic`` at ``log_time`` (ns)."""
+        assert self._writer is not None
+        self._add(self._writer, topic, self._channels[topic], log_time, message.SerializeToString())
+
+    def _emit_pending(self, log_time: int) -> None:
+        while self._pending:
+            topic, build = self._pending.pop(0)
+            self._write_proto(topic, build(log_time / 1e9), log_time)
+
+    # -- Foxglove views -------------------------------------------------------------------------------------
+    def enable_foxglove(self, regions: Mapping[str, fg.RegionLike] | Iterable[fg.RegionLike],
+                        formulas: Iterable[str] = ()) -> None:
+        """Turn on the Foxglove views (see the module doc) and draw ``regions`` (``RuleSet.regions``: boxes in
+        the runway frame) with the runway; regions named in ``formulas`` (the flight's rules' texts) are
+        coloured, the others faint. Once per recorder; RuntimeError on a second call."""
+        writer = self._live()
+        if self._foxglove:
+            raise RuntimeError("the Foxglove views are already enabled")
+        items = list(regions.values()) if isinstance(regions, Mapping) else list(regions)
+        active = fg.regions_named_in([r.name for r in items], formulas)
+        schemas: dict[str, int] = {}
+        for topic in t.FOXGLOVE_TOPICS:
+            if topic.schema_name not in schemas:
+                schemas[topic.schema_name] = writer.register_schema(topic.schema_name, topic.schema_encoding,
+                                                                    topic.schema_data)
+            self._channels[topic.name] = writer.register_channel(topic.name, topic.message_encoding,
+                                                                 schemas[topic.schema_name])
+            self._sequence[topic.name] = 0
+        self._foxglove = True
+        self._pending.append((t.FOXGLOVE_TRANSFORM.name, fg.map_transform))
+        self._pending.append((t.SCENE_REGIONS.name, lambda s: fg.regions_update(items, active, s)))
+        if self._last_log_ns is not None:
+            self._emit_pending(self._last_log_ns)
+
+    # -- the topics -----------------------------------------------------------------------------------------
     def state(self, message: Any) -> None:
-        """/vehicle/state (``topics.state_message``)."""
+        """/vehicle/state (``topics.state_message``); with the Foxglove views, /map/position too when the sample
+        has a latitude and longitude."""
         self.write(t.VEHICLE_STATE.name, message)
+        if self._foxglove:
+            fix = fg.location_fix(message)
+            if fix is not None:
+                self._write_proto(t.MAP_POSITION.name, fix, self._last_log_ns or 0)
 
     def decision(self, message: Any) -> None:
         """/planner/decision (``topics.decision_message``), then flush."""
@@ -183,8 +247,10 @@ class Recorder:
         self.flush()
 
     def tree(self, message: Any) -> None:
-        """/planner/tree (``topics.tree_message``)."""
+        """/planner/tree (``topics.tree_message``); with the Foxglove views, /scene/tree too."""
         self.write(t.PLANNER_TREE.name, message)
+        if self._foxglove:
+            self._write_proto(t.SCENE_TREE.name, fg.tree_update(message), self._last_log_ns or 0)
 
     def robustness(self, message: Any) -> None:
         """/rules/robustness (``topics.robustness_message``)."""
@@ -195,8 +261,10 @@ class Recorder:
         self.write(t.LINK_COMMAND.name, message)
 
     def event(self, message: Any) -> None:
-        """/flight/event (``topics.event_message``), then flush."""
+        """/flight/event (``topics.event_message``); with the Foxglove views, /flight/log too; then flush."""
         self.write(t.FLIGHT_EVENT.name, message)
+        if self._foxglove:
+            self._write_proto(t.FLIGHT_LOG.name, fg.log_entry(message), self._last_log_ns or 0)
         self.flush()
 
     def metadata(self, name: str, values: Mapping[str, Any] | Any) -> None:

@@ -8,8 +8,13 @@ Numbers that can be missing or not a number (nan, inf) are ``number | null``: th
 non-finite float as null. Lists indexed by primitive have A entries (A = the library's primitive count, 30 for
 the paper's library); the schemas do not fix A so that another library records unchanged.
 
-Adding a topic (e.g. Foxglove's well-known ``foxglove.LocationFix`` as JSON Schema) is one more ``Topic`` in
-``TOPICS`` and, if wanted, a builder; the recorder and the reader handle every topic in that tuple.
+Adding a topic is one more ``Topic`` in ``TOPICS`` and, if wanted, a builder; the recorder and the reader
+handle every topic in that tuple.
+
+Foxglove views (``FOXGLOVE_TOPICS``) are protobuf channels of Foxglove's well-known schemas in the same file:
+``/map/position`` (foxglove.LocationFix), ``/scene/tree`` and ``/scene/regions`` (foxglove.SceneUpdate, in the
+``RUNWAY_FRAME``), ``/tf`` (foxglove.FrameTransform, runway frame in the ``MAP_FRAME``) and ``/flight/log``
+(foxglove.Log). ``logs.foxglove`` builds their messages; the recorder writes them when its views are enabled.
 
 The configuration is MCAP metadata named ``CONFIG_METADATA`` ("config"), a string -> string map made by
 ``flatten_metadata``: nested mappings (and dataclasses) become dotted keys ("search.c1"); a string value is kept
@@ -19,11 +24,12 @@ as is; every other value (number, bool, None, list) is its JSON text ("200", "tr
 from __future__ import annotations
 
 import dataclasses
+import importlib
 import json
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Final
+from typing import TYPE_CHECKING, Any, Final, cast
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -197,6 +203,62 @@ TOPICS: Final[tuple[Topic, ...]] = (
     VEHICLE_STATE, PLANNER_DECISION, PLANNER_TREE, RULES_ROBUSTNESS, LINK_COMMAND, FLIGHT_EVENT,
 )
 TOPICS_BY_NAME: Final[dict[str, Topic]] = {t.name: t for t in TOPICS}
+
+
+# -- Foxglove views (protobuf, Foxglove's well-known schemas) ----------------------------------------------
+#: Frame of every runway-frame scene entity: origin at the runway 08 threshold, +x toward the 26 threshold,
+#: +y 90 deg left, z = altitude MSL (m).
+RUNWAY_FRAME: Final = "runway"
+#: East-North-Up frame at the runway 08 threshold on the ground (z = height above the field, m): the 3-D
+#: panel's display frame; FOXGLOVE_TRANSFORM places the runway frame in it.
+MAP_FRAME: Final = "map"
+
+
+@dataclass(frozen=True)
+class FoxgloveTopic:
+    """A view for Foxglove: a channel of protobuf messages of one of Foxglove's well-known schemas.
+
+    ``schema_name`` is the protobuf full name ("foxglove.LocationFix"); the message class comes from the
+    maintained ``foxglove-schemas-protobuf`` package and the schema record is its FileDescriptorSet (built by
+    ``mcap-protobuf-support``), so nothing here copies a definition. Builders live in ``logs.foxglove``.
+    """
+
+    name: str
+    schema_name: str
+    description: str = ""
+    message_encoding: str = "protobuf"
+    schema_encoding: str = "protobuf"
+
+    @property
+    def message_class(self) -> type[Any]:
+        """The generated protobuf class, e.g. ``foxglove_schemas_protobuf.LocationFix_pb2.LocationFix``."""
+        package, _, short = self.schema_name.rpartition(".")
+        if package != "foxglove" or not short:
+            raise ValueError(f"not a Foxglove schema name: {self.schema_name!r}")
+        module = importlib.import_module(f"foxglove_schemas_protobuf.{short}_pb2")
+        return cast(type[Any], getattr(module, short))
+
+    @property
+    def schema_data(self) -> bytes:
+        """The schema record's bytes: the serialised FileDescriptorSet of the message and its dependencies."""
+        from mcap_protobuf.schema import build_file_descriptor_set
+
+        return bytes(build_file_descriptor_set(self.message_class).SerializeToString())
+
+
+MAP_POSITION: Final = FoxgloveTopic("/map/position", "foxglove.LocationFix",
+                                    "every /vehicle/state sample with a position, for the Map panel")
+SCENE_TREE: Final = FoxgloveTopic("/scene/tree", "foxglove.SceneUpdate",
+                                  "each decision's search tree as lines in the runway frame, coloured by visits")
+SCENE_REGIONS: Final = FoxgloveTopic("/scene/regions", "foxglove.SceneUpdate",
+                                     "the rule regions as boxes and the runway, once at the start")
+FOXGLOVE_TRANSFORM: Final = FoxgloveTopic("/tf", "foxglove.FrameTransform",
+                                          "the runway frame in the map frame, once at the start")
+FLIGHT_LOG: Final = FoxgloveTopic("/flight/log", "foxglove.Log", "every /flight/event, for the Log panel")
+FOXGLOVE_TOPICS: Final[tuple[FoxgloveTopic, ...]] = (
+    MAP_POSITION, SCENE_TREE, SCENE_REGIONS, FOXGLOVE_TRANSFORM, FLIGHT_LOG,
+)
+FOXGLOVE_TOPICS_BY_NAME: Final[dict[str, FoxgloveTopic]] = {t.name: t for t in FOXGLOVE_TOPICS}
 
 
 def topic(name: str) -> Topic:

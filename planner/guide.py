@@ -6,8 +6,8 @@ runway 08's pattern frame is the runway frame rotated by 180 degrees about the r
 position (all numbers are named constants below):
 
     0 entry     anywhere else                  -> the downwind entry point, at pattern altitude
-    1 downwind  abeam the runway on the traffic side, flying +x' -> the base turn point beyond the threshold
-    2 base      beyond the threshold on the traffic side         -> the final turn point on the centre line
+    1 downwind  abeam the runway on the traffic side              -> the base turn point beyond the threshold
+    2 base      beyond the threshold on the traffic side, not flying toward -x' -> the final turn point
     3 final     on the centre line, flying -x'                   -> the threshold, descending
 
 For a departure the guide climbs straight out to STRAIGHT_OUT_AGL_M, then heads for the goal sector's exit
@@ -31,15 +31,19 @@ Array = NDArray[np.float64]
 L: Final = airfield.RUNWAY_LENGTH_M
 FT: Final = airfield.FT_TO_M
 #: Downwind leg offset from the centre line (m) and its extent along the runway (m, pattern frame).
-DOWNWIND_OFFSET_M: Final = 1000.0
+DOWNWIND_OFFSET_M: Final = 1200.0
 DOWNWIND_ZONE_Y_M: Final = (-2000.0, -400.0)
 DOWNWIND_ZONE_X_M: Final = (-2500.0, L + 1200.0)
-#: Base leg: beyond the threshold by this much (m); the base turn and final turn points.
+#: Radius of a 90-degree primitive turn at pattern speed (70 kt: v / (pi/2 / 20 s) ~ 460 m): the turns onto base
+#: and final start this far before the leg they join, so that they roll out on it.
+TURN_RADIUS_M: Final = 460.0
+#: The base leg lies this far beyond the landing threshold.
+BASE_LEG_X_M: Final = L + 1900.0
 BASE_ZONE_X_MIN_M: Final = L + 1200.0
 BASE_ZONE_Y_M: Final = (-2200.0, 400.0)
 ENTRY_POINT_M: Final = (L / 2.0 - 800.0, -DOWNWIND_OFFSET_M)
-BASE_TURN_POINT_M: Final = (L + 1900.0, -DOWNWIND_OFFSET_M)
-FINAL_TURN_POINT_M: Final = (L + 1900.0, 0.0)
+BASE_TURN_POINT_M: Final = (BASE_LEG_X_M - TURN_RADIUS_M, -DOWNWIND_OFFSET_M)
+FINAL_TURN_POINT_M: Final = (BASE_LEG_X_M, -TURN_RADIUS_M)
 THRESHOLD_POINT_M: Final = (L, 0.0)
 #: Final: within this distance of the centre line (m), flying within 60 degrees of the landing direction.
 FINAL_ZONE_HALF_WIDTH_M: Final = 450.0
@@ -58,9 +62,9 @@ _LEG_TARGETS: Final = np.array([ENTRY_POINT_M, BASE_TURN_POINT_M, FINAL_TURN_POI
 _LEG_ALTS: Final = np.array([PATTERN_ALT_M_MSL, BASE_ALT_M_MSL, FINAL_TURN_ALT_M_MSL, THRESHOLD_ALT_M_MSL])
 #: Path length (m) from each leg's target to the threshold, so that progress adds up along the pattern.
 _REMAINING_M: Final = np.array([
-    (BASE_TURN_POINT_M[0] - ENTRY_POINT_M[0]) + DOWNWIND_OFFSET_M + (FINAL_TURN_POINT_M[0] - L),
-    DOWNWIND_OFFSET_M + (FINAL_TURN_POINT_M[0] - L),
-    FINAL_TURN_POINT_M[0] - L,
+    (BASE_TURN_POINT_M[0] - ENTRY_POINT_M[0]) + DOWNWIND_OFFSET_M + (BASE_LEG_X_M - L),
+    DOWNWIND_OFFSET_M + (BASE_LEG_X_M - L),
+    BASE_LEG_X_M - L,
     0.0,
 ])
 
@@ -78,7 +82,9 @@ def landing_leg(states: Array, runway: str) -> NDArray[np.int64]:
     x, y, chi = to_pattern_frame(states, runway)
     c = np.cos(chi)
     final = (np.abs(y) < FINAL_ZONE_HALF_WIDTH_M) & (x > L - 300.0) & (-c > FINAL_ZONE_COS)
-    base = (x >= BASE_ZONE_X_MIN_M) & (y > BASE_ZONE_Y_M[0]) & (y < BASE_ZONE_Y_M[1])
+    # On base only when arriving from downwind (not flying toward -x'): traffic from beyond the threshold
+    # that heads for the field is still entering the pattern, not on base (no straight-in via "base").
+    base = (x >= BASE_ZONE_X_MIN_M) & (y > BASE_ZONE_Y_M[0]) & (y < BASE_ZONE_Y_M[1]) & (c > -0.5)
     downwind = ((y > DOWNWIND_ZONE_Y_M[0]) & (y < DOWNWIND_ZONE_Y_M[1]) & (x > DOWNWIND_ZONE_X_M[0])
                 & (x < DOWNWIND_ZONE_X_M[1]))
     return np.where(final, 3, np.where(base, 2, np.where(downwind, 1, 0))).astype(np.int64)

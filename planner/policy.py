@@ -7,6 +7,7 @@ implement the same protocols.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -104,3 +105,21 @@ def make_policy(name: str, library: PrimitiveLibrary | None = None) -> Policy:
     if name == "heuristic":
         return HeuristicPolicy(library)
     raise ConfigError(f"unknown policy {name!r}; choose uniform or heuristic")
+
+
+class BlendedValue:
+    """A weighted mean of value functions (each in [0, 1]), e.g. the demonstrations' cost map (where aircraft
+    fly) with the guide's goal progress (which way is toward this goal)."""
+
+    def __init__(self, parts: Sequence[tuple[ValueFunction, float]]) -> None:
+        if not parts or any(w < 0 for _, w in parts) or sum(w for _, w in parts) <= 0:
+            raise ConfigError("a blended value needs value functions with non-negative weights summing to > 0")
+        total = sum(w for _, w in parts)
+        self.parts = [(v, w / total) for v, w in parts]
+        self.name = "+".join(v.name for v, _ in parts)
+
+    def value(self, states: Array, scenario: airfield.Scenario) -> Array:
+        out = np.zeros(np.shape(states)[0])
+        for v, w in self.parts:
+            out += w * v.value(states, scenario)
+        return out

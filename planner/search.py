@@ -410,8 +410,10 @@ class Search:
             tree.node_visits[node] -= 1
 
     # -- the loop -------------------------------------------------------------------------------------------
-    def run(self, history: Array, seed: int | None = None) -> SearchResult:
-        """Search from the last state of ``history`` (T, 6) 1 Hz flown samples (T >= 1)."""
+    def run(self, history: Array, seed: int | None = None,
+            stop: Callable[[], bool] | None = None) -> SearchResult:
+        """Search from the last state of ``history`` (T, 6) 1 Hz flown samples (T >= 1). ``stop``, checked
+        between batches, ends the search early (e.g. when someone else takes control of the aircraft)."""
         history = np.asarray(history, dtype=float)
         if history.ndim != 2 or history.shape[1] != STATE_DIM or history.shape[0] < 1:
             raise ConfigError(f"history must be (T >= 1, {STATE_DIM}) samples, got shape {history.shape}")
@@ -434,6 +436,8 @@ class Search:
         sims = 0
         while sims < limit:
             if deadline is not None and sims > 0 and self.clock() >= deadline:
+                break
+            if stop is not None and stop():
                 break
             sims += self._batch(tree, min(cfg.batch, limit - sims), rng, use_stl_inside)
         elapsed = self.clock() - start

@@ -103,12 +103,17 @@ def test_usage_errors_exit_2() -> None:
     assert _run("evaluate", "--episodes", "-1").returncode == 2
 
 
-def test_fly_json_last_line_and_exit_code() -> None:
-    proc = _run("fly", "--json", "--start", "SW", "--goal", "R26", "--simulations", "80", "--max-steps", "2")
+def test_fly_json_last_line_and_exit_code(tmp_path: Path) -> None:
+    log = tmp_path / "f.mcap"
+    proc = _run("fly", "--json", "--start", "SW", "--goal", "R26", "--simulations", "80", "--max-steps", "2",
+                "--speedup", "20", "--log", str(log))
     assert proc.returncode == 1  # did not reach the goal in 2 decisions
     out = json.loads(proc.stdout.strip().splitlines()[-1])
     assert out["result"] == "timeout" and out["steps"] == 2 and out["start"] == "SW" and out["goal"] == "R26"
-    assert out["sim_time_s"] == 40.0 and out["satisfied"] is False and isinstance(out["robustness"], float)
+    # two 20 s primitives, plus the simulated time that passed while decision 0 was planned
+    assert 40.0 <= out["sim_time_s"] <= 45.0
+    assert out["satisfied"] is False and isinstance(out["robustness"], float) and out["log"] == str(log)
+    assert log.stat().st_size > 0
 
 
 def test_evaluate_json_shape(capsys: pytest.CaptureFixture[str]) -> None:

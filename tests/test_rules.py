@@ -151,3 +151,12 @@ def test_runway_08_boxes_mirror_runway_26() -> None:
         assert b.upper[0] == pytest.approx(length - a.lower[0], abs=1.0)
         assert (b.lower[1], b.upper[1]) == (-a.upper[1], -a.lower[1])
         assert (b.lower[2], b.upper[2]) == (a.lower[2], a.upper[2])
+
+
+def test_robustness_scale_is_read_and_checked(tmp_path: Path) -> None:
+    rs = parse_rules(GOOD.replace('applies_to = "all"', 'applies_to = "all"\nrobustness_scale = 25'), "r.toml")
+    assert rs.rules["inside"].robustness_scale == 25.0
+    assert rs.compile_scenario(airfield.Scenario("W", "R26")).rules[0].robustness_scale == 25.0
+    with pytest.raises(RulesError, match="'robustness_scale' must be a positive number"):
+        parse_rules(GOOD.replace('applies_to = "all"', 'applies_to = "all"\nrobustness_scale = -1'), "r.toml")
+    assert load_rules().rules["straight_out"].robustness_scale == 10.0

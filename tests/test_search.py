@@ -163,3 +163,25 @@ if __name__ == "__main__":
     GOLDEN.parent.mkdir(exist_ok=True)
     GOLDEN.write_text(json.dumps(_golden_run(), indent=1) + "\n")
     print(f"wrote {GOLDEN}")
+
+
+def test_h_is_the_mean_of_each_rules_normalised_robustness() -> None:
+    """Two rules with their own scales: H of a child = mean of tanh(rho_r / scale_r), not the conjunction."""
+    text = """
+[rules.north]
+applies_to = "all"
+formula = "always(y > 0)"
+robustness_scale = 50
+[rules.low]
+applies_to = "all"
+formula = "always(alt < 5000)"
+"""
+    rs = parse_rules(text, "two.toml")
+    sc = airfield.Scenario("SW", "R26")
+    rules = rs.compile_scenario(sc).rules
+    state = _state(-3000.0, 30.0, airfield.PATTERN_ALTITUDE_M_MSL, 0.0)
+    cfg = SearchConfig(simulations=10, robustness_scale_m=300.0)
+    res = Search(sc, UniformPolicy(LIB), ConstantValue(), LIB, rules, cfg).run(state[None, :], seed=0)
+    north, low = res.rho_by_rule["north"], res.rho_by_rule["low"]
+    np.testing.assert_allclose(res.tree.h_init[ROOT_INDEX], (np.tanh(north / 50) + np.tanh(low / 300)) / 2)
+    np.testing.assert_allclose(res.rho, np.minimum(north, low))
