@@ -15,7 +15,7 @@ import sys
 from collections.abc import Sequence
 from typing import Any
 
-from app.setup import DEFAULT_SIMULATIONS
+from app.setup import DEFAULT_SIMULATIONS, DEFAULT_VALUE, VALUE_NAMES
 from planner.errors import ConfigError, FlightError, LinkError
 
 log = logging.getLogger("app")
@@ -88,6 +88,8 @@ def _add_planner_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--policy", default="heuristic",
                    help="bc, goalgail, heuristic, uniform, or a checkpoint path (default: heuristic)")
     p.add_argument("--rules", metavar="FILE", help="rules file (TOML); default: the KBTP rules shipped")
+    p.add_argument("--value", choices=VALUE_NAMES, default=DEFAULT_VALUE,
+                   help=f"leaf value function (default {DEFAULT_VALUE})")
     p.add_argument("--no-stl", action="store_true", help="search without the STL term (c2 = 0)")
     p.add_argument("--seed", type=_nonneg_int, default=0, help="random seed (default 0)")
 
@@ -125,6 +127,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--stl", choices=("both", "on", "off"), default="both",
                     help="run with the STL term, without it, or both (default)")
     ev.add_argument("--policy", default="heuristic", help="policy (default heuristic)")
+    ev.add_argument("--value", choices=VALUE_NAMES, default=DEFAULT_VALUE,
+                    help=f"leaf value function (default {DEFAULT_VALUE})")
     ev.add_argument("--rules", metavar="FILE", help="rules file (TOML)")
     ev.add_argument("--seed", type=_nonneg_int, default=0, help="first seed (episode k uses seed + k)")
     ev.add_argument("--json", action="store_true", help="print one JSON object as the last line")
@@ -259,7 +263,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         bar.update(done - bar.n)
 
     rows = evaluate(cells, args.policy, args.episodes, args.seed, args.workers, args.simulations,
-                    args.max_steps, args.rules, modes, progress)
+                    args.max_steps, args.rules, modes, progress, value=args.value)
     bar.close()
     print(f"{'planner':<22} {'scenario':<9} {'n':>4} {'success':>8} {'STL score':>10} {'mean rho (m)':>13}")
     for r in rows:

@@ -9,17 +9,8 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 
 from planner import demos
-
-#: Where the CLI keeps generated data (the embedded default set) unless told otherwise (--data).
-CACHE_SUBDIR = Path(".cache") / "follow-the-rules"
-
-
-def default_cache_dir() -> Path:
-    """The CLI's cache directory for the embedded default demonstrations: ~/.cache/follow-the-rules."""
-    return Path.home() / CACHE_SUBDIR
 
 
 def format_compliance(demo: demos.DemoSet) -> list[str]:

@@ -7,7 +7,7 @@ from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 
-from app.setup import build_setup
+from app.setup import DEFAULT_VALUE, build_setup
 from planner import airfield
 from planner.episode import fly_episode
 from planner.errors import ConfigError
@@ -25,6 +25,7 @@ class EpisodeJob:
     simulations: int
     max_steps: int
     rules_path: str | None
+    value: str = DEFAULT_VALUE
 
 
 @dataclass(frozen=True)
@@ -41,7 +42,7 @@ class EpisodeOutcome:
 
 def run_job(job: EpisodeJob) -> EpisodeOutcome:
     setup = build_setup(airfield.Scenario.parse(job.scenario), job.policy, job.rules_path, job.stl,
-                        simulations=job.simulations)
+                        simulations=job.simulations, value=job.value)
     ep = fly_episode(setup.scenario, setup.policy, setup.value, setup.library, setup.rules, setup.config,
                      seed=job.seed, max_steps=job.max_steps)
     return EpisodeOutcome(job.scenario, job.policy, job.stl, job.seed, ep.result, ep.combined_robustness,
@@ -130,16 +131,16 @@ def summarise(outcomes: Sequence[EpisodeOutcome], cells: Sequence[airfield.Scena
 
 def evaluate(cells: Sequence[airfield.Scenario], policy: str, episodes: int, seed: int, workers: int,
              simulations: int, max_steps: int, rules_path: str | None, stl_modes: Sequence[bool] = (False, True),
-             progress: Callable[[int, int], None] | None = None) -> list[CellResult]:
+             progress: Callable[[int, int], None] | None = None, value: str = DEFAULT_VALUE) -> list[CellResult]:
     """Run every cell ``episodes`` times per STL mode; the same seeds are used with and without STL."""
     if episodes < 1:
         raise ConfigError(f"--episodes must be at least 1, got {episodes}")
     if workers < 1:
         raise ConfigError(f"--workers must be at least 1, got {workers}")
-    jobs = [EpisodeJob(str(sc), policy, stl, seed + k, simulations, max_steps, rules_path)
+    jobs = [EpisodeJob(str(sc), policy, stl, seed + k, simulations, max_steps, rules_path, value)
             for stl in stl_modes for sc in cells for k in range(episodes)]
     # Fail fast on a bad policy, rules file or scenario before starting processes.
-    build_setup(cells[0], policy, rules_path, True, simulations=simulations)
+    build_setup(cells[0], policy, rules_path, True, simulations=simulations, value=value)
     outcomes: list[EpisodeOutcome] = []
     if workers == 1:
         for job in jobs:

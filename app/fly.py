@@ -65,7 +65,7 @@ def fly(args: argparse.Namespace) -> int:
     scenario = scenario_from(args.start, args.goal)
     simulations = None if args.budget else (args.simulations or DEFAULT_SIMULATIONS)
     setup = build_setup(scenario, args.policy, args.rules, not args.no_stl, simulations=simulations,
-                        budget_s=args.budget)
+                        budget_s=args.budget, value=args.value)
     out_stream = sys.stderr if args.json else sys.stdout
 
     def say(message: str) -> None:

@@ -31,7 +31,15 @@ from app.link import CommandResult, Link, VehicleState
 from app.setup import PlannerSetup
 from logs import topics
 from planner import airfield
-from planner.episode import RESULT_LINK_LOST, RESULT_TIMEOUT, judge, result_of_event
+from planner.episode import (
+    RESULT_GOAL,
+    RESULT_LINK_LOST,
+    RESULT_TIMEOUT,
+    combined_robustness,
+    judge,
+    result_of_event,
+    satisfied,
+)
 from planner.errors import LinkError
 from planner.primitives import DURATION_S
 from planner.search import Search, SearchResult
@@ -95,15 +103,15 @@ class FlightOutcome:
 
     @property
     def success(self) -> bool:
-        return self.result == "goal"
+        return self.result == RESULT_GOAL
 
     @property
     def combined_robustness(self) -> float:
-        return min(self.robustness.values()) if self.robustness else math.nan
+        return combined_robustness(self.robustness)
 
     @property
     def satisfied(self) -> bool:
-        return bool(self.robustness) and self.combined_robustness > 0
+        return satisfied(self.robustness)
 
     @property
     def sim_time_s(self) -> float:

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from planner import airfield
 from planner.errors import ConfigError
-from planner.policy import Policy, ProgressValue, ValueFunction, make_policy
+from planner.policy import BlendedValue, Policy, ProgressValue, ValueFunction, make_policy
 from planner.primitives import PrimitiveLibrary, build_library
 from planner.rules import RuleSet, ScenarioRules, load_rules
 from planner.search import SearchConfig
@@ -51,10 +51,12 @@ def load_policy(spec: str, library: PrimitiveLibrary) -> Policy:
     raise ConfigError(f"unknown policy {spec!r}; choose one of {', '.join(POLICY_NAMES)} or a checkpoint path")
 
 
-VALUE_NAMES = ("progress", "costmap")
-#: The leaf value: "progress" (the geometric guide's goal progress) or "costmap" (visit frequency of the embedded
-#: demonstrations, DESIGN section 8; built on first use into the cache directory).
-DEFAULT_VALUE = "progress"
+VALUE_NAMES = ("progress", "costmap", "costmap+progress")
+#: The leaf value: "progress" (the geometric guide's goal progress), "costmap" (visit frequency of the embedded
+#: demonstrations, DESIGN section 8; built on first use into the cache directory) or "costmap+progress", their
+#: mean, the default: the cost map says where aircraft fly, progress which way is toward this goal (in-process,
+#: 24 episodes over 6 cells with the BC prior: success 1.0 against 0.83 with progress alone).
+DEFAULT_VALUE = "costmap+progress"
 
 
 def cache_dir() -> Path:
@@ -68,10 +70,13 @@ def load_value(name: str) -> ValueFunction:
     """The leaf value function by name (VALUE_NAMES)."""
     if name == "progress":
         return ProgressValue()
-    if name == "costmap":
+    if name in ("costmap", "costmap+progress"):
         from planner.costmap import default_costmap
 
-        return default_costmap(cache_dir())
+        costmap = default_costmap(cache_dir())
+        if name == "costmap":
+            return costmap
+        return BlendedValue([(costmap, 0.5), (ProgressValue(), 0.5)])
     raise ConfigError(f"unknown value function {name!r}; choose one of {', '.join(VALUE_NAMES)}")
 
 

@@ -29,6 +29,8 @@ runway (``airfield.runway_in_use``; both runways' maximum for a scenario that us
 from __future__ import annotations
 
 import math
+import os
+import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Final
@@ -261,7 +263,13 @@ def default_costmap(cache_dir: str | Path) -> CostMapValue:
         return CostMapValue.load(path)
     demo = demos.default_demos(cache)
     cm = CostMapValue.from_tracks(demo.tracks("train"))
-    tmp = path.with_suffix(".tmp.npz")
-    cm.save(tmp)
-    tmp.replace(path)
+    # A temporary file of its own, so that processes building the map at the same time never clash.
+    fd, name = tempfile.mkstemp(prefix=path.stem + ".", suffix=".tmp.npz", dir=cache)
+    os.close(fd)
+    tmp = Path(name)
+    try:
+        cm.save(tmp)
+        tmp.replace(path)
+    finally:
+        tmp.unlink(missing_ok=True)
     return cm

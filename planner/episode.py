@@ -71,15 +71,25 @@ class Episode:
 
     @property
     def combined_robustness(self) -> float:
-        return min(self.robustness.values()) if self.robustness else math.nan
+        return combined_robustness(self.robustness)
 
     @property
     def satisfied(self) -> bool:
-        return bool(self.robustness) and self.combined_robustness > 0
+        return satisfied(self.robustness)
 
     @property
     def sim_time_s(self) -> float:
-        return float(self.trace.shape[0] - 1)
+        return float(max(self.trace.shape[0] - 1, 0))
+
+
+def combined_robustness(by_rule: dict[str, float]) -> float:
+    """Robustness of the conjunction of the rules (the minimum), nan when no rule applies."""
+    return min(by_rule.values()) if by_rule else math.nan
+
+
+def satisfied(by_rule: dict[str, float]) -> bool:
+    """Whether every rule holds (robustness > 0); False when no rule applies."""
+    return bool(by_rule) and combined_robustness(by_rule) > 0
 
 
 def judge(scenario_rules: ScenarioRules, trace: Array) -> dict[str, float]:

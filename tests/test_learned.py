@@ -375,3 +375,12 @@ def test_evaluate_and_bench_run_with_the_learned_priors(capsys: pytest.CaptureFi
     assert [(c["planner"], c["policy"]) for c in cells] == [("goalgail+MCTS", "goalgail"),
                                                             ("goalgail+MCTS+STL", "goalgail")]
     assert search_rate(None, bench_history(), 40, 1, "bc") > 0
+
+
+def test_value_functions_by_name() -> None:
+    from app.setup import load_value
+    from planner.policy import ProgressValue
+
+    assert isinstance(load_value("progress"), ProgressValue)
+    with pytest.raises(ConfigError, match="unknown value function 'votes'"):
+        load_value("votes")
