@@ -212,11 +212,15 @@ def _read_trace(path: str, aircraft: str | None) -> Any:
     p = Path(path)
     if not p.exists():
         raise ConfigError(f"{path}: no such file")
+    if not p.is_file():
+        raise ConfigError(f"{path}: not a file")
     with p.open("rb") as fh:
         head = fh.read(256).decode("utf-8", errors="replace")
     first = head.splitlines()[0] if head.strip() else ""
     if first.replace(" ", "").startswith("t,x,y,alt"):
         _, pos = read_csv_trace(p)
+    elif "," in first:
+        raise ConfigError(f"{path}, line 1: a CSV trace needs the header t,x,y,alt (s, m, m, m MSL), got {first!r}")
     else:
         _, pos = trajair_track(p, aircraft)
     return states_from_positions(pos)
@@ -335,6 +339,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_LINK
     except FlightError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except OSError as exc:  # a file the user named cannot be read or written
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:

@@ -506,6 +506,8 @@ def plot(log: FlightLog, png: str | Path, decision: int | None = None, dpi: int 
         fig.savefig(out, dpi=dpi)
     except OSError as e:
         raise ConfigError(f"cannot write the plot to {out}: {e.strerror or e}") from e
+    except ValueError as e:  # matplotlib: an unknown image format
+        raise ConfigError(f"cannot write the plot to {out}: {e}") from e
     return out
 
 
@@ -515,6 +517,10 @@ def replay(args: argparse.Namespace) -> int:
     (``--json``, the last line). Exit 0; a missing or unreadable file raises DataError (exit 2)."""
     from app.cli import EXIT_OK, print_json
 
+    if args.gcs:
+        from app.gcs import check_url
+
+        check_url(args.gcs)  # before any work
     log = load(args.file)
     summary = summarize(log)
     rows = timeline(log)

@@ -35,6 +35,7 @@ from mcap.writer import CompressionType, Writer
 
 from logs import foxglove as fg
 from logs import topics as t
+from planner.errors import ConfigError
 
 #: Chunks are written when they pass this size even without a flush (bytes, uncompressed).
 DEFAULT_CHUNK_SIZE = 1 << 20
@@ -119,8 +120,11 @@ class Recorder:
         if self._writer is not None or self._closed:
             raise RuntimeError("a Recorder can be started only once")
         if self.path is not None:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._stream = open(self.path, "wb")  # closed by close()
+            try:
+                self.path.parent.mkdir(parents=True, exist_ok=True)
+                self._stream = open(self.path, "wb")  # closed by close()
+            except OSError as exc:
+                raise ConfigError(f"{self.path}: cannot write the flight log ({exc.strerror or exc})") from None
         assert self._stream is not None
         writer = Writer(self._stream, chunk_size=self._chunk_size, compression=CompressionType.ZSTD)
         writer.start(profile=PROFILE, library=LIBRARY)

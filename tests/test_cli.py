@@ -76,6 +76,10 @@ def test_rules_eval_trajair_scene_with_id(tmp_path: Path, capsys: pytest.Capture
         (["rules", "check", "{bad}"], "bad.toml, region 'r': unknown bound 'z_m'"),
         (["fly", "--start", "Q"], "unknown start 'Q'"),
         (["fly", "--policy", "sorcery"], "unknown policy 'sorcery'"),
+        (["fly", "--log", "{csv}/f.mcap"], "cannot write the flight log"),
+        (["train", "--algo", "bc", "--out", "{csv}/b.pt"], "cannot write the checkpoint"),
+        (["rules", "eval", "--trace", "{dir}", "--formula", "x > 0"], "not a file"),
+        (["rules", "eval", "--trace", "{badcsv}", "--formula", "x > 0"], "needs the header t,x,y,alt"),
     ],
 )
 def test_user_errors_exit_2_with_one_sentence(tmp_path: Path, capsys: pytest.CaptureFixture[str],
@@ -84,7 +88,10 @@ def test_user_errors_exit_2_with_one_sentence(tmp_path: Path, capsys: pytest.Cap
     _write_csv(csv, _flown_trace(1))
     bad = tmp_path / "bad.toml"
     bad.write_text("[regions.r]\nz_m = [0, 1]\n[rules.a]\nformula = 'r'\n")
-    args = [a.replace("{csv}", str(csv)).replace("{bad}", str(bad)) for a in args]
+    badcsv = tmp_path / "b.csv"
+    badcsv.write_text("t,x,y\n0,1,2\n")
+    args = [a.replace("{csv}", str(csv)).replace("{bad}", str(bad)).replace("{dir}", str(tmp_path))
+            .replace("{badcsv}", str(badcsv)) for a in args]
     assert main(args) == 2
     err = capsys.readouterr().err.strip()
     assert message in err
