@@ -585,8 +585,11 @@ def _path_points(decisions: list[dict[str, Any]]) -> set[tuple[int, int]]:
 
 
 def _check_mission(msgs: list[Any], decisions: list[dict[str, Any]]) -> None:
-    counts = _from(msgs, "MISSION_COUNT")
-    assert counts and all(c.count == 21 for c in counts), [c.count for c in counts]  # home + 20 s of path
+    counts = [c.count for c in _from(msgs, "MISSION_COUNT")]
+    # home + 20 s of planned path; a station that asks before the first decision gets the vehicle's own (empty)
+    # mission, forwarded unchanged
+    assert 21 in counts and all(c in (0, 21) for c in counts), counts
+    assert 0 not in counts[counts.index(21):], counts  # once there is a plan, the station always gets it
     items = [m for m in _from(msgs, "MISSION_ITEM_INT") if m.seq > 0]
     assert len(items) >= 20
     planned = _path_points(decisions)
