@@ -5,9 +5,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
-import os
 import sys
-import tempfile
 from contextlib import ExitStack
 from datetime import datetime
 from pathlib import Path
@@ -16,10 +14,10 @@ from typing import Any
 from app.gcs import GroundStation, check_url
 from app.link import Link
 from app.loop import FlightLoop, FlightOutcome
-from app.setup import DEFAULT_SIMULATIONS, build_setup, scenario_from
+from app.setup import DEFAULT_SIMULATIONS, build_setup, ensure_writable, scenario_from
 from app.simproc import SimulatorProcess
 from logs.recorder import Recorder, default_log_path
-from planner.errors import ConfigError, LinkError
+from planner.errors import LinkError
 
 RUNS_DIR = "runs"
 CONNECT_TIMEOUT_S = 10.0
@@ -59,21 +57,6 @@ def outcome_json(out: FlightOutcome, log_path: str | None) -> dict[str, Any]:
     }
 
 
-def _check_writable(path: Path) -> None:
-    """ConfigError when the flight log cannot be created at ``path``."""
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise ConfigError(f"{path}: cannot write the flight log ({exc.strerror or exc})") from None
-    try:  # a file can really be created there (os.access trusts root too much, e.g. on /proc)
-        with tempfile.TemporaryFile(dir=path.parent):
-            pass
-    except OSError as exc:
-        raise ConfigError(f"{path}: cannot write the flight log ({exc.strerror or exc})") from None
-    if path.is_dir() or (path.exists() and not os.access(path, os.W_OK)):
-        raise ConfigError(f"{path}: cannot write the flight log (not a writable file)")
-
-
 def fly(args: argparse.Namespace) -> int:
     from app.cli import EXIT_LINK, EXIT_NOT_REACHED, EXIT_OK, print_json
 
@@ -89,7 +72,7 @@ def fly(args: argparse.Namespace) -> int:
         print(message, file=out_stream, flush=True)
 
     log_path = Path(args.log) if args.log else default_log_path(RUNS_DIR, scenario, datetime.now())
-    _check_writable(log_path)  # before the simulator starts, which can take a while (JSBSim)
+    ensure_writable(log_path, "flight log")  # before the simulator starts, which can take a while (JSBSim)
     sim: SimulatorProcess | None = None
     try:
         if args.connect:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -96,3 +97,16 @@ def build_setup(scenario: airfield.Scenario, policy: str = DEFAULT_POLICY, rules
     config = SearchConfig(simulations=simulations, budget_s=budget_s, c1=c1, c2=c2 if stl else 0.0,
                           temperature=temperature)
     return PlannerSetup(scenario, library, load_policy(policy, library), load_value(value), ruleset, rules, config)
+
+
+def ensure_writable(path: Path, what: str) -> None:
+    """ConfigError ("PATH: cannot write the WHAT (...)") unless a file can be written at ``path``; checked before
+    long work (a flight, a training run) so that it fails at once. Creates the parent folders."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=path.parent):  # really create one: os.access trusts root too much
+            pass
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot write the {what} ({exc.strerror or exc})") from None
+    if path.is_dir() or (path.exists() and not os.access(path, os.W_OK)):
+        raise ConfigError(f"{path}: cannot write the {what} (not a writable file)")

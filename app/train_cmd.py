@@ -15,14 +15,12 @@ from __future__ import annotations
 import argparse
 import datetime
 import logging
-import os
 import shlex
 import sys
-import tempfile
 from pathlib import Path
 from typing import Any, Final
 
-from app.setup import cache_dir
+from app.setup import cache_dir, ensure_writable
 from planner import demos
 from planner.errors import ConfigError
 
@@ -67,17 +65,7 @@ def run_train(args: argparse.Namespace) -> int:
     torch.set_num_threads(TORCH_THREADS)
     epochs = args.epochs or DEFAULT_EPOCHS[args.algo]
     out = Path(args.out) if args.out else Path("runs") / f"{args.algo}.pt"
-    try:  # fail now rather than after the training
-        out.parent.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise ConfigError(f"{out}: cannot write the checkpoint ({exc.strerror or exc})") from None
-    try:  # a file can really be created there (os.access trusts root too much, e.g. on /proc)
-        with tempfile.TemporaryFile(dir=out.parent):
-            pass
-    except OSError as exc:
-        raise ConfigError(f"{out}: cannot write the checkpoint ({exc.strerror or exc})") from None
-    if out.is_dir() or (out.exists() and not os.access(out, os.W_OK)):
-        raise ConfigError(f"{out}: cannot write the checkpoint (not a writable file)")
+    ensure_writable(out, "checkpoint")  # fail now rather than after the training
     data_meta: dict[str, Any]
     if args.data:
         root = training_root(args.data)
