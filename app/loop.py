@@ -21,7 +21,7 @@ import math
 import threading
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Protocol
 
 import numpy as np
@@ -31,15 +31,7 @@ from app.link import CommandResult, Link, VehicleState
 from app.setup import PlannerSetup
 from logs import topics
 from planner import airfield
-from planner.episode import (
-    RESULT_GOAL,
-    RESULT_LINK_LOST,
-    RESULT_TIMEOUT,
-    combined_robustness,
-    judge,
-    result_of_event,
-    satisfied,
-)
+from planner.episode import RESULT_LINK_LOST, RESULT_TIMEOUT, Episode, judge, result_of_event
 from planner.errors import LinkError
 from planner.primitives import DURATION_S
 from planner.search import Search, SearchResult
@@ -89,33 +81,12 @@ class _NoRecorder:
 
 
 @dataclass
-class FlightOutcome:
-    """How a closed-loop flight ended. ``trace`` (T, 6) is the flown 1 Hz history."""
+class FlightOutcome(Episode):
+    """How a closed-loop flight ended: an episode (``trace`` (T, 6) is the flown 1 Hz history from telemetry)
+    plus why the loop stopped (``message``) and how many boundaries were sent more than 0.5 s late."""
 
-    scenario: airfield.Scenario
-    result: str
-    event: str
-    steps: int
-    trace: Array
-    robustness: dict[str, float] = field(default_factory=dict)
     message: str = ""
     late_boundaries: int = 0
-
-    @property
-    def success(self) -> bool:
-        return self.result == RESULT_GOAL
-
-    @property
-    def combined_robustness(self) -> float:
-        return combined_robustness(self.robustness)
-
-    @property
-    def satisfied(self) -> bool:
-        return satisfied(self.robustness)
-
-    @property
-    def sim_time_s(self) -> float:
-        return float(max(self.trace.shape[0] - 1, 0))
 
 
 def state_vector(s: VehicleState) -> Array:
@@ -326,8 +297,9 @@ class FlightLoop:
             code, idx = airfield.first_event(trace[1:])
             if int(idx) >= 0:
                 trace = trace[: int(idx) + 2]
-        outcome = FlightOutcome(sc, result, event, self.steps, trace, judge(self.setup.rules, trace) if trace.size
-                                else {}, message, self.late)
+        outcome = FlightOutcome(scenario=sc, result=result, steps=self.steps, trace=trace, event=event,
+                                robustness=judge(self.setup.rules, trace) if trace.size else {},
+                                message=message, late_boundaries=self.late)
         t_end = self.latest.sim_time_s if self.latest is not None else 0.0
         if result == "goal":
             self._event(t_end, topics.EVENT_GOAL, f"reached {sc.goal}")
