@@ -9,7 +9,7 @@ from collections.abc import Callable
 import numpy as np
 
 from app.setup import build_setup
-from planner import airfield
+from core import airfield
 from planner.policy import Policy
 from planner.search import Search, SearchConfig
 from planner.stl import rtamt_robustness

@@ -16,7 +16,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from app.setup import DEFAULT_SIMULATIONS, DEFAULT_VALUE, VALUE_NAMES
-from planner.errors import ConfigError, FlightError, LinkError
+from core.errors import ConfigError, LinkError, ProjectError
 
 log = logging.getLogger("app")
 
@@ -227,7 +227,7 @@ def _read_trace(path: str, aircraft: str | None) -> Any:
 
 
 def cmd_rules_eval(args: argparse.Namespace) -> int:
-    from planner import airfield
+    from core import airfield
     from planner.rules import load_rules
 
     ruleset = load_rules(args.rules)
@@ -338,7 +338,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except LinkError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_LINK
-    except FlightError as exc:
+    except ProjectError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     except OSError as exc:  # a file the user named cannot be read or written

@@ -8,9 +8,9 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 
 from app.setup import DEFAULT_VALUE, build_setup
-from planner import airfield
+from core import airfield
+from core.errors import ConfigError
 from planner.episode import fly_episode
-from planner.errors import ConfigError
 
 #: z for a two-sided 95% interval.
 Z95 = 1.959963984540054

@@ -16,8 +16,8 @@ from app.link import Link
 from app.loop import FlightLoop, FlightOutcome
 from app.setup import DEFAULT_SIMULATIONS, build_setup, ensure_writable, scenario_from
 from app.simproc import SimulatorProcess
+from core.errors import LinkError
 from logs.recorder import Recorder, default_log_path
-from planner.errors import LinkError
 
 RUNS_DIR = "runs"
 CONNECT_TIMEOUT_S = 10.0

@@ -65,10 +65,10 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from pymavlink.generator.mavcrc import x25crc
 
 from app.link import GCS_SYSTEM_ID, PLANNER_COMPONENT_ID, Link, MAVMessage, mode_name, mode_number, parse_link_url
+from core import airfield
+from core.errors import ConfigError, DataError, LinkError
 from logs import topics
 from logs.reader import read_flight
-from planner import airfield
-from planner.errors import ConfigError, DataError, LinkError
 
 log = logging.getLogger(__name__)
 

@@ -42,8 +42,8 @@ from typing import Any, Final, TypeAlias
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from planner import airfield
-from planner.errors import ConfigError, LinkError
+from core import airfield
+from core.errors import ConfigError, LinkError
 
 logger = logging.getLogger(__name__)
 

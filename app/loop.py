@@ -29,15 +29,15 @@ from numpy.typing import NDArray
 
 from app.link import CommandResult, Link, VehicleState
 from app.setup import PlannerSetup
+from core import airfield
+from core.errors import LinkError
+from core.kinematic import STATE_DIM
+from core.state import AircraftState
 from logs import topics
-from planner import airfield
 from planner.episode import RESULT_LINK_LOST, RESULT_TIMEOUT, Episode, judge, result_of_event
-from planner.errors import LinkError
 from planner.primitives import DURATION_S
 from planner.search import Search, SearchResult
 from sim.autopilot import primitive_setpoint
-from sim.backend import AircraftState
-from sim.kinematic import STATE_DIM
 
 log = logging.getLogger(__name__)
 

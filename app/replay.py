@@ -21,11 +21,11 @@ from typing import Any
 
 import numpy as np
 
+from core import airfield
+from core.errors import ConfigError, DataError
 from logs import foxglove as fg
 from logs import topics as t
 from logs.reader import FlightLog, read_flight
-from planner import airfield
-from planner.errors import ConfigError, DataError
 
 #: Region bounds (lower, upper: x m, y m, alt m MSL, +-inf when unbounded) and whether the flight's rules name it.
 Box = tuple[tuple[float, float, float], tuple[float, float, float], bool]

@@ -7,8 +7,8 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
-from planner import airfield
-from planner.errors import ConfigError
+from core import airfield
+from core.errors import ConfigError
 from planner.policy import BlendedValue, Policy, ProgressValue, ValueFunction, make_policy
 from planner.primitives import PrimitiveLibrary, build_library
 from planner.rules import RuleSet, ScenarioRules, load_rules

@@ -12,7 +12,7 @@ import threading
 import time
 from collections.abc import Sequence
 
-from planner.errors import LinkError
+from core.errors import LinkError
 
 log = logging.getLogger(__name__)
 

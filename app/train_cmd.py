@@ -21,8 +21,8 @@ from pathlib import Path
 from typing import Any, Final
 
 from app.setup import cache_dir, ensure_writable
+from core.errors import ConfigError
 from planner import demos
-from planner.errors import ConfigError
 
 log = logging.getLogger(__name__)
 

@@ -22,12 +22,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from planner.airfield import PATTERN_ALTITUDE_M_MSL
+from core.airfield import PATTERN_ALTITUDE_M_MSL
+from core.kinematic import STATE_DIM
+from core.state import AircraftState
 from planner.primitives import DURATION_S, PrimitiveLibrary, paper_library
 from sim.autopilot import primitive_setpoint, wrap_pi
-from sim.backend import AircraftState
 from sim.jsbsim_backend import JSBSimBackend
-from sim.kinematic import STATE_DIM
 from sim.kinematic_backend import KinematicBackend
 
 MEDIAN_TARGET_M = 100.0
@@ -52,7 +52,7 @@ class Result:
 
 
 def kinematic_state(s: AircraftState) -> np.ndarray:
-    """(6,) state for ``sim.kinematic`` from a backend sample (course = the air-relative heading, no wind)."""
+    """(6,) state for ``core.kinematic`` from a backend sample (course = the air-relative heading, no wind)."""
     out = np.empty(STATE_DIM)
     out[:] = (s.x_m, s.y_m, s.alt_m_msl, s.heading_rad, s.airspeed_m_s, s.vs_m_s)
     return out

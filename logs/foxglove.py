@@ -42,11 +42,11 @@ from foxglove_schemas_protobuf.TextPrimitive_pb2 import TextPrimitive
 from foxglove_schemas_protobuf.Vector3_pb2 import Vector3
 from google.protobuf.timestamp_pb2 import Timestamp
 
+from core import airfield, units
 from logs import topics as t
-from planner import airfield
 
 #: KBTP runway 8/26 is 4801 ft x 100 ft; the width is only drawn (the length comes from the thresholds).
-RUNWAY_WIDTH_M: Final = 100.0 * airfield.FT_TO_M
+RUNWAY_WIDTH_M: Final = 100.0 * units.FT_TO_M
 #: Drawn thickness of the runway slab (m).
 RUNWAY_SLAB_M: Final = 1.0
 #: Where a region leaves an axis unbounded, its box is drawn this far (m): x, y out to the flight boundary

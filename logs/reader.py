@@ -22,8 +22,8 @@ from mcap.reader import SeekingReader
 from mcap.records import Channel, Message, Metadata
 from mcap.stream_reader import StreamReader
 
+from core.errors import DataError
 from logs.topics import CONFIG_METADATA
-from planner.errors import DataError
 
 log = logging.getLogger(__name__)
 

@@ -33,9 +33,9 @@ from typing import IO, Any, Protocol
 import numpy as np
 from mcap.writer import CompressionType, Writer
 
+from core.errors import ConfigError
 from logs import foxglove as fg
 from logs import topics as t
-from planner.errors import ConfigError
 
 #: Chunks are written when they pass this size even without a flush (bytes, uncompressed).
 DEFAULT_CHUNK_SIZE = 1 << 20

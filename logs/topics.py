@@ -34,7 +34,7 @@ from typing import TYPE_CHECKING, Any, Final, cast
 import numpy as np
 from numpy.typing import ArrayLike
 
-from sim.kinematic import X, Y, Z
+from core.kinematic import X, Y, Z
 
 if TYPE_CHECKING:
     from planner.search import SearchResult, TreeSnapshot

@@ -38,10 +38,10 @@ from typing import Final
 import numpy as np
 from numpy.typing import NDArray
 
-from planner import airfield
+from core import airfield, units
+from core.errors import ConfigError, DataError
+from core.kinematic import CHI, X, Y, Z
 from planner.demos import Track
-from planner.errors import ConfigError, DataError
-from sim.kinematic import CHI, X, Y, Z
 
 Array = NDArray[np.float64]
 
@@ -60,7 +60,7 @@ FORMAT_VERSION: Final = 1
 
 _SECTOR_RAD: Final = 2.0 * math.pi / N_HEADING_SECTORS
 _N_CELLS: Final = int(round(2 * EXTENT_M / CELL_M))
-_ALT_EDGES_M: Final = np.array(ALT_BAND_EDGES_FT_AGL) * airfield.FT_TO_M + airfield.FIELD_ELEVATION_M
+_ALT_EDGES_M: Final = np.array(ALT_BAND_EDGES_FT_AGL) * units.FT_TO_M + airfield.FIELD_ELEVATION_M
 
 
 def _bins(x: Array, y: Array, z: Array, chi: Array) -> tuple[NDArray[np.int64], NDArray[np.int64],

@@ -5,7 +5,7 @@ Files (TrajAir's format, see ``planner.traces``): one scene per text file, space
 ``Frame ID x y z headwind crosswind``; Frame in seconds at 1 Hz, x y z in kilometres in the runway frame
 (z MSL), wind in m/s. ``headwind`` is the wind component along +x (the direction the air moves toward), so it
 is positive when the wind favours runway 26; ``crosswind`` is the component along +y. Together they are the
-(wx, wy) air-mass velocity that ``sim.kinematic.step`` takes.
+(wx, wy) air-mass velocity that ``core.kinematic.step`` takes.
 
 Everything returned here is SI: metres (runway frame, z MSL), seconds, m/s.
 
@@ -15,7 +15,7 @@ position and wind (flagged in ``Track.interpolated``); a longer gap splits the a
 A repeated frame with the same values is dropped; with different values it is a DataError naming both lines.
 Frames must be whole seconds apart (a 1 Hz file).
 
-Goal label of a track: the goal its flight reached (``planner.airfield.classify`` of its states): the last
+Goal label of a track: the goal its flight reached (``core.airfield.classify`` of its states): the last
 runway goal (R08, R26) if its samples ever enter a landing box, otherwise the sector where it last crossed the
 terminal circle outbound (the sector of the first sample of its final run of samples beyond
 TERMINAL_RADIUS_M), otherwise -1 (no goal: pattern work, a track cut short).
@@ -26,7 +26,7 @@ metres, runway frame; plus the track's goal label and the wind at k. ``Windows.r
 relative to the current position (history[:, -1]), optionally rotated into the current course frame.
 
 Generator (``generate_demos``, ``default_demos``). A stochastic pilot model flies KBTP traffic with
-``sim.kinematic.step`` (waypoint guidance with bank and roll-rate limits, in a slowly drifting wind) and writes
+``core.kinematic.step`` (waypoint guidance with bank and roll-rate limits, in a slowly drifting wind) and writes
 it in TrajAir's format. Each day draws a wind, which picks the runway (into the wind; 26 in light wind more
 often than 08), and a Poisson number of flights at uniform times. Arrivals start 9.6-11.5 km out on a uniform
 bearing; compliant ones fly the standard left-hand pattern: a 45-degree entry to the downwind (crossing
@@ -57,10 +57,10 @@ from typing import Any, Final
 import numpy as np
 from numpy.typing import NDArray
 
-from planner import airfield
-from planner.errors import ConfigError, DataError
+from core import airfield, angles, units
+from core.errors import ConfigError, DataError
+from core.kinematic import CHI, STATE_DIM, VS, V, X, Y, Z, horizontal_speed, step
 from planner.traces import TrajAirRow, read_trajair_scene, states_from_positions
-from sim.kinematic import CHI, STATE_DIM, VS, V, X, Y, Z, horizontal_speed, step
 
 log = logging.getLogger(__name__)
 
@@ -112,7 +112,7 @@ class Track:
         return airfield.GOAL_NAMES[self.goal] if self.goal >= 0 else "none"
 
     def states(self) -> Array:
-        """States (T, 6) in the ``sim.kinematic`` layout, from positions (``planner.traces.states_from_positions``:
+        """States (T, 6) in the ``core.kinematic`` layout, from positions (``planner.traces.states_from_positions``:
         course and speed of the ground velocity by central differences, so from this aircraft's own samples)."""
         return states_from_positions(self.positions)
 
@@ -401,7 +401,7 @@ def load_windows(path: str | Path, *, stride: int = 1, max_gap_s: float = MAX_IN
 # Each flight is a list of waypoints with target altitudes and airspeeds, built in a "pattern frame" in which
 # every runway looks like runway 26 (as in planner.guide): landing toward -x', left traffic on y' < 0. Runway 08's
 # pattern frame is the runway frame rotated by 180 degrees about the runway midpoint (x' = L - x, y' = -y, an
-# involution); a right-hand pattern mirrors y'. The pilots fly the waypoints with sim.kinematic.step at
+# involution); a right-hand pattern mirrors y'. The pilots fly the waypoints with core.kinematic.step at
 # PILOT_DT_S sub-steps: L1 lateral guidance (Park, Deyst and How 2004) with fly-by waypoints, bank and roll-rate
 # limits, first-order altitude and airspeed control with climb/descent-rate limits, in the day's wind. Flights do
 # not see each other (no sequencing or spacing between aircraft).
@@ -416,8 +416,8 @@ MANIFEST_NAME: Final = "manifest.json"
 #: Guidance sub-step (s); samples are recorded every 1 s.
 PILOT_DT_S: Final = 0.5
 _L: Final = airfield.RUNWAY_LENGTH_M
-_FT: Final = airfield.FT_TO_M
-_KT: Final = airfield.KT_TO_M_S
+_FT: Final = units.FT_TO_M
+_KT: Final = units.KT_TO_M_S
 _FIELD: Final = airfield.FIELD_ELEVATION_M
 _G: Final = 9.81
 
@@ -589,7 +589,7 @@ def _pattern_to_runway(xy: Array, runway: str) -> Array:
 
 
 def _course_to_runway(chi: float, runway: str) -> float:
-    return float(airfield.wrap_course_rad(chi + (math.pi if runway == "08" else 0.0)))
+    return float(angles.wrap_course_rad(chi + (math.pi if runway == "08" else 0.0)))
 
 
 def _wind_at(day_wind: Array, t_abs: Array) -> Array:
@@ -687,7 +687,7 @@ def _arrival_plan(rng: np.random.Generator, cfg: PilotModelConfig, runway: str, 
     wps = _pattern_to_runway(np.array(pts), runway)
     first = wps[1] - wps[0]
     chi0 = math.atan2(first[1], first[0]) + math.radians(rng.uniform(-20.0, 20.0))
-    state0 = np.array([wps[0, 0], wps[0, 1], cruise, float(airfield.wrap_course_rad(chi0)), v_cruise, 0.0])
+    state0 = np.array([wps[0, 0], wps[0, 1], cruise, float(angles.wrap_course_rad(chi0)), v_cruise, 0.0])
     start = airfield.SECTOR_GOALS[int(airfield.sector_of_bearing(bearing))]
     return _Plan("arrival", intent, runway, start, "R" + runway, day, t0, state0, wps, np.array(alts),
                  np.array(speeds), np.full(len(pts), np.nan), np.isin(np.arange(len(pts)), list(direct_to)),
@@ -701,7 +701,7 @@ def _departure_plan(rng: np.random.Generator, cfg: PilotModelConfig, runway: str
     goal = airfield.SECTOR_GOALS[k]
     sector_course = float(airfield.bearing_deg_to_course(45.0 * k))
     runway_course = _course_to_runway(math.pi, runway)
-    turn = abs(float(airfield.wrap_course_rad(sector_course - runway_course)))
+    turn = abs(float(angles.wrap_course_rad(sector_course - runway_course)))
     intent = "compliant"
     if turn >= math.radians(45.0) and rng.random() < cfg.early_turn_fraction:
         intent = "early_turn"

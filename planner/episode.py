@@ -14,8 +14,8 @@ from typing import Final
 import numpy as np
 from numpy.typing import NDArray
 
-from planner import airfield
-from planner.errors import ConfigError
+from core import airfield
+from core.errors import ConfigError
 from planner.policy import Policy, ValueFunction
 from planner.primitives import PrimitiveLibrary
 from planner.rules import ScenarioRules

@@ -13,7 +13,7 @@ position (all numbers are named constants below):
 For a departure the guide climbs straight out to STRAIGHT_OUT_AGL_M, then heads for the goal sector's exit
 point beyond the terminal circle, climbing to DEPARTURE_ALT_M_MSL.
 
-Everything is vectorised over states (..., 6) in the ``sim.kinematic`` layout.
+Everything is vectorised over states (..., 6) in the ``core.kinematic`` layout.
 """
 
 from __future__ import annotations
@@ -23,13 +23,13 @@ from typing import Final
 import numpy as np
 from numpy.typing import NDArray
 
-from planner import airfield
-from sim.kinematic import CHI, X, Y, Z
+from core import airfield, units
+from core.kinematic import CHI, X, Y, Z
 
 Array = NDArray[np.float64]
 
 L: Final = airfield.RUNWAY_LENGTH_M
-FT: Final = airfield.FT_TO_M
+FT: Final = units.FT_TO_M
 #: Downwind leg offset from the centre line (m) and its extent along the runway (m, pattern frame).
 DOWNWIND_OFFSET_M: Final = 1200.0
 DOWNWIND_ZONE_Y_M: Final = (-2000.0, -400.0)

@@ -56,10 +56,10 @@ import torch
 from numpy.typing import ArrayLike, NDArray
 from torch import Tensor, nn
 
-from planner import airfield
-from planner.errors import ConfigError, DataError
+from core import airfield
+from core.errors import ConfigError, DataError
+from core.kinematic import CHI
 from planner.primitives import N_SAMPLES, PrimitiveLibrary, build_library
-from sim.kinematic import CHI
 
 Array = NDArray[np.float64]
 

@@ -13,10 +13,11 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 from numpy.typing import NDArray
 
-from planner import airfield, guide
-from planner.errors import ConfigError
+from core import airfield
+from core.errors import ConfigError
+from core.kinematic import X, Y, Z
+from planner import guide
 from planner.primitives import PrimitiveLibrary, build_library
-from sim.kinematic import X, Y, Z
 
 Array = NDArray[np.float64]
 

@@ -2,7 +2,7 @@
 
 A primitive holds airspeed, vertical speed and bank angle constant for DURATION_S seconds. Its samples
 at t = 1, 2, ..., 20 s from the origin state (0, 0, 0, chi = 0) are generated once with
-``sim.kinematic.propagate``; a rollout from any state rotates them by the state's course and translates
+``core.kinematic.propagate``; a rollout from any state rotates them by the state's course and translates
 them (the model is invariant under rotation and translation, so this equals propagating from that state).
 
 Action order (the same in every variant, so an action index means the same everywhere):
@@ -28,21 +28,10 @@ from typing import Final, SupportsIndex
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from planner.airfield import FPM_TO_M_S, KT_TO_M_S, wrap_course_rad
-from planner.errors import ConfigError
-from sim.kinematic import (
-    CHI,
-    CONTROL_DIM,
-    STATE_DIM,
-    VS,
-    V,
-    X,
-    Y,
-    Z,
-    bank_for_turn_rate,
-    propagate,
-    turn_rate,
-)
+from core.angles import wrap_course_rad
+from core.errors import ConfigError
+from core.kinematic import CHI, CONTROL_DIM, STATE_DIM, VS, V, X, Y, Z, bank_for_turn_rate, propagate, turn_rate
+from core.units import FPM_TO_M_S, KT_TO_M_S
 
 FloatArray = NDArray[np.float64]
 
@@ -79,7 +68,7 @@ class PrimitiveLibrary:
     """A library of A motion primitives as read-only arrays (A = 30 for the built-in variants).
 
     names: A labels such as "70kt/+500fpm/L45"; airspeed_m_s, vs_m_s, bank_rad (right positive): (A,);
-    controls: (A, 3) = (v m/s, vs m/s, phi rad) for ``sim.kinematic.step``; heading_change_rad: (A,) course
+    controls: (A, 3) = (v m/s, vs m/s, phi rad) for ``core.kinematic.step``; heading_change_rad: (A,) course
     change over the primitive (CCW positive, not wrapped); rel_samples: (A, N_SAMPLES, 6) states at
     t = 1 .. N_SAMPLES s (SAMPLE_DT_S apart) from the origin state (0, 0, 0, chi = 0).
     """
@@ -131,7 +120,7 @@ class PrimitiveLibrary:
         """Every primitive from every state: states (B, 6) -> (B, A, N_SAMPLES, 6).
 
         Equal (to rounding) to
-        ``sim.kinematic.propagate(states[b], controls[a], N_SAMPLES, SAMPLE_DT_S, wind)`` for each b, a,
+        ``core.kinematic.propagate(states[b], controls[a], N_SAMPLES, SAMPLE_DT_S, wind)`` for each b, a,
         with CHI wrapped to [-pi, pi). Any leading shape works: (..., 6) -> (..., A, T, 6).
         ``wind``: optional constant wind velocity (m/s, runway frame), (2,) or (B, 2).
         """

@@ -37,10 +37,10 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from planner import airfield
-from planner.errors import RulesError
+from core import airfield, units
+from core.errors import RulesError
+from core.kinematic import CHI, VS, V, X, Y, Z
 from planner.stl import CompiledFormula, Summary, compile_formula
-from sim.kinematic import CHI, VS, V, X, Y, Z
 
 Array = NDArray[np.float64]
 
@@ -53,9 +53,9 @@ _BOUND_KEYS: dict[str, tuple[str, float, float]] = {
     "x_m": ("x", 1.0, 0.0),
     "y_m": ("y", 1.0, 0.0),
     "alt_m_msl": ("alt", 1.0, 0.0),
-    "alt_ft_msl": ("alt", airfield.FT_TO_M, 0.0),
+    "alt_ft_msl": ("alt", units.FT_TO_M, 0.0),
     "agl_m": ("alt", 1.0, airfield.FIELD_ELEVATION_M),
-    "agl_ft": ("alt", airfield.FT_TO_M, airfield.FIELD_ELEVATION_M),
+    "agl_ft": ("alt", units.FT_TO_M, airfield.FIELD_ELEVATION_M),
 }
 #: Regions bound x, y and altitude MSL (height above the field is altitude less the field elevation).
 _REGION_AXES = ("x", "y", "alt")
@@ -220,7 +220,7 @@ class RuleSet:
 
 
 def state_signals(samples: Array, names: Iterable[str] = STATE_SIGNALS) -> dict[str, Array]:
-    """State signals (..., T) from samples (..., T, 6) in the ``sim.kinematic`` layout."""
+    """State signals (..., T) from samples (..., T, 6) in the ``core.kinematic`` layout."""
     s = np.asarray(samples, dtype=float)
     out: dict[str, Array] = {}
     for n in names:

@@ -28,13 +28,13 @@ from typing import Any, Final
 import numpy as np
 from numpy.typing import NDArray
 
-from planner import airfield
-from planner.errors import ConfigError
+from core import airfield
+from core.errors import ConfigError
+from core.kinematic import STATE_DIM, X, Y, Z
 from planner.policy import Policy, ValueFunction
 from planner.primitives import PrimitiveLibrary
 from planner.rules import CompiledRule
 from planner.stl import Summary
-from sim.kinematic import STATE_DIM, X, Y, Z
 
 Array = NDArray[np.float64]
 

@@ -11,7 +11,7 @@ Semantics: rtamt's discrete-time, standard (quantitative) semantics over a finit
 
 Accepted: those operators, comparisons, and arithmetic (+, -, *, /, abs) over signals and constants. Anything
 else rtamt can parse (next, prev, once, historically, since, rise, fall, xor, iff, sqrt, exp, pow, ...) is refused
-with a :class:`~planner.errors.RulesError` that says which operator and where.
+with a :class:`~core.errors.RulesError` that says which operator and where.
 
 Fast path used by the search (``CompiledFormula.summarize`` / ``extend`` / ``children``): a trace is a prefix
 shared by all children of a search node plus each child's own samples. The formula is put in negation normal form;
@@ -40,7 +40,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from planner.errors import RulesError
+from core.errors import RulesError
 
 log = logging.getLogger(__name__)
 

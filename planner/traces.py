@@ -14,8 +14,8 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from planner.errors import DataError
-from sim.kinematic import CHI, STATE_DIM, VS, V, X, Y, Z
+from core.errors import DataError
+from core.kinematic import CHI, STATE_DIM, VS, V, X, Y, Z
 
 Array = NDArray[np.float64]
 

@@ -28,8 +28,8 @@ import torch
 from numpy.typing import ArrayLike, NDArray
 from torch import Tensor, nn
 
+from core.errors import ConfigError, DataError
 from planner.demos import Track, Windows, make_windows, split_tracks
-from planner.errors import ConfigError, DataError
 from planner.learned import (
     ALGOS,
     FUTURE_SAMPLES,

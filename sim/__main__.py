@@ -18,8 +18,8 @@ from collections.abc import Sequence
 from types import FrameType
 from typing import NoReturn
 
-from planner import airfield
-from planner.errors import ConfigError, FlightError
+from core import airfield
+from core.errors import ConfigError, ProjectError
 from sim.backend import AircraftBackend
 
 MODELS = ("kinematic", "jsbsim")
@@ -96,7 +96,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (ConfigError, ValueError) as exc:
         print(f"python -m sim: {exc}.", file=sys.stderr)
         return 2
-    except (FlightError, ImportError, OSError) as exc:
+    except (ProjectError, ImportError, OSError) as exc:
         print(f"python -m sim: cannot start the {args.model} model: {exc}.", file=sys.stderr)
         return 1
 
@@ -110,14 +110,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     except OSError as exc:
         print(f"python -m sim: cannot listen on {', '.join(args.listen or [DEFAULT_LISTEN])}: {exc}.", file=sys.stderr)
         return 1
-    except FlightError as exc:
+    except ProjectError as exc:
         print(f"python -m sim: the {args.model} model failed to start: {exc}.", file=sys.stderr)
         return 1
     for url in urls:
         print(f"listening {url}", flush=True)
     try:
         vehicle.run()
-    except FlightError as exc:
+    except ProjectError as exc:
         print(f"python -m sim: the simulation failed: {exc}.", file=sys.stderr)
         return 1
     return 0

@@ -4,7 +4,7 @@ Both backends turn a ``Setpoint`` into the same targets with the same laws, so a
 kinematic model and on JSBSim asks for the same manoeuvre; they differ only in how the targets are reached
 (instantly with rate limits for the kinematic model, through control surfaces for JSBSim).
 
-Conventions are ``sim.kinematic``'s: course/heading angles in radians from +x, counter-clockwise; bank in
+Conventions are ``core.kinematic``'s: course/heading angles in radians from +x, counter-clockwise; bank in
 radians, right wing down positive, so a positive bank turns clockwise (decreases the course).
 """
 
@@ -13,9 +13,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from planner.airfield import FPM_TO_M_S, course_to_bearing_deg
-from sim.backend import AircraftState, Setpoint
-from sim.kinematic import G_M_S2, horizontal_speed
+from core.airfield import course_to_bearing_deg
+from core.kinematic import horizontal_speed
+from core.state import AircraftState, Setpoint
+from core.units import FPM_TO_M_S, G_M_S2
 
 #: Climb rate used for a level primitive's altitude capture (m/s): 500 ft/min.
 LEVEL_CLIMB_RATE_M_S = 500.0 * FPM_TO_M_S

@@ -20,7 +20,7 @@ c172x has no airspeed or vertical-speed hold, so the project's autopilot is writ
 
 The heading loop closes on the direction of the air-relative velocity (the kinematic model's CHI); the nose
 heading differs from it by the sideslip, a fraction of a degree. State out: position from JSBSim's geodetic
-position (``planner.airfield.geodetic_to_runway``), course and groundspeed from the ground velocity, heading
+position (``core.airfield.geodetic_to_runway``), course and groundspeed from the ground velocity, heading
 from psi, true airspeed, climb rate, roll, pitch, throttle position.
 
 Wind: a constant vector in the runway frame (m/s, the direction the air moves towards), like
@@ -36,20 +36,18 @@ from dataclasses import dataclass
 
 import jsbsim
 
-from planner.airfield import (
+from core.airfield import (
     FIELD_ELEVATION_FT,
-    FT_TO_M,
-    KT_TO_M_S,
     bearing_deg_to_course,
     course_to_bearing_deg,
     geodetic_to_runway,
     runway_to_geodetic,
 )
-from planner.errors import FlightError
+from core.errors import SimulationError
+from core.state import AircraftState, Setpoint
+from core.units import FT_TO_M, G_M_S2, KT_TO_M_S
 from sim import jsbsim_properties as P
 from sim.autopilot import AutopilotLimits, PIController, bank_command, rate_limit, vs_command, wrap_pi
-from sim.backend import AircraftState, Setpoint
-from sim.kinematic import G_M_S2
 
 logger = logging.getLogger(__name__)
 
@@ -196,7 +194,7 @@ class JSBSimBackend:
         """Start airborne and trimmed at ``initial`` (position, heading, airspeed, vertical speed) flying
         ``setpoint``. The trim levels the wings; if no trim exists at the requested vertical speed, the
         aircraft is trimmed in level flight instead (logged) and the autopilot establishes the rest.
-        Raises ``FlightError`` when not even level flight can be trimmed (e.g. below the stall speed)."""
+        Raises ``SimulationError`` when not even level flight can be trimmed (e.g. below the stall speed)."""
         values = (initial.x_m, initial.y_m, initial.alt_m_msl, initial.heading_rad, initial.airspeed_m_s)
         if not all(math.isfinite(v) for v in values + (initial.vs_m_s,)):
             raise ValueError(f"initial state must be finite: {initial!r}")
@@ -218,7 +216,7 @@ class JSBSimBackend:
                 break
             except jsbsim.TrimFailureError as exc:
                 if k == len(attempts) - 1:
-                    raise FlightError(
+                    raise SimulationError(
                         f"JSBSim {AIRCRAFT} cannot be trimmed at {initial.airspeed_m_s:.1f} m/s "
                         f"at {initial.alt_m_msl:.0f} m MSL"
                     ) from exc
@@ -248,14 +246,14 @@ class JSBSimBackend:
         for _ in range(n):
             self._autopilot()
             if not fdm.run():
-                raise FlightError("JSBSim stopped running")
+                raise SimulationError("JSBSim stopped running")
             self._frames += 1
         self._state = self._make_state()
         return self._state
 
     @property
     def state(self) -> AircraftState:
-        """The latest state (raises ``FlightError`` before the first ``reset``)."""
+        """The latest state (raises ``SimulationError`` before the first ``reset``)."""
         self._require_reset()
         assert self._state is not None
         return self._state
@@ -284,7 +282,7 @@ class JSBSimBackend:
         fdm = jsbsim.FGFDMExec(self._root_dir)
         fdm.set_debug_level(0)
         if not fdm.load_model(AIRCRAFT):
-            raise FlightError(f"JSBSim could not load {AIRCRAFT} from {self._root_dir}")
+            raise SimulationError(f"JSBSim could not load {AIRCRAFT} from {self._root_dir}")
         fdm.set_dt(self._dt)
         self._fdm = fdm
         self._nodes = {}
@@ -312,11 +310,11 @@ class JSBSimBackend:
         self._set(P.fcs_flap_cmd_norm, flap_norm)
         self._set(P.propulsion_set_running, -1)
         if not fdm.run_ic():
-            raise FlightError("JSBSim rejected the initial conditions")
+            raise SimulationError("JSBSim rejected the initial conditions")
         got_n = self._get(P.atmosphere_wind_north_fps) * _FPS_TO_M_S
         got_e = self._get(P.atmosphere_wind_east_fps) * _FPS_TO_M_S
         if math.hypot(got_n - wind_n, got_e - wind_e) > 1e-6:
-            raise FlightError(
+            raise SimulationError(
                 f"JSBSim took the wind as ({got_n:.3f}, {got_e:.3f}) m/s north/east, "
                 f"not ({wind_n:.3f}, {wind_e:.3f})"
             )
@@ -526,7 +524,7 @@ class JSBSimBackend:
 
     def _require_reset(self) -> None:
         if self._state is None or self._fdm is None:
-            raise FlightError("the JSBSim backend has not been reset yet")
+            raise SimulationError("the JSBSim backend has not been reset yet")
 
     def _node(self, prop: P.Property) -> jsbsim.FGPropertyNode:
         node = self._nodes.get(prop.name)
@@ -534,13 +532,13 @@ class JSBSimBackend:
             assert self._fdm is not None
             found = self._fdm.get_property_manager().get_node(prop.name, False)
             if found is None:
-                raise FlightError(f"JSBSim {AIRCRAFT} has no property {prop.name!r}")
+                raise SimulationError(f"JSBSim {AIRCRAFT} has no property {prop.name!r}")
             node = self._nodes[prop.name] = found
         return node
 
     def _get(self, prop: P.Property) -> float:
         if self._fdm is None:
-            raise FlightError("the JSBSim backend has not been reset yet")
+            raise SimulationError("the JSBSim backend has not been reset yet")
         return float(self._node(prop).get_double_value())
 
     def _set(self, prop: P.Property, value: float) -> None:
@@ -553,5 +551,5 @@ class JSBSimBackend:
 
 
 def _bearing_to_course(bearing_deg: float) -> float:
-    """True bearing (deg) -> course angle (rad, CCW from +x) in [-pi, pi), via ``planner.airfield``."""
+    """True bearing (deg) -> course angle (rad, CCW from +x) in [-pi, pi), via ``core.airfield``."""
     return float(bearing_deg_to_course(bearing_deg))

@@ -1,6 +1,6 @@
 """The paper's kinematic aircraft behind the ``AircraftBackend`` protocol, with a rate-limited autopilot.
 
-The dynamics are ``sim.kinematic.step`` (never re-implemented here); this module only decides the control
+The dynamics are ``core.kinematic.step`` (never re-implemented here); this module only decides the control
 (airspeed v, vertical speed vs, bank phi) held over each internal sub-step from the current ``Setpoint``:
 
 - airspeed approaches its target at ``limits.airspeed_accel_m_s2``;
@@ -21,11 +21,12 @@ import math
 
 import numpy as np
 
-from planner.airfield import KT_TO_M_S, bearing_deg_to_course
-from planner.errors import FlightError
-from sim import kinematic
+from core import kinematic
+from core.airfield import bearing_deg_to_course
+from core.errors import SimulationError
+from core.state import AircraftState, Setpoint
+from core.units import KT_TO_M_S
 from sim.autopilot import AutopilotLimits, bank_command, rate_limit, vs_command, wrap_pi
-from sim.backend import AircraftState, Setpoint
 
 #: Default internal integration step (s); ``step(dt)`` splits dt into equal sub-steps no longer than this.
 DEFAULT_SUBSTEP_S = 0.05
@@ -125,7 +126,7 @@ class KinematicBackend:
 
     @property
     def state(self) -> AircraftState:
-        """The latest state (raises ``FlightError`` before the first ``reset``)."""
+        """The latest state (raises ``SimulationError`` before the first ``reset``)."""
         self._require_reset()
         assert self._state is not None
         return self._state
@@ -141,7 +142,7 @@ class KinematicBackend:
 
     def _require_reset(self) -> None:
         if self._state is None:
-            raise FlightError("the kinematic backend has not been reset yet")
+            raise SimulationError("the kinematic backend has not been reset yet")
 
     def _set_targets(self, setpoint: Setpoint) -> None:
         self._setpoint = setpoint

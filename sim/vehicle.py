@@ -17,7 +17,7 @@ codec is pymavlink's ``MAVLink`` class (``parse_buffer`` / ``pack``), so nothing
 protocol is testable without sockets through ``MemoryPeer``, ``Vehicle.feed`` and ``Vehicle.advance``.
 
 Units: SI inside (runway frame, ``sim.backend``); MAVLink units (degE7, mm, cm/s, centidegrees, degrees true)
-only at the edge, converted with ``planner.airfield``.
+only at the edge, converted with ``core.airfield``.
 """
 
 from __future__ import annotations
@@ -36,9 +36,10 @@ from typing import Any, Final, TypeAlias
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from planner import airfield
-from planner.errors import ConfigError
-from sim.backend import AircraftBackend, AircraftState, Setpoint
+from core import airfield, units
+from core.errors import ConfigError
+from core.state import AircraftState, Setpoint
+from sim.backend import AircraftBackend
 
 logger = logging.getLogger(__name__)
 
@@ -183,7 +184,7 @@ def default_params(speedup: float) -> list[Param]:
         Param("SYSID_MYGCS", 255.0, i16, 1, 255),
         Param("AIRSPEED_MIN", 20.0, f32, 5.0, 100.0),
         Param("AIRSPEED_MAX", 80.0, f32, 5.0, 100.0),
-        Param("AIRSPEED_CRUISE", 90.0 * airfield.KT_TO_M_S, f32, 5.0, 100.0),
+        Param("AIRSPEED_CRUISE", 90.0 * units.KT_TO_M_S, f32, 5.0, 100.0),
         Param("ROLL_LIMIT_DEG", 30.0, f32, 0.0, 90.0, writable=False),
         Param("SIM_SPEEDUP", float(speedup), f32, 0.0, math.inf, writable=False),
     ]

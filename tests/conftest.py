@@ -13,9 +13,8 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from planner import airfield
-from sim import kinematic
-from sim.backend import AircraftState, Setpoint
+from core import airfield, kinematic
+from core.state import AircraftState, Setpoint
 
 # --- vehicle (sim/vehicle.py) ----------------------------------------------------------------------------------
 

@@ -1,4 +1,4 @@
-"""Tests of planner.airfield: geodesy, headings, goal sectors, runway boxes, events, starts and scenarios."""
+"""Tests of core.airfield: geodesy, headings, goal sectors, runway boxes, events, starts and scenarios."""
 
 from __future__ import annotations
 
@@ -11,9 +11,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from planner import airfield as af
-from planner.errors import ConfigError
-from sim.kinematic import CHI, VS, V, X, Y, Z
+from core import airfield as af
+from core.errors import ConfigError
+from core.kinematic import CHI, VS, V, X, Y, Z
 
 CX, CY = af.FIELD_CENTER_XY_M
 TOL_HEADING = math.radians(af.RUNWAY_GOAL_MAX_HEADING_ERROR_DEG)

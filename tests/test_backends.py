@@ -8,12 +8,14 @@ from collections.abc import Callable
 import numpy as np
 import pytest
 
-from planner.airfield import KT_TO_M_S, PATTERN_ALTITUDE_M_MSL, bearing_deg_to_course, course_to_bearing_deg
-from planner.errors import FlightError
+from core import kinematic
+from core.airfield import PATTERN_ALTITUDE_M_MSL, bearing_deg_to_course, course_to_bearing_deg
+from core.errors import SimulationError
+from core.state import AircraftState, Setpoint
+from core.units import KT_TO_M_S
 from planner.primitives import paper_library
-from sim import kinematic
 from sim.autopilot import AutopilotLimits, bank_command, primitive_setpoint, vs_command, wrap_pi
-from sim.backend import AircraftBackend, AircraftState, Setpoint
+from sim.backend import AircraftBackend
 from sim.jsbsim_backend import JSBSimBackend
 from sim.kinematic_backend import KinematicBackend
 
@@ -52,9 +54,9 @@ def heading_error_deg(s: AircraftState, bearing_deg: float) -> float:
 def test_backend_conformance(name: str) -> None:
     make = BACKENDS[name]
     backend = make()
-    with pytest.raises(FlightError):
+    with pytest.raises(SimulationError):
         backend.step(1.0)  # not reset yet
-    with pytest.raises(FlightError):
+    with pytest.raises(SimulationError):
         _ = backend.state
 
     # reset returns the initial state.
@@ -223,7 +225,7 @@ def test_kinematic_airspeed_is_rate_limited() -> None:
 
 
 def test_kinematic_steady_flight_is_the_model_itself() -> None:
-    """With nothing to change, the backend's trajectory is sim.kinematic.propagate's, sample for sample."""
+    """With nothing to change, the backend's trajectory is core.kinematic.propagate's, sample for sample."""
     backend = KinematicBackend(wind_m_s=WIND)
     init = level_start(V70, course=1.0)
     backend.reset(init, hold(init))

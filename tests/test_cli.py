@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from app.cli import main
-from planner import airfield
+from core import airfield
 from planner.primitives import build_library
 from planner.rules import load_rules
 from planner.stl import rtamt_robustness

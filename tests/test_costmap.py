@@ -8,9 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from planner import airfield, costmap, demos
+from core import airfield
+from core.errors import DataError
+from planner import costmap, demos
 from planner.costmap import CostMapValue
-from planner.errors import DataError
 from planner.policy import ValueFunction
 
 L = airfield.RUNWAY_LENGTH_M

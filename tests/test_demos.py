@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 
 from app.cli import main
-from planner import airfield, demos
-from planner.errors import ConfigError, DataError
+from core import airfield
+from core.errors import ConfigError, DataError
+from planner import demos
 from planner.rules import load_rules
 from planner.stl import rtamt_robustness
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from planner import airfield
+from core import airfield
 from planner.episode import RESULT_GOAL, RESULT_TIMEOUT, RESULT_WRONG_GOAL, fly_episode, result_of_event
 from planner.policy import HeuristicPolicy, ProgressValue
 from planner.primitives import build_library

@@ -27,12 +27,12 @@ from typing import Any
 import jsonschema
 import pytest
 
+from core import airfield
+from core.errors import DataError
+from core.kinematic import X, Y
 from logs import topics
 from logs.reader import FlightLog, LoggedMessage, read_flight
-from planner import airfield
-from planner.errors import DataError
 from planner.primitives import DURATION_S
-from sim.kinematic import X, Y
 
 #: Wall seconds a whole short flight may take (simulator start included) before it counts as hung.
 FLY_TIMEOUT_S = 90.0

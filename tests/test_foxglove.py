@@ -17,11 +17,11 @@ from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
+from core import airfield
 from logs import foxglove as fg
 from logs import topics as t
 from logs.reader import read_flight
 from logs.recorder import Recorder
-from planner import airfield
 from planner.rules import Region, load_rules
 
 FORMULA = "eventually(downwind_26 and eventually(base_26 and eventually(always(final_26))))"

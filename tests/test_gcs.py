@@ -42,8 +42,8 @@ from app.gcs import (
     value_names,
 )
 from app.link import StateDecoder
+from core import airfield
 from logs.reader import read_flight
-from planner import airfield
 
 REPO = Path(__file__).resolve().parent.parent
 GUIDED = mavlink.PLANE_MODE_GUIDED

@@ -7,18 +7,12 @@ import math
 
 import pytest
 
-from planner.airfield import (
-    FPM_TO_M_S,
-    KT_TO_M_S,
-    PATTERN_ALTITUDE_M_MSL,
-    bearing_deg_to_course,
-    course_to_bearing_deg,
-    start_state,
-)
-from planner.errors import FlightError
+from core.airfield import PATTERN_ALTITUDE_M_MSL, bearing_deg_to_course, course_to_bearing_deg, start_state
+from core.errors import SimulationError
+from core.state import AircraftState, Setpoint
+from core.units import FPM_TO_M_S, KT_TO_M_S
 from sim import jsbsim_properties
 from sim.autopilot import primitive_setpoint, wrap_pi
-from sim.backend import AircraftState, Setpoint
 from sim.jsbsim_backend import JSBSimBackend
 
 V70 = 70.0 * KT_TO_M_S
@@ -80,7 +74,7 @@ def test_jsbsim_is_silent(capfd: pytest.CaptureFixture[str]) -> None:
     backend = JSBSimBackend()
     s0 = backend.reset(start(V70, vs=-VS500), hold(start()))
     backend.step(1.0)
-    with pytest.raises(FlightError):  # a failing trim makes JSBSim complain
+    with pytest.raises(SimulationError):  # a failing trim makes JSBSim complain
         JSBSimBackend().reset(start(15.0), hold(start(15.0)))
     out, err = capfd.readouterr()
     assert out == "" and err == ""
@@ -90,7 +84,7 @@ def test_jsbsim_is_silent(capfd: pytest.CaptureFixture[str]) -> None:
 
 
 def test_untrimmable_start_raises() -> None:
-    with pytest.raises(FlightError, match="cannot be trimmed"):
+    with pytest.raises(SimulationError, match="cannot be trimmed"):
         JSBSimBackend().reset(start(15.0), hold(start(15.0)))
 
 
@@ -187,6 +181,6 @@ def test_runway_start_climbs_out() -> None:
 
 
 def test_jsbsim_messages_go_to_logging(caplog: pytest.LogCaptureFixture) -> None:
-    with caplog.at_level(logging.DEBUG, logger="sim.jsbsim_backend"), pytest.raises(FlightError):
+    with caplog.at_level(logging.DEBUG, logger="sim.jsbsim_backend"), pytest.raises(SimulationError):
         JSBSimBackend().reset(start(15.0), hold(start(15.0)))
     assert any(r.getMessage().startswith("JSBSim: ") for r in caplog.records)

@@ -12,8 +12,10 @@ import numpy as np
 import pytest
 import torch
 
-from planner import airfield, demos
-from planner.errors import ConfigError, DataError
+from core import airfield, units
+from core.errors import ConfigError, DataError
+from core.kinematic import CHI, VS, V, X, Z
+from planner import demos
 from planner.learned import (
     FUTURE_SAMPLES,
     HISTORY_SAMPLES,
@@ -39,7 +41,6 @@ from planner.train import (
     train,
     windows_from_tracks,
 )
-from sim.kinematic import CHI, VS, V, X, Z
 
 LIB = build_library()
 TINY = ModelArgs(channels=8, levels=3, kernel=3, goal_dim=8, hidden=32)
@@ -179,7 +180,7 @@ def test_shipped_weights_condition_on_the_goal(algo: str) -> None:
     # Climbing out of runway 26 at 1200 ft above the field, past its departure end, heading west-south-west.
     s = airfield.start_state("R26")
     s[X] -= 1000.0
-    s[Z] = airfield.FIELD_ELEVATION_M + 1200 * airfield.FT_TO_M
+    s[Z] = airfield.FIELD_ELEVATION_M + 1200 * units.FT_TO_M
     s[VS] = 2.54
     s[V] = 36.0
     h = _flown(s, "70kt/+500fpm/S0", 10)

@@ -27,8 +27,8 @@ from app.link import (
     parse_link_url,
     result_name,
 )
-from planner import airfield
-from planner.errors import ConfigError, LinkError
+from core import airfield
+from core.errors import ConfigError, LinkError
 from sim.kinematic_backend import KinematicBackend
 
 Serve = Callable[..., Any]

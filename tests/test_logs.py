@@ -19,11 +19,11 @@ import numpy as np
 import pytest
 from mcap.writer import Writer
 
+from core import airfield
+from core.errors import DataError
 from logs import topics as t
 from logs.reader import FlightLog, read_flight
 from logs.recorder import Recorder, default_log_path, encode_json
-from planner import airfield
-from planner.errors import DataError
 from planner.policy import ProgressValue, make_policy
 from planner.primitives import PrimitiveLibrary, build_library
 from planner.rules import ScenarioRules, load_rules

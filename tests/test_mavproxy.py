@@ -22,7 +22,7 @@ from typing import IO, Any
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from planner import airfield
+from core import airfield
 
 REPO = Path(__file__).resolve().parent.parent
 #: Wall seconds the whole exchange may take before the test fails.

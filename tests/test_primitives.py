@@ -10,10 +10,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
+from core.angles import wrap_course_rad
+from core.errors import ConfigError
+from core.kinematic import CHI, VS, V, X, Y, Z, propagate
+from core.units import FPM_TO_M_S, G_M_S2, KT_TO_M_S
 from planner import primitives as pr
-from planner.airfield import FPM_TO_M_S, KT_TO_M_S, wrap_course_rad
-from planner.errors import ConfigError
-from sim.kinematic import CHI, G_M_S2, VS, V, X, Y, Z, propagate
 
 PAPER = pr.paper_library()
 AUTHORS = pr.authors_library()
@@ -171,7 +172,7 @@ state_strategy = st.tuples(
 
 
 def reference_rollout(lib: pr.PrimitiveLibrary, states: np.ndarray, wind: np.ndarray | None) -> np.ndarray:
-    """Propagate every primitive from every state with sim.kinematic.propagate: (B, 6) -> (B, A, 20, 6)."""
+    """Propagate every primitive from every state with core.kinematic.propagate: (B, 6) -> (B, A, 20, 6)."""
     b = states.shape[0]
     s = np.broadcast_to(states[:, None, :], (b, lib.n_actions, 6))
     c = np.broadcast_to(lib.controls[None], (b, lib.n_actions, 3))

@@ -19,9 +19,9 @@ from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
 from app.cli import main
+from core.errors import DataError
 from logs import topics as t
 from logs.reader import read_flight
-from planner.errors import DataError
 
 ROOT = Path(__file__).resolve().parents[1]
 #: Every wait on a flight process ends after this many wall seconds at most.

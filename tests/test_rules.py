@@ -9,11 +9,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from planner import airfield
-from planner.errors import RulesError
+from core import airfield
+from core.errors import RulesError
+from core.kinematic import STATE_DIM, Z
 from planner.rules import STATE_SIGNALS, all_scenarios, load_rules, parse_rules, state_signals
 from planner.stl import rtamt_robustness
-from sim.kinematic import STATE_DIM, Z
 
 GOOD = """
 [regions.box]

@@ -9,13 +9,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from planner import airfield
-from planner.errors import ConfigError
+from core import airfield
+from core.errors import ConfigError
+from core.kinematic import CHI, STATE_DIM, V, X, Y, Z
 from planner.policy import HeuristicPolicy, ProgressValue, UniformPolicy
 from planner.primitives import build_library
 from planner.rules import load_rules, parse_rules
 from planner.search import ROOT_INDEX, UNEXPANDED, Search, SearchConfig, selection_scores
-from sim.kinematic import CHI, STATE_DIM, V, X, Y, Z
 
 LIB = build_library()
 GOLDEN = Path(__file__).with_name("data") / "golden_tree.json"

@@ -9,7 +9,7 @@ import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
-from planner.errors import RulesError
+from core.errors import RulesError
 from planner.stl import MAX_SUMMARY_VARIABLES, compile_formula, parse_formula, rtamt_robustness
 
 SIGNALS = ("a", "b", "c")

@@ -15,9 +15,9 @@ from typing import Any
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from planner import airfield
-from planner.errors import ConfigError
-from sim.backend import Setpoint
+from core import airfield
+from core.errors import ConfigError
+from core.state import Setpoint
 from sim.vehicle import (
     FLIGHT_SW_VERSION,
     SET_MODE_ACK_COMMAND,

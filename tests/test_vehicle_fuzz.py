@@ -194,7 +194,7 @@ def test_fuzz_keeps_serving(vehicle_serve: Serve, vehicle_connect: Connect) -> N
 
 def test_fuzz_in_memory_many_small_feeds(vehicle_stub_backend: Callable[[], Any]) -> None:
     """The same inputs fed byte-chunk by byte-chunk, without sockets, interleaved with simulation ticks."""
-    from planner import airfield
+    from core import airfield
     from sim.vehicle import MemoryPeer, Vehicle, initial_conditions
 
     initial, setpoint = initial_conditions(airfield.start_state("S"))

@@ -24,20 +24,13 @@ import numpy as np
 import pymap3d
 from numpy.typing import ArrayLike, NDArray
 
-from planner.errors import ConfigError
-from sim.kinematic import CHI, STATE_DIM, VS, V, X, Y, Z
+from core.angles import wrap_bearing_deg, wrap_course_rad
+from core.errors import ConfigError
+from core.kinematic import CHI, STATE_DIM, VS, V, X, Y, Z
+from core.units import FPM_TO_M_S, FT_TO_M, KT_TO_M_S
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
-
-# --- unit conversions ---------------------------------------------------------------------------------------
-
-#: International knot (1852 m per hour) in m/s: 70 kt = 36.011 m/s.
-KT_TO_M_S: Final = 1852.0 / 3600.0
-#: International foot in metres.
-FT_TO_M: Final = 0.3048
-#: Feet per minute in m/s: 500 ft/min = 2.54 m/s.
-FPM_TO_M_S: Final = FT_TO_M / 60.0
 
 # --- airfield facts -----------------------------------------------------------------------------------------
 
@@ -137,18 +130,6 @@ def runway_to_geodetic(x_m: ArrayLike, y_m: ArrayLike, z_m_msl: ArrayLike) -> tu
 
 # --- headings -----------------------------------------------------------------------------------------------
 
-
-def wrap_course_rad(angle_rad: ArrayLike) -> FloatArray:
-    """Wrap angles (rad) into the half-open [-pi, pi) (never +pi, unlike a bare modulo can give)."""
-    a = np.asarray(angle_rad, dtype=float)
-    r = (a + np.pi) % (2.0 * np.pi) - np.pi
-    return np.where(r >= np.pi, r - 2.0 * np.pi, r)
-
-
-def wrap_bearing_deg(bearing_deg: ArrayLike) -> FloatArray:
-    """Wrap bearings (deg) into the half-open [0, 360)."""
-    b = np.asarray(bearing_deg, dtype=float) % 360.0
-    return np.where(b >= 360.0, b - 360.0, b)
 
 
 def course_to_bearing_deg(chi_rad: ArrayLike) -> FloatArray:

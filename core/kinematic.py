@@ -1,6 +1,7 @@
 """The paper's kinematic aircraft model as one pure, vectorised transition function.
 
-State layout (last axis, ``STATE_DIM`` = 6), SI units, runway frame (see ``planner.airfield``):
+State layout (last axis, ``STATE_DIM`` = 6), SI units, runway frame (see ``core.airfield``); ``core.state``
+converts between this vector and the named ``AircraftState``:
 
     X, Y     position in metres (+x along runway 08 -> 26, +y 90 degrees left of +x)
     Z        altitude in metres above mean sea level
@@ -23,7 +24,8 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-G_M_S2 = 9.81
+from core.angles import wrap_course_rad
+from core.units import G_M_S2
 
 X, Y, Z, CHI, V, VS = range(6)
 STATE_DIM = 6
@@ -83,7 +85,7 @@ def step(
     out[..., X] = s[..., X] + dx
     out[..., Y] = s[..., Y] + dy
     out[..., Z] = s[..., Z] + vs * dt
-    out[..., CHI] = wrap_angle(chi1)
+    out[..., CHI] = wrap_course_rad(chi1)
     out[..., V] = v
     out[..., VS] = vs
     if wind is not None:
@@ -92,12 +94,6 @@ def step(
         out[..., Y] += wv[..., 1] * dt
     return out
 
-
-def wrap_angle(a: ArrayLike) -> NDArray[np.float64]:
-    """Wrap angles (rad) into [-pi, pi)."""
-    a = np.asarray(a, dtype=float)
-    r = (a + np.pi) % (2.0 * np.pi) - np.pi
-    return np.where(r >= np.pi, r - 2.0 * np.pi, r)  # rounding can land exactly on +pi
 
 
 def propagate(
