@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import sys
 import time
 import tracemalloc
 from collections.abc import Callable
 
 import numpy as np
 
+from app.output import EXIT_OK, print_json
 from app.setup import build_setup
 from core import airfield
 from planner.policy import Policy
@@ -135,3 +137,14 @@ def run_bench(quick: bool = False, progress: Callable[[str], None] | None = None
     say("tree memory at 10,000 simulations")
     out["tree_10k_simulations_peak_mb"] = tree_memory_mb(history, 2000 if quick else 10_000)
     return out
+
+
+def bench_command(quick: bool, as_json: bool) -> int:
+    """The ``bench`` command: progress on stderr, then one line per figure or the ``--json`` object."""
+    out = run_bench(quick=quick, progress=lambda m: print(m, file=sys.stderr, flush=True))
+    if as_json:
+        print_json(out)
+    else:
+        for k, v in out.items():
+            print(f"{k}: {v}")
+    return EXIT_OK

@@ -1,49 +1,41 @@
-"""The command line: ``python -m app {fly,evaluate,bench,rules} ...``. The only module that reads argv.
+"""The command line: ``python -m app {fly,evaluate,bench,replay,rules,train,demos} ...``; the only reader of argv.
 
-Exit codes: 0 success (for ``fly``: the wanted goal was reached), 1 the flight ended otherwise, 2 a usage or
-configuration error, 3 the link to the vehicle failed.
+Each command's options become a frozen options object (``FlyOptions``, ``EvaluateOptions``, ...), validated on
+construction, which the command's module runs; errors map to the documented exit codes in ``app.output``.
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
-import json
 import logging
 import math
 import sys
-from collections.abc import Sequence
-from typing import Any
+from collections.abc import Callable, Sequence
 
-from app.setup import DEFAULT_SIMULATIONS, DEFAULT_VALUE, VALUE_NAMES
-from core.errors import ConfigError, LinkError, ProjectError
+from app.output import EXIT_INTERRUPTED, exit_code_for
+from app.setup import DEFAULT_POLICY, DEFAULT_SIMULATIONS, DEFAULT_VALUE, VALUE_NAMES
+from core.errors import ProjectError
+from planner.flight import DEFAULT_MAX_STEPS
 
 log = logging.getLogger("app")
 
-EXIT_OK = 0
-EXIT_NOT_REACHED = 1
-EXIT_USAGE = 2
-EXIT_LINK = 3
+
+def _whole_number_at_least(low: int) -> Callable[[str], int]:
+    """An argparse type: a whole number >= ``low``."""
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+        if v < low:
+            raise argparse.ArgumentTypeError(f"must be at least {low}, got {v}")
+        return v
+
+    return parse
 
 
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {v}")
-    return v
-
-
-def _nonneg_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"must be at least 0, got {v}")
-    return v
+_positive_int = _whole_number_at_least(1)
+_nonneg_int = _whole_number_at_least(0)
 
 
 def _positive_float(text: str) -> float:
@@ -56,37 +48,14 @@ def _positive_float(text: str) -> float:
     return v
 
 
-def _json_default(o: Any) -> Any:
-    if isinstance(o, float) and not math.isfinite(o):
-        return None
-    if hasattr(o, "tolist"):
-        return o.tolist()
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
-
-
-def _clean(o: Any) -> Any:
-    """Replace non-finite floats by None so that the output is strict JSON."""
-    if isinstance(o, float):
-        return o if math.isfinite(o) else None
-    if isinstance(o, dict):
-        return {k: _clean(v) for k, v in o.items()}
-    if isinstance(o, list | tuple):
-        return [_clean(v) for v in o]
-    return o
-
-
-def print_json(obj: Any) -> None:
-    print(json.dumps(_clean(obj), default=_json_default), flush=True)
-
-
 # ---------------------------------------------------------------------------------------------------------------
 # Parser
 # ---------------------------------------------------------------------------------------------------------------
 
 
 def _add_planner_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--policy", default="heuristic",
-                   help="bc, goalgail, heuristic, uniform, or a checkpoint path (default: heuristic)")
+    p.add_argument("--policy", default=DEFAULT_POLICY,
+                   help=f"bc, goalgail, heuristic, uniform, or a checkpoint path (default: {DEFAULT_POLICY})")
     p.add_argument("--rules", metavar="FILE", help="rules file (TOML); default: the KBTP rules shipped")
     p.add_argument("--value", choices=VALUE_NAMES, default=DEFAULT_VALUE,
                    help=f"leaf value function (default {DEFAULT_VALUE})")
@@ -112,7 +81,8 @@ def build_parser() -> argparse.ArgumentParser:
     budget.add_argument("--budget", type=_positive_float, metavar="SECONDS",
                         help="wall-clock planning budget per decision instead of a simulation count")
     fly.add_argument("--speedup", type=_positive_float, default=1.0, help="simulation speed-up (default 1)")
-    fly.add_argument("--max-steps", type=_positive_int, default=30, help="decisions before timeout (default 30)")
+    fly.add_argument("--max-steps", type=_positive_int, default=DEFAULT_MAX_STEPS,
+                     help=f"decisions before timeout (default {DEFAULT_MAX_STEPS})")
     fly.add_argument("--log", metavar="PATH", help="MCAP file to record to (default runs/<time>_<scenario>.mcap)")
     fly.add_argument("--gcs", metavar="URL", help="forward to a ground station, e.g. udpout:127.0.0.1:14550")
     fly.add_argument("--json", action="store_true", help="print one JSON object as the last line")
@@ -123,10 +93,11 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--workers", type=_positive_int, default=2, help="parallel processes (default 2)")
     ev.add_argument("--simulations", type=_positive_int, default=DEFAULT_SIMULATIONS,
                     help=f"simulations per decision (default {DEFAULT_SIMULATIONS})")
-    ev.add_argument("--max-steps", type=_positive_int, default=30, help="decisions per episode (default 30)")
+    ev.add_argument("--max-steps", type=_positive_int, default=DEFAULT_MAX_STEPS,
+                    help=f"decisions per episode (default {DEFAULT_MAX_STEPS})")
     ev.add_argument("--stl", choices=("both", "on", "off"), default="both",
                     help="run with the STL term, without it, or both (default)")
-    ev.add_argument("--policy", default="heuristic", help="policy (default heuristic)")
+    ev.add_argument("--policy", default=DEFAULT_POLICY, help=f"policy (default {DEFAULT_POLICY})")
     ev.add_argument("--value", choices=VALUE_NAMES, default=DEFAULT_VALUE,
                     help=f"leaf value function (default {DEFAULT_VALUE})")
     ev.add_argument("--rules", metavar="FILE", help="rules file (TOML)")
@@ -186,142 +157,67 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# Commands
+# Commands: argv -> options -> the command's module
 # ---------------------------------------------------------------------------------------------------------------
 
 
-def cmd_rules_check(args: argparse.Namespace) -> int:
-    from planner.rules import all_scenarios, load_rules
+def cmd_fly(args: argparse.Namespace) -> int:
+    from app.fly import FlyOptions, fly
 
-    ruleset = load_rules(args.file)
-    counts = ruleset.check(all_scenarios())
-    if args.json:
-        print_json({"file": ruleset.source, "regions": sorted(ruleset.regions), "rules": counts, "ok": True})
-    else:
-        print(f"{ruleset.source}: {len(ruleset.regions)} regions, {len(ruleset.rules)} rules, all compile")
-        for name, rule in ruleset.rules.items():
-            print(f"  {name}: {counts[name]} scenarios  {rule.formula}")
-    return EXIT_OK
-
-
-def _read_trace(path: str, aircraft: str | None) -> Any:
-    from pathlib import Path
-
-    from planner.traces import read_csv_trace, states_from_positions, trajair_track
-
-    p = Path(path)
-    if not p.exists():
-        raise ConfigError(f"{path}: no such file")
-    if not p.is_file():
-        raise ConfigError(f"{path}: not a file")
-    with p.open("rb") as fh:
-        head = fh.read(256).decode("utf-8", errors="replace")
-    first = head.splitlines()[0] if head.strip() else ""
-    if first.replace(" ", "").startswith("t,x,y,alt"):
-        _, pos = read_csv_trace(p)
-    elif "," in first:
-        raise ConfigError(f"{path}, line 1: a CSV trace needs the header t,x,y,alt (s, m, m, m MSL), got {first!r}")
-    else:
-        _, pos = trajair_track(p, aircraft)
-    return states_from_positions(pos)
-
-
-def cmd_rules_eval(args: argparse.Namespace) -> int:
-    from core import airfield
-    from planner.rules import load_rules
-
-    ruleset = load_rules(args.rules)
-    states = _read_trace(args.trace, args.id)
-    if args.formula is not None:
-        rule = ruleset.compile_formula_text(args.formula, "formula")
-        name = "formula"
-    else:
-        if args.rule not in ruleset.rules:
-            raise ConfigError(f"{ruleset.source}: no rule named {args.rule!r} "
-                              f"(rules: {', '.join(ruleset.rules)})")
-        scenario = airfield.Scenario.parse(args.scenario) if args.scenario else airfield.DEFAULT_SCENARIO
-        rule = ruleset.compile_rule(ruleset.rules[args.rule], scenario)
-        name = args.rule
-    rho = float(rule.robustness(states))
-    satisfied = rho > 0
-    if args.json:
-        print_json({"rule": name, "formula": rule.text, "samples": int(states.shape[0]), "robustness": rho,
-                    "satisfied": satisfied})
-    else:
-        print(f"{name}: robustness {rho:.3f} over {states.shape[0]} samples: "
-              f"{'satisfied' if satisfied else 'violated'}")
-    return EXIT_OK
+    return fly(FlyOptions(sim=args.sim, connect=args.connect, start=args.start, goal=args.goal, policy=args.policy,
+                          rules=args.rules, value=args.value, stl=not args.no_stl, simulations=args.simulations,
+                          budget=args.budget, speedup=args.speedup, max_steps=args.max_steps, seed=args.seed,
+                          log=args.log, gcs=args.gcs, json=args.json))
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
+    from app.evaluate import EvaluateOptions, run_evaluate
 
-    from app.evaluate import evaluate, parse_cells
-
-    cells = parse_cells(args.cells)
-    modes = {"both": (False, True), "on": (True,), "off": (False,)}[args.stl]
-    bar = tqdm(total=len(cells) * len(modes) * args.episodes, desc="episodes", unit="ep", file=sys.stderr,
-               disable=None)
-
-    def progress(done: int, total: int) -> None:
-        bar.update(done - bar.n)
-
-    rows = evaluate(cells, args.policy, args.episodes, args.seed, args.workers, args.simulations,
-                    args.max_steps, args.rules, modes, progress, value=args.value)
-    bar.close()
-    print(f"{'planner':<22} {'scenario':<9} {'n':>4} {'success':>8} {'STL score':>10} {'mean rho (m)':>13}")
-    for r in rows:
-        print(f"{r.planner:<22} {r.scenario:<9} {r.episodes:>4} {r.success_rate:>8.2f} {r.stl_score:>10.2f} "
-              f"{r.mean_robustness:>13.1f}")
-    for stl in modes:
-        mine = [r for r in rows if r.stl == stl]
-        n = sum(r.episodes for r in mine)
-        succ = sum(r.success_rate * r.episodes for r in mine) / n
-        sat = sum(r.stl_score * r.episodes for r in mine) / n
-        print(f"{'total ' + ('with STL' if stl else 'without STL'):<32} {n:>4} {succ:>8.2f} {sat:>10.2f}")
-    if args.json:
-        print_json({"cells": [dataclasses.asdict(r) for r in rows]})
-    return EXIT_OK
+    return run_evaluate(EvaluateOptions(episodes=args.episodes, cells=args.cells, policy=args.policy,
+                                        value=args.value, rules=args.rules, stl=args.stl, workers=args.workers,
+                                        simulations=args.simulations, max_steps=args.max_steps, seed=args.seed,
+                                        json=args.json))
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    from app.bench import run_bench
+    from app.bench import bench_command
 
-    out = run_bench(quick=args.quick, progress=lambda m: print(m, file=sys.stderr, flush=True))
-    if not args.json:
-        for k, v in out.items():
-            print(f"{k}: {v}")
-    else:
-        print_json(out)
-    return EXIT_OK
-
-
-def cmd_fly(args: argparse.Namespace) -> int:
-    from app.fly import fly
-
-    return fly(args)
+    return bench_command(quick=args.quick, as_json=args.json)
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    from app.replay import replay
+    from app.replay import ReplayOptions, replay
 
-    return replay(args)
-
+    return replay(ReplayOptions(file=args.file, steps=args.steps, plot=args.plot, decision=args.decision,
+                                gcs=args.gcs, speed=args.speed, json=args.json))
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from app.train_cmd import run_train
+    from app.train_cmd import TrainOptions, run_train
 
-    return run_train(args)
+    return run_train(TrainOptions(algo=args.algo, data=args.data, out=args.out, epochs=args.epochs, seed=args.seed,
+                                  json=args.json))
+
 
 def cmd_demos(args: argparse.Namespace) -> int:
-    from app.demos_cmd import run_demos
+    from app.demos_cmd import DemosOptions, run_demos
 
-    return run_demos(args)
+    return run_demos(DemosOptions(out=args.out, days=args.days, seed=args.seed, json=args.json))
 
 
-COMMANDS = {"fly": cmd_fly, "evaluate": cmd_evaluate, "bench": cmd_bench, "replay": cmd_replay, "train": cmd_train,
-            "demos": cmd_demos}
+def cmd_rules(args: argparse.Namespace) -> int:
+    from app.rules_cmd import RulesCheckOptions, RulesEvalOptions, rules_check, rules_eval
+
+    if args.rules_command == "check":
+        return rules_check(RulesCheckOptions(file=args.file, json=args.json))
+    return rules_eval(RulesEvalOptions(trace=args.trace, rule=args.rule, formula=args.formula, rules=args.rules,
+                                       scenario=args.scenario, aircraft=args.id, json=args.json))
+
+
+COMMANDS: dict[str, Callable[[argparse.Namespace], int]] = {
+    "fly": cmd_fly, "evaluate": cmd_evaluate, "bench": cmd_bench, "replay": cmd_replay, "train": cmd_train,
+    "demos": cmd_demos, "rules": cmd_rules,
+}
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -332,18 +228,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     # rtamt warns through the root logger about implicit declarations we never rely on.
     logging.getLogger().handlers[0].addFilter(lambda r: not r.getMessage().startswith("The variable"))
     try:
-        if args.command == "rules":
-            return cmd_rules_check(args) if args.rules_command == "check" else cmd_rules_eval(args)
         return COMMANDS[args.command](args)
-    except LinkError as exc:
+    except (ProjectError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return EXIT_LINK
-    except ProjectError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
-    except OSError as exc:  # a file the user named cannot be read or written
-        print(f"error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
+        return exit_code_for(exc)
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED

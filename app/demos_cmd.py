@@ -7,13 +7,14 @@ then by intent: compliant ones must satisfy their rules, rule-breaking ones must
 
 from __future__ import annotations
 
-import argparse
 import sys
+from dataclasses import dataclass
 
-from planner import demos
+from app.output import EXIT_OK, print_json
+from planner.demos import store
 
 
-def format_compliance(demo: demos.DemoSet) -> list[str]:
+def format_compliance(demo: store.DemoSet) -> list[str]:
     """Report lines: per rule, the fraction of applicable flights that satisfy it, overall and per intent."""
     lines = [f"{'rule':<14} {'flights':<12} {'n':>5} {'satisfied':>9} {'fraction':>9}"]
     for rule, intent, n, ok, frac in demo.compliance_table():
@@ -21,13 +22,23 @@ def format_compliance(demo: demos.DemoSet) -> list[str]:
     return lines
 
 
-def run_demos(args: argparse.Namespace) -> int:
-    """Entry point of ``demos generate`` (the only demos subcommand)."""
-    from app.cli import EXIT_OK, print_json
+@dataclass(frozen=True)
+class DemosOptions:
+    """What ``demos generate`` was asked: ``out`` the directory, ``days`` and ``seed`` (None: the embedded set's),
+    ``json``."""
 
-    days = demos.DEFAULT_DAYS if args.days is None else args.days
-    seed = demos.DEFAULT_SEED if args.seed is None else args.seed
+    out: str
+    days: int | None = None
+    seed: int | None = None
+    json: bool = False
+
+
+def run_demos(args: DemosOptions) -> int:
+    """Entry point of ``demos generate`` (the only demos subcommand)."""
     from tqdm import tqdm
+
+    days = store.DEFAULT_DAYS if args.days is None else args.days
+    seed = store.DEFAULT_SEED if args.seed is None else args.seed
 
     bar = tqdm(total=3 * days, desc="demos (plan, fly, write per day)", unit="day-step", file=sys.stderr,
                disable=None)
@@ -36,7 +47,7 @@ def run_demos(args: argparse.Namespace) -> int:
         bar.update(done - bar.n)
 
     try:
-        demo = demos.generate_demos(args.out, days=days, seed=seed, progress=progress)
+        demo = store.generate_demos(args.out, days=days, seed=seed, progress=progress)
     finally:
         bar.close()
     kinds: dict[str, int] = {}

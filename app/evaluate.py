@@ -2,15 +2,20 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
+import sys
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
+from typing import Final
 
+from app.output import EXIT_OK, print_json
 from app.setup import DEFAULT_VALUE, build_setup
 from core import airfield
 from core.errors import ConfigError
 from planner.episode import fly_episode
+from planner.flight import RESULT_GOAL
 
 #: z for a two-sided 95% interval.
 Z95 = 1.959963984540054
@@ -43,8 +48,7 @@ class EpisodeOutcome:
 def run_job(job: EpisodeJob) -> EpisodeOutcome:
     setup = build_setup(airfield.Scenario.parse(job.scenario), job.policy, job.rules_path, job.stl,
                         simulations=job.simulations, value=job.value)
-    ep = fly_episode(setup.scenario, setup.policy, setup.value, setup.library, setup.rules, setup.config,
-                     seed=job.seed, max_steps=job.max_steps)
+    ep = fly_episode(setup.planner(job.seed), max_steps=job.max_steps)
     return EpisodeOutcome(job.scenario, job.policy, job.stl, job.seed, ep.result, ep.combined_robustness,
                           ep.satisfied, ep.steps)
 
@@ -116,7 +120,7 @@ def summarise(outcomes: Sequence[EpisodeOutcome], cells: Sequence[airfield.Scena
         for sc in cells:
             mine = [o for o in outcomes if o.scenario == str(sc) and o.stl == stl]
             n = len(mine)
-            succ = sum(o.result == "goal" for o in mine)
+            succ = sum(o.result == RESULT_GOAL for o in mine)
             sat = sum(o.satisfied for o in mine)
             mean, lo, hi = mean_interval([o.robustness for o in mine])
             rows.append(CellResult(
@@ -154,3 +158,60 @@ def evaluate(cells: Sequence[airfield.Scenario], policy: str, episodes: int, see
                 if progress:
                     progress(len(outcomes), len(jobs))
     return summarise(outcomes, cells, policy, stl_modes)
+
+
+@dataclass(frozen=True)
+class EvaluateOptions:
+    """What ``evaluate`` was asked: ``episodes`` per cell and mode, ``cells`` (``parse_cells``), the planner
+    (``policy``, ``value``, ``rules``), ``stl`` "both", "on" or "off", ``workers`` processes, ``simulations`` per
+    decision, ``max_steps`` per episode, the first ``seed`` (episode k uses seed + k), ``json``."""
+
+    episodes: int = 10
+    cells: str | None = None
+    policy: str = "heuristic"
+    value: str = DEFAULT_VALUE
+    rules: str | None = None
+    stl: str = "both"
+    workers: int = 2
+    simulations: int = 500
+    max_steps: int = 30
+    seed: int = 0
+    json: bool = False
+
+    def __post_init__(self) -> None:
+        if self.stl not in STL_MODES:
+            raise ConfigError(f"--stl must be one of {', '.join(STL_MODES)}, got {self.stl!r}")
+
+
+#: The STL modes of ``--stl``: which planners (without, with the term) a run compares.
+STL_MODES: Final = {"both": (False, True), "on": (True,), "off": (False,)}
+
+
+def run_evaluate(options: EvaluateOptions) -> int:
+    """The ``evaluate`` command: the table per cell and mode, totals, and the ``--json`` object."""
+    from tqdm import tqdm
+
+    cells = parse_cells(options.cells)
+    modes = STL_MODES[options.stl]
+    bar = tqdm(total=len(cells) * len(modes) * options.episodes, desc="episodes", unit="ep", file=sys.stderr,
+               disable=None)
+
+    def progress(done: int, total: int) -> None:
+        bar.update(done - bar.n)
+
+    rows = evaluate(cells, options.policy, options.episodes, options.seed, options.workers, options.simulations,
+                    options.max_steps, options.rules, modes, progress, value=options.value)
+    bar.close()
+    print(f"{'planner':<22} {'scenario':<9} {'n':>4} {'success':>8} {'STL score':>10} {'mean rho (m)':>13}")
+    for r in rows:
+        print(f"{r.planner:<22} {r.scenario:<9} {r.episodes:>4} {r.success_rate:>8.2f} {r.stl_score:>10.2f} "
+              f"{r.mean_robustness:>13.1f}")
+    for stl in modes:
+        mine = [r for r in rows if r.stl == stl]
+        n = sum(r.episodes for r in mine)
+        succ = sum(r.success_rate * r.episodes for r in mine) / n
+        sat = sum(r.stl_score * r.episodes for r in mine) / n
+        print(f"{'total ' + ('with STL' if stl else 'without STL'):<32} {n:>4} {succ:>8.2f} {sat:>10.2f}")
+    if options.json:
+        print_json({"cells": [dataclasses.asdict(r) for r in rows]})
+    return EXIT_OK

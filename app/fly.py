@@ -2,38 +2,91 @@
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import math
 import sys
 from contextlib import ExitStack
+from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
-from typing import Any
+from typing import Any, Final
 
 from app.gcs import GroundStation, check_url
-from app.link import Link
 from app.loop import FlightLoop, FlightOutcome
-from app.setup import DEFAULT_SIMULATIONS, build_setup, ensure_writable, scenario_from
+from app.output import EXIT_LINK, EXIT_NOT_REACHED, EXIT_OK, print_json
+from app.setup import DEFAULT_POLICY, DEFAULT_SIMULATIONS, DEFAULT_VALUE, build_setup, ensure_writable, scenario_from
 from app.simproc import SimulatorProcess
-from core.errors import LinkError
+from core.errors import ConfigError, LinkError
 from logs.recorder import Recorder, default_log_path
+from logs.sink import RecorderSink
+from mav.link import Link
+from planner.flight import (
+    DEFAULT_MAX_STEPS,
+    RESULT_GOAL,
+    RESULT_LINK_LOST,
+    RESULT_TAKEN_OVER,
+    RESULT_TIMEOUT,
+    RESULT_WRONG_GOAL,
+    FlightSink,
+)
 
-RUNS_DIR = "runs"
-CONNECT_TIMEOUT_S = 10.0
+RUNS_DIR: Final = "runs"
+CONNECT_TIMEOUT_S: Final = 10.0
+SIMULATORS: Final = ("kinematic", "jsbsim")
+
+
+@dataclass(frozen=True)
+class FlyOptions:
+    """What ``fly`` was asked (validated here, so that a bad value fails before anything starts).
+
+    sim: the simulator to start ("kinematic", "jsbsim"), unless ``connect`` names a running vehicle's URL;
+    start, goal: the scenario (None: the default's); policy, rules, value, stl: the planner; simulations per
+    decision, or budget (wall seconds per decision) instead; speedup of the started simulator; max_steps:
+    decisions before a timeout; seed; log: the MCAP path (None: runs/<time>_<scenario>.mcap); gcs: a ground
+    station URL; json: print one JSON object as the last line.
+    """
+
+    sim: str = "kinematic"
+    connect: str | None = None
+    start: str | None = None
+    goal: str | None = None
+    policy: str = DEFAULT_POLICY
+    rules: str | None = None
+    value: str = DEFAULT_VALUE
+    stl: bool = True
+    simulations: int | None = None
+    budget: float | None = None
+    speedup: float = 1.0
+    max_steps: int = DEFAULT_MAX_STEPS
+    seed: int = 0
+    log: str | None = None
+    gcs: str | None = None
+    json: bool = False
+
+    def __post_init__(self) -> None:
+        if self.sim not in SIMULATORS:
+            raise ConfigError(f"unknown simulator {self.sim!r}; choose {' or '.join(SIMULATORS)}")
+        if self.simulations is not None and self.budget is not None:
+            raise ConfigError("give --simulations or --budget, not both")
+        if not (math.isfinite(self.speedup) and self.speedup > 0):
+            raise ConfigError(f"--speedup must be a positive number, got {self.speedup!r}")
+        if self.max_steps < 1:
+            raise ConfigError(f"--max-steps must be at least 1, got {self.max_steps}")
+        if self.gcs:
+            check_url(self.gcs)  # a bad --gcs URL is a usage error, found before anything starts
 
 
 def describe(out: FlightOutcome) -> str:
     goal = out.scenario.goal
-    if out.result == "goal":
+    if out.result == RESULT_GOAL:
         head = f"reached {goal} after {out.steps} decisions ({out.sim_time_s:.0f} s of flight)"
-    elif out.result == "timeout":
+    elif out.result == RESULT_TIMEOUT:
         head = f"did not reach {goal} within {out.steps} decisions ({out.sim_time_s:.0f} s)"
-    elif out.result == "wrong_goal":
+    elif out.result == RESULT_WRONG_GOAL:
         head = f"left toward {out.event} instead of {goal} after {out.steps} decisions"
-    elif out.result == "taken_over":
+    elif out.result == RESULT_TAKEN_OVER:
         head = f"the planner stopped commanding after {out.steps} decisions ({out.message})"
-    elif out.result == "link_lost":
+    elif out.result == RESULT_LINK_LOST:
         head = f"lost the link to the vehicle after {out.steps} decisions ({out.message})"
     else:
         head = f"flight ended ({out.result.replace('_', ' ')}) after {out.steps} decisions"
@@ -57,57 +110,55 @@ def outcome_json(out: FlightOutcome, log_path: str | None) -> dict[str, Any]:
     }
 
 
-def fly(args: argparse.Namespace) -> int:
-    from app.cli import EXIT_LINK, EXIT_NOT_REACHED, EXIT_OK, print_json
-
-    if args.gcs:
-        check_url(args.gcs)  # a bad --gcs URL is a usage error, found before anything starts
-    scenario = scenario_from(args.start, args.goal)
-    simulations = None if args.budget else (args.simulations or DEFAULT_SIMULATIONS)
-    setup = build_setup(scenario, args.policy, args.rules, not args.no_stl, simulations=simulations,
-                        budget_s=args.budget, value=args.value)
-    out_stream = sys.stderr if args.json else sys.stdout
+def fly(options: FlyOptions) -> int:
+    """The ``fly`` command; returns the exit code (LinkError propagates when the link cannot even be made)."""
+    scenario = scenario_from(options.start, options.goal)
+    simulations = None if options.budget else (options.simulations or DEFAULT_SIMULATIONS)
+    setup = build_setup(scenario, options.policy, options.rules, options.stl, simulations=simulations,
+                        budget_s=options.budget, value=options.value)
+    out_stream = sys.stderr if options.json else sys.stdout
 
     def say(message: str) -> None:
         print(message, file=out_stream, flush=True)
 
-    log_path = Path(args.log) if args.log else default_log_path(RUNS_DIR, scenario, datetime.now())
+    log_path = Path(options.log) if options.log else default_log_path(RUNS_DIR, scenario, datetime.now())
     ensure_writable(log_path, "flight log")  # before the simulator starts, which can take a while (JSBSim)
     sim: SimulatorProcess | None = None
     try:
-        if args.connect:
-            url = args.connect
+        if options.connect:
+            url = options.connect
             say(f"connecting to {url}")
         else:
-            sim = SimulatorProcess(args.sim, scenario.start, speedup=args.speedup, seed=args.seed)
-            say(f"starting the {args.sim} simulator (speed-up {args.speedup:g})")
+            sim = SimulatorProcess(options.sim, scenario.start, speedup=options.speedup, seed=options.seed)
+            say(f"starting the {options.sim} simulator (speed-up {options.speedup:g})")
             url = sim.start()
             say(f"simulator pid {sim.pid} serving {url}")
         with Link.open(url, timeout_s=CONNECT_TIMEOUT_S) as link, Recorder(log_path) as rec, ExitStack() as stack:
             link.wait_heartbeat(timeout_s=CONNECT_TIMEOUT_S)
+            sinks: list[FlightSink] = [RecorderSink(rec)]
             station = None
-            if args.gcs:
-                station = stack.enter_context(GroundStation.open(
-                    args.gcs, link, setup.library.names, rules=[r.name for r in setup.rules.rules]))
-                say(f"ground station {args.gcs}: forwarding the vehicle, with the plan as a mission")
+            if options.gcs:
+                station = stack.enter_context(GroundStation.open(options.gcs, link,
+                                                                 [r.name for r in setup.rules.rules]))
+                sinks.append(station)
+                say(f"ground station {options.gcs}: forwarding the vehicle, with the plan as a mission")
             rec.config({
-                "scenario": str(scenario), "sim": "connect" if args.connect else args.sim, "url": url,
+                "scenario": str(scenario), "sim": "connect" if options.connect else options.sim, "url": url,
                 "policy": setup.policy.name, "value": setup.value.name, "rules": setup.ruleset.source,
-                "rule_formulas": {r.name: r.text for r in setup.rules.rules}, "seed": args.seed,
-                "speedup": args.speedup, "max_steps": args.max_steps,
+                "rule_formulas": {r.name: r.text for r in setup.rules.rules}, "seed": options.seed,
+                "speedup": options.speedup, "max_steps": options.max_steps,
                 "search": dataclasses.asdict(setup.config), "primitives": setup.library.variant,
             })
             rec.enable_foxglove(setup.ruleset.regions, [r.text for r in setup.rules.rules])
             say(f"flying {scenario}: policy {setup.policy.name}, "
                 f"{'with' if setup.config.c2 > 0 else 'without'} the STL term, log {log_path}")
-            loop = FlightLoop(link, setup, seed=args.seed, max_steps=args.max_steps, recorder=rec, say=say,
-                              observers=[station] if station is not None else [])
+            loop = FlightLoop(link, setup.planner(options.seed), options.max_steps, sinks, say=say)
             if station is not None:
                 station.bind(loop.request_stop)
             outcome = loop.run()
     except LinkError as exc:
-        if args.json:
-            print_json({"result": "link_lost", "start": scenario.start, "goal": scenario.goal, "steps": 0,
+        if options.json:
+            print_json({"result": RESULT_LINK_LOST, "start": scenario.start, "goal": scenario.goal, "steps": 0,
                         "sim_time_s": 0.0, "robustness": None, "satisfied": False,
                         "log": str(log_path) if log_path.exists() else None, "error": str(exc)})
         raise
@@ -115,8 +166,8 @@ def fly(args: argparse.Namespace) -> int:
         if sim is not None:
             sim.stop()
     say(describe(outcome))
-    if args.json:
+    if options.json:
         print_json(outcome_json(outcome, str(log_path)))
-    if outcome.result == "link_lost":
+    if outcome.result == RESULT_LINK_LOST:
         return EXIT_LINK
     return EXIT_OK if outcome.success else EXIT_NOT_REACHED

@@ -3,7 +3,7 @@
 The pieces are functions over a read ``logs.FlightLog`` so that other front ends (re-streaming to a ground
 station, notebooks) reuse them: ``summarize`` (scenario, result, decisions, flight time, final robustness per
 rule, recovery), ``timeline`` (one row per decision), ``format_summary`` / ``format_timeline`` (text),
-``summary_json`` (the ``--json`` object of DESIGN section 13) and ``plot`` (a PNG: the flown path in the runway
+``summary_json`` (the ``--json`` object documented in the README) and ``plot`` (a PNG: the flown path in the runway
 frame over the rule regions and the runway with one decision's search tree, and robustness over time).
 
 Decisions are numbered from 1 here (K), as ``fly`` prints them; the file's ``step`` field counts from 0.
@@ -11,7 +11,6 @@ Decisions are numbered from 1 here (K), as ``fly`` prints them; the file's ``ste
 
 from __future__ import annotations
 
-import argparse
 import math
 import sys
 from collections.abc import Mapping, Sequence
@@ -21,11 +20,14 @@ from typing import Any
 
 import numpy as np
 
+from app.gcs import check_url
+from app.output import EXIT_OK, print_json
 from core import airfield
 from core.errors import ConfigError, DataError
 from logs import foxglove as fg
 from logs import topics as t
 from logs.reader import FlightLog, read_flight
+from planner.flight import EVENT_END, EVENT_START
 
 #: Region bounds (lower, upper: x m, y m, alt m MSL, +-inf when unbounded) and whether the flight's rules name it.
 Box = tuple[tuple[float, float, float], tuple[float, float, float], bool]
@@ -110,8 +112,8 @@ def summarize(log: FlightLog) -> FlightSummary:
     """The summary of a read flight (see ``FlightSummary``)."""
     states = log.messages.get(t.VEHICLE_STATE.name, ())
     decisions = log.payloads(t.PLANNER_DECISION.name)
-    ends = _events(log, t.EVENT_END)
-    starts = _events(log, t.EVENT_START)
+    ends = _events(log, EVENT_END)
+    starts = _events(log, EVENT_START)
     end = ends[-1] if ends else None
     detail = end.get("detail", {}) if end is not None else {}
     scenario = log.config.get("scenario") or (starts[0].get("detail", {}).get("scenario") if starts else None)
@@ -512,36 +514,50 @@ def plot(log: FlightLog, png: str | Path, decision: int | None = None, dpi: int 
 
 
 # -- the command --------------------------------------------------------------------------------------------
-def replay(args: argparse.Namespace) -> int:
-    """The ``replay`` command: summary (always), timeline (``--steps``), plot (``--plot PNG``), JSON
-    (``--json``, the last line). Exit 0; a missing or unreadable file raises DataError (exit 2)."""
-    from app.cli import EXIT_OK, print_json
+@dataclass(frozen=True)
+class ReplayOptions:
+    """What ``replay`` was asked: the file; ``steps`` the timeline; ``plot`` a PNG path and ``decision`` the tree it
+    draws (1-based); ``gcs`` a station URL to re-stream to at ``speed`` times real time; ``json`` the last line."""
 
-    if args.gcs:
-        from app.gcs import check_url
+    file: str
+    steps: bool = False
+    plot: str | None = None
+    decision: int | None = None
+    gcs: str | None = None
+    speed: float = 1.0
+    json: bool = False
 
-        check_url(args.gcs)  # before any work
-    log = load(args.file)
+    def __post_init__(self) -> None:
+        if self.gcs:
+            check_url(self.gcs)  # a bad URL is found before any work
+        if not (math.isfinite(self.speed) and self.speed > 0):
+            raise ConfigError(f"--speed must be a positive number, got {self.speed!r}")
+
+
+def replay(options: ReplayOptions) -> int:
+    """The ``replay`` command: summary (always), timeline (``steps``), plot (``plot``), JSON (``json``, the last
+    line). Exit 0; a missing or unreadable file raises DataError (exit 2)."""
+    log = load(options.file)
     summary = summarize(log)
     rows = timeline(log)
-    out = sys.stderr if args.json else sys.stdout
+    out = sys.stderr if options.json else sys.stdout
     print(format_summary(summary), file=out, flush=True)
-    if args.steps:
+    if options.steps:
         print(format_timeline(rows), file=out, flush=True)
     plot_path = None
-    if args.plot:
-        plot_path = str(plot(log, args.plot, args.decision))
+    if options.plot:
+        plot_path = str(plot(log, options.plot, options.decision))
         print(f"plot written to {plot_path}", file=out, flush=True)
-    elif args.decision is not None:
-        pick_decision(len(rows), args.decision)  # validate it even without --plot
-    if args.gcs:
-        from app.gcs import restream
+    elif options.decision is not None:
+        pick_decision(len(rows), options.decision)  # validate it even without --plot
+    if options.gcs:
+        from app.restream import restream
 
-        sent = restream(args.file, args.gcs, args.speed, say=lambda m: print(m, file=out, flush=True))
+        sent = restream(options.file, options.gcs, options.speed, say=lambda m: print(m, file=out, flush=True))
         how = "stopped by Ctrl-C" if sent.interrupted else "done"
         print(f"re-streaming {how}: {sent.states} telemetry samples, {sent.decisions} decision(s), "
               f"{sent.missions_served} mission(s) fetched by the station, in {sent.wall_s:.1f} s", file=out,
               flush=True)
-    if args.json:
-        print_json(summary_json(summary, rows if args.steps else None, plot_path))
+    if options.json:
+        print_json(summary_json(summary, rows if options.steps else None, plot_path))
     return EXIT_OK

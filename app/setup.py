@@ -9,6 +9,7 @@ from pathlib import Path
 
 from core import airfield
 from core.errors import ConfigError
+from planner.decision import Planner
 from planner.policy import BlendedValue, Policy, ProgressValue, ValueFunction, make_policy
 from planner.primitives import PrimitiveLibrary, build_library
 from planner.rules import RuleSet, ScenarioRules, load_rules
@@ -31,6 +32,10 @@ class PlannerSetup:
     rules: ScenarioRules
     config: SearchConfig
 
+    def planner(self, seed: int) -> Planner:
+        """The decision path of one flight (``planner.decision.Planner``), seeded."""
+        return Planner(self.scenario, self.policy, self.value, self.library, self.rules, self.config, seed)
+
 
 #: Threads torch may use for a learned prior: its batches are small (<= 8 histories), where more threads only
 #: add overhead, and evaluate runs several processes on a shared machine.
@@ -43,18 +48,17 @@ def load_policy(spec: str, library: PrimitiveLibrary) -> Policy:
     if spec in ("heuristic", "uniform"):
         return make_policy(spec, library)
     if spec in ("bc", "goalgail") or Path(spec).suffix == ".pt" or Path(spec).is_file():
-        import torch
-
         from planner.learned import load_policy as load_learned
+        from planner.learned import set_threads
 
-        torch.set_num_threads(LEARNED_POLICY_THREADS)
+        set_threads(LEARNED_POLICY_THREADS)
         return load_learned(spec, library)
     raise ConfigError(f"unknown policy {spec!r}; choose one of {', '.join(POLICY_NAMES)} or a checkpoint path")
 
 
 VALUE_NAMES = ("progress", "costmap", "costmap+progress")
 #: The leaf value: "progress" (the geometric guide's goal progress), "costmap" (visit frequency of the embedded
-#: demonstrations, DESIGN section 8; built on first use into the cache directory) or "costmap+progress", their
+#: demonstrations, ``planner.costmap``; built on first use into the cache directory) or "costmap+progress", their
 #: mean, the default: the cost map says where aircraft fly, progress which way is toward this goal (in-process,
 #: 24 episodes over 6 cells with the BC prior: success 1.0 against 0.83 with progress alone).
 DEFAULT_VALUE = "costmap+progress"

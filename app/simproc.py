@@ -83,9 +83,6 @@ class SimulatorProcess:
                 log.info("simulator pid %d serving %s", self.proc.pid, self.url)
                 return self.url
 
-    def alive(self) -> bool:
-        return self.proc is not None and self.proc.poll() is None
-
     def stop(self) -> None:
         """SIGTERM, wait, then SIGKILL: never leaves the process behind, never waits forever."""
         if self.proc is None or self.proc.poll() is not None:

@@ -12,17 +12,19 @@ metrics of every epoch.
 
 from __future__ import annotations
 
-import argparse
 import datetime
 import logging
 import shlex
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Final
 
+from app.output import EXIT_OK, print_json
 from app.setup import cache_dir, ensure_writable
 from core.errors import ConfigError
-from planner import demos
+from planner.demos import store
+from planner.demos.tracks import read_tracks
 
 log = logging.getLogger(__name__)
 
@@ -46,39 +48,58 @@ def training_root(data: str) -> Path:
     return p
 
 
-def command_line(args: argparse.Namespace, out: Path, epochs: int) -> str:
-    parts = ["python", "-m", "app", "train", "--algo", args.algo]
-    if args.data:
-        parts += ["--data", str(args.data)]
-    parts += ["--out", str(out), "--epochs", str(epochs), "--seed", str(args.seed)]
+@dataclass(frozen=True)
+class TrainOptions:
+    """What ``train`` was asked: ``algo`` ("bc" or "goalgail"), ``data`` a directory of TrajAir scenes (None: the
+    embedded set), ``out`` the checkpoint (None: runs/<algo>.pt), ``epochs`` (None: DEFAULT_EPOCHS), ``seed``,
+    ``json``."""
+
+    algo: str
+    data: str | None = None
+    out: str | None = None
+    epochs: int | None = None
+    seed: int = 0
+    json: bool = False
+
+    def __post_init__(self) -> None:
+        if self.algo not in DEFAULT_EPOCHS:
+            raise ConfigError(f"unknown algorithm {self.algo!r}; choose {' or '.join(DEFAULT_EPOCHS)}")
+        if self.epochs is not None and self.epochs < 1:
+            raise ConfigError(f"--epochs must be at least 1, got {self.epochs}")
+
+
+def command_line(options: TrainOptions, out: Path, epochs: int) -> str:
+    parts = ["python", "-m", "app", "train", "--algo", options.algo]
+    if options.data:
+        parts += ["--data", str(options.data)]
+    parts += ["--out", str(out), "--epochs", str(epochs), "--seed", str(options.seed)]
     return shlex.join(parts)
 
 
-def run_train(args: argparse.Namespace) -> int:
+def run_train(args: TrainOptions) -> int:
     """The ``train`` command: returns the exit code (0)."""
-    import torch
     from tqdm import tqdm
 
-    from planner.learned import save_checkpoint
+    from planner.learned import TORCH_VERSION, save_checkpoint, set_threads
     from planner.train import TrainConfig, train, windows_from_tracks
 
-    torch.set_num_threads(TORCH_THREADS)
+    set_threads(TORCH_THREADS)
     epochs = args.epochs or DEFAULT_EPOCHS[args.algo]
     out = Path(args.out) if args.out else Path("runs") / f"{args.algo}.pt"
     ensure_writable(out, "checkpoint")  # fail now rather than after the training
     data_meta: dict[str, Any]
     if args.data:
         root = training_root(args.data)
-        tracks = demos.read_tracks(root)
+        tracks = read_tracks(root)
         data_meta = {"source": str(args.data), "scenes": str(root), "data_seed": None}
     else:
-        bar = tqdm(total=3 * demos.DEFAULT_DAYS, desc="demonstrations", unit="step", file=sys.stderr,
+        bar = tqdm(total=3 * store.DEFAULT_DAYS, desc="demonstrations", unit="step", file=sys.stderr,
                    disable=None, leave=False)
-        demo = demos.default_demos(cache_dir(), progress=lambda done, total: bar.update(done - bar.n))
+        demo = store.default_demos(cache_dir(), progress=lambda done, total: bar.update(done - bar.n))
         bar.close()
         tracks = demo.tracks("train")
-        data_meta = {"source": "embedded default set", "name": demos.default_demos_name(), "split": "train",
-                     "data_seed": demo.seed, "days": demo.days, "generator_version": demos.GENERATOR_VERSION}
+        data_meta = {"source": "embedded default set", "name": store.default_demos_name(), "split": "train",
+                     "data_seed": demo.seed, "days": demo.days, "generator_version": store.GENERATOR_VERSION}
     config = TrainConfig(algo=args.algo, epochs=epochs, seed=args.seed, val_fraction=VAL_FRACTION)
     train_w, val_w = windows_from_tracks(tracks, config.val_fraction, args.seed, stride=WINDOW_STRIDE)
     steps = -(-len(train_w) // config.batch_size) * epochs
@@ -106,7 +127,7 @@ def run_train(args: argparse.Namespace) -> int:
         "val_windows": result.n_val,
         "metrics": result.epochs,
         "baselines": result.baselines,
-        "torch": str(torch.__version__),
+        "torch": TORCH_VERSION,
         "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
     }
     save_checkpoint(out, args.algo, result.model, metadata, result.discriminator)
@@ -125,12 +146,10 @@ def run_train(args: argparse.Namespace) -> int:
     if "disc_acc" in last:
         summary["disc_loss"] = last["disc_loss"]
         summary["disc_acc"] = last["disc_acc"]
-    if getattr(args, "json", False):
-        from app.cli import print_json
-
+    if args.json:
         print_json(summary)
     else:
         print(f"{args.algo}: wrote {out} ({result.n_train} training windows, {result.n_val} validation); "
               f"validation ADE {last['val_ade_m']:.1f} m, FDE {last['val_fde_m']:.1f} m, "
               f"constant velocity ADE {best_cv:.1f} m (ratio {summary['ade_ratio_vs_cv']:.2f})")
-    return 0
+    return EXIT_OK

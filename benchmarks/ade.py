@@ -21,7 +21,9 @@ from pathlib import Path
 import torch
 
 from app.setup import cache_dir
-from planner import demos
+from planner.demos.store import default_demos, default_demos_name
+from planner.demos.tracks import read_tracks
+from planner.demos.windows import make_windows
 from planner.learned import load_checkpoint, load_default_checkpoint
 from planner.train import evaluate_model, require_goals
 
@@ -45,12 +47,12 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(2)
     if args.data:
         source = str(test_root(args.data))
-        tracks = demos.read_tracks(source)
+        tracks = read_tracks(source)
     else:
-        demo = demos.default_demos(cache_dir())
-        source = f"{demos.default_demos_name()} test split"
+        demo = default_demos(cache_dir())
+        source = f"{default_demos_name()} test split"
         tracks = demo.tracks("test")
-    windows = require_goals(demos.make_windows(tracks))
+    windows = require_goals(make_windows(tracks))
     rows = {}
     for spec in args.policy:
         ck = load_default_checkpoint(spec) if spec in ("bc", "goalgail") else load_checkpoint(spec)

@@ -2,7 +2,7 @@
 
 For each of the 30 primitives of ``planner.primitives.paper_library()``: start JSBSim trimmed at pattern
 altitude at the primitive's airspeed and vertical speed, settle for ``--settle`` seconds holding them, then
-command the primitive's GUIDED setpoint (``sim.autopilot.primitive_setpoint``) for 20 s and compare the flown
+command the primitive's GUIDED setpoint (``planner.primitives.primitive_setpoint``) for 20 s and compare the flown
 end state with the kinematic prediction ``rollout_one`` from the same start (and with the kinematic backend
 flown through the same setpoint). Prints a table and the median / worst end-position error (horizontal, m),
 heading error (deg) and altitude error (m).
@@ -23,10 +23,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from core.airfield import PATTERN_ALTITUDE_M_MSL
-from core.kinematic import STATE_DIM
+from core.angles import wrap_pi
 from core.state import AircraftState
-from planner.primitives import DURATION_S, PrimitiveLibrary, paper_library
-from sim.autopilot import primitive_setpoint, wrap_pi
+from planner.primitives import DURATION_S, PrimitiveLibrary, paper_library, primitive_setpoint
 from sim.jsbsim_backend import JSBSimBackend
 from sim.kinematic_backend import KinematicBackend
 
@@ -51,13 +50,6 @@ class Result:
     min_airspeed_m_s: float
 
 
-def kinematic_state(s: AircraftState) -> np.ndarray:
-    """(6,) state for ``core.kinematic`` from a backend sample (course = the air-relative heading, no wind)."""
-    out = np.empty(STATE_DIM)
-    out[:] = (s.x_m, s.y_m, s.alt_m_msl, s.heading_rad, s.airspeed_m_s, s.vs_m_s)
-    return out
-
-
 def fly(library: PrimitiveLibrary, action: int, settle_s: float, wind: tuple[float, float]) -> Result:
     """Fly primitive ``action`` on JSBSim after settling at its start conditions; compare with the model."""
     v = float(library.airspeed_m_s[action])
@@ -79,7 +71,7 @@ def fly(library: PrimitiveLibrary, action: int, settle_s: float, wind: tuple[flo
     if settle_s > 0:
         state = backend.step(settle_s)
     s0 = state
-    predicted = library.rollout_one(kinematic_state(s0), action, wind=np.asarray(wind))
+    predicted = library.rollout_one(s0.air_vector(), action, wind=np.asarray(wind))
     setpoint = primitive_setpoint(s0, v, vs, change, duration_s=DURATION_S)
     backend.command(setpoint)
     # The kinematic backend from the same state with the same setpoint: the simulator the planner is tested on.

@@ -62,6 +62,11 @@ class AircraftState:
         """The kinematic model's state (6,) = (x, y, z, chi, v, vs), with the course over ground as chi."""
         return np.array([self.x_m, self.y_m, self.alt_m_msl, self.course_rad, self.airspeed_m_s, self.vs_m_s])
 
+    def air_vector(self) -> NDArray[np.float64]:
+        """The kinematic state (6,) with the nose heading as chi: the air-relative course, which the kinematic
+        model integrates (in wind, the course over ground differs from it)."""
+        return np.array([self.x_m, self.y_m, self.alt_m_msl, self.heading_rad, self.airspeed_m_s, self.vs_m_s])
+
     @classmethod
     def from_vector(cls, vector: ArrayLike, time_s: float = 0.0) -> AircraftState:
         """A state from the kinematic vector (6,): heading = course (no wind), groundspeed = the horizontal

@@ -44,6 +44,7 @@ from google.protobuf.timestamp_pb2 import Timestamp
 
 from core import airfield, units
 from logs import topics as t
+from planner import flight as fl
 
 #: KBTP runway 8/26 is 4801 ft x 100 ft; the width is only drawn (the length comes from the thresholds).
 RUNWAY_WIDTH_M: Final = 100.0 * units.FT_TO_M
@@ -67,8 +68,8 @@ _RUNWAY_RGBA: Final = (0.15, 0.15, 0.15, 1.0)
 #: Viridis at five stops: tree edges from few visits (dark blue) to many (yellow).
 _VISITS_STOPS: Final = np.array([[0.267, 0.005, 0.329], [0.231, 0.322, 0.545], [0.129, 0.569, 0.549],
                                  [0.369, 0.788, 0.384], [0.993, 0.906, 0.144]])
-_LOG_LEVELS: Final = {t.EVENT_START: Log.INFO, t.EVENT_GOAL: Log.INFO, t.EVENT_END: Log.INFO,
-                      t.EVENT_MODE_CHANGE: Log.WARNING, t.EVENT_LINK_LOST: Log.WARNING, t.EVENT_ERROR: Log.ERROR}
+_LOG_LEVELS: Final = {fl.EVENT_START: Log.INFO, fl.EVENT_GOAL: Log.INFO, fl.EVENT_END: Log.INFO,
+                      fl.EVENT_MODE_CHANGE: Log.WARNING, fl.EVENT_LINK_LOST: Log.WARNING, fl.EVENT_ERROR: Log.ERROR}
 
 
 class RegionLike(Protocol):

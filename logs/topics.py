@@ -35,6 +35,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from core.kinematic import X, Y, Z
+from planner.flight import EVENT_KINDS
 
 if TYPE_CHECKING:
     from planner.search import SearchResult, TreeSnapshot
@@ -42,14 +43,6 @@ if TYPE_CHECKING:
 JSON_SCHEMA_DIALECT: Final = "https://json-schema.org/draft/2020-12/schema"
 CONFIG_METADATA: Final = "config"
 
-#: /flight/event kinds.
-EVENT_START: Final = "start"
-EVENT_GOAL: Final = "goal"
-EVENT_END: Final = "end"
-EVENT_LINK_LOST: Final = "link_lost"
-EVENT_MODE_CHANGE: Final = "mode_change"
-EVENT_ERROR: Final = "error"
-EVENT_KINDS: Final = (EVENT_START, EVENT_GOAL, EVENT_END, EVENT_LINK_LOST, EVENT_MODE_CHANGE, EVENT_ERROR)
 
 
 @dataclass(frozen=True)

@@ -41,7 +41,7 @@ from numpy.typing import NDArray
 from core import airfield, units
 from core.errors import ConfigError, DataError
 from core.kinematic import CHI, X, Y, Z
-from planner.demos import Track
+from planner.demos.tracks import Track
 
 Array = NDArray[np.float64]
 
@@ -169,7 +169,7 @@ class CostMapValue:
     @classmethod
     def from_tracks(cls, tracks: Sequence[Track], by_phase: bool = True,
                     smooth_sigma_m: float = SMOOTH_SIGMA_M) -> CostMapValue:
-        """Build from demonstration tracks (``planner.demos.read_tracks``); ValueError if nothing was counted."""
+        """Build from demonstration tracks (``planner.demos.tracks.read_tracks``); ValueError if nothing was counted."""
         if not (math.isfinite(smooth_sigma_m) and smooth_sigma_m >= 0):
             raise ConfigError(f"smooth_sigma_m must be a finite number >= 0, got {smooth_sigma_m!r}")
         c, total = cls.counts(tracks, by_phase)
@@ -254,14 +254,14 @@ class CostMapValue:
 
 def default_costmap(cache_dir: str | Path) -> CostMapValue:
     """The cost map of the embedded default demonstrations' training split, cached in ``cache_dir`` as .npz
-    (built on first use, after ``planner.demos.default_demos(cache_dir)``)."""
-    from planner import demos
+    (built on first use, after ``planner.demos.store.default_demos(cache_dir)``)."""
+    from planner.demos import store
 
     cache = Path(cache_dir)
-    path = cache / f"costmap-v{FORMAT_VERSION}-{demos.default_demos_name()}.npz"
+    path = cache / f"costmap-v{FORMAT_VERSION}-{store.default_demos_name()}.npz"
     if path.is_file():
         return CostMapValue.load(path)
-    demo = demos.default_demos(cache)
+    demo = store.default_demos(cache)
     cm = CostMapValue.from_tracks(demo.tracks("train"))
     # A temporary file of its own, so that processes building the map at the same time never clash.
     fd, name = tempfile.mkstemp(prefix=path.stem + ".", suffix=".tmp.npz", dir=cache)

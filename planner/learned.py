@@ -528,6 +528,18 @@ def _default_checkpoint(algo: str) -> Checkpoint:
         return _load_blob(fh, f"planner/data/{DEFAULT_WEIGHTS[algo]}")
 
 
+#: The torch release the policies run on (recorded in checkpoints' metadata).
+TORCH_VERSION: Final = str(torch.__version__)
+
+
+def set_threads(threads: int) -> None:
+    """How many threads torch may use: the policies' batches are small (<= 8 histories), where more threads only
+    add overhead, and evaluation runs several processes on a shared machine."""
+    if not (isinstance(threads, int) and threads >= 1):
+        raise ConfigError(f"threads must be a whole number >= 1, got {threads!r}")
+    torch.set_num_threads(threads)
+
+
 def load_policy(spec: str, library: PrimitiveLibrary | None = None, **prior_options: Any) -> LearnedPolicy:
     """A LearnedPolicy from "bc" / "goalgail" (the shipped default weights) or a checkpoint path.
 

@@ -21,6 +21,7 @@ authors' code (about 38/84 degrees of turn at 70 kt, 30/65 at 90 kt).
 from __future__ import annotations
 
 import functools
+import math
 import operator
 from dataclasses import dataclass
 from typing import Final, SupportsIndex
@@ -28,9 +29,24 @@ from typing import Final, SupportsIndex
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from core.airfield import course_to_bearing_deg
 from core.angles import wrap_course_rad
 from core.errors import ConfigError
-from core.kinematic import CHI, CONTROL_DIM, STATE_DIM, VS, V, X, Y, Z, bank_for_turn_rate, propagate, turn_rate
+from core.kinematic import (
+    CHI,
+    CONTROL_DIM,
+    STATE_DIM,
+    VS,
+    V,
+    X,
+    Y,
+    Z,
+    bank_for_turn_rate,
+    horizontal_speed,
+    propagate,
+    turn_rate,
+)
+from core.state import DEFAULT_CLIMB_RATE_M_S, AircraftState, Setpoint
 from core.units import FPM_TO_M_S, KT_TO_M_S
 
 FloatArray = NDArray[np.float64]
@@ -116,6 +132,12 @@ class PrimitiveLibrary:
         except ValueError:
             raise ConfigError(f"unknown primitive {name!r} in the {self.variant} library") from None
 
+    def setpoint(self, action: SupportsIndex, state: AircraftState) -> Setpoint:
+        """The GUIDED setpoint that flies primitive ``action`` from ``state`` (``primitive_setpoint``)."""
+        a = operator.index(action)
+        return primitive_setpoint(state, float(self.airspeed_m_s[a]), float(self.vs_m_s[a]),
+                                  float(self.heading_change_rad[a]), float(DURATION_S))
+
     def rollout(self, states: ArrayLike, wind: ArrayLike | None = None) -> FloatArray:
         """Every primitive from every state: states (B, 6) -> (B, A, N_SAMPLES, 6).
 
@@ -176,6 +198,36 @@ class PrimitiveLibrary:
             out[..., X] += w[..., 0, None, None] * t
             out[..., Y] += w[..., 1, None, None] * t
         return out
+
+
+def primitive_setpoint(
+    state: AircraftState,
+    airspeed_m_s: float,
+    vs_m_s: float,
+    heading_change_rad: float,
+    duration_s: float = float(DURATION_S),
+) -> Setpoint:
+    """The GUIDED-mode setpoint that flies a motion primitive from ``state``.
+
+    Airspeed ``airspeed_m_s``; target altitude current + vs * duration (the current one when vs = 0), reached
+    at |vs| (500 ft/min when level); target heading = the current heading + ``heading_change_rad`` (CCW
+    positive, i.e. a positive change is a left turn); maximum centripetal acceleration v2D * |change| / duration,
+    which makes the turn rate the primitive's (0 change gives the default, so small disturbances are
+    corrected at a gentle rate).
+    """
+    if not (math.isfinite(duration_s) and duration_s > 0):
+        raise ValueError(f"duration_s must be finite and positive, got {duration_s!r}")
+    v2d = float(horizontal_speed(airspeed_m_s, vs_m_s))
+    rate = abs(heading_change_rad) / duration_s
+    heading = float(course_to_bearing_deg(state.heading_rad + heading_change_rad))
+    extra = {} if rate == 0.0 else {"max_centripetal_m_s2": v2d * rate}
+    return Setpoint(
+        airspeed_m_s=airspeed_m_s,
+        alt_m_msl=state.alt_m_msl + vs_m_s * duration_s,
+        climb_rate_m_s=abs(vs_m_s) if vs_m_s != 0.0 else DEFAULT_CLIMB_RATE_M_S,
+        heading_deg=heading,
+        **extra,
+    )
 
 
 def _build(variant: str, turn_labels: tuple[str, ...], bank_or_turn: str) -> PrimitiveLibrary:

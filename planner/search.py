@@ -13,8 +13,9 @@ in (-1, 1) whatever the trace, so c2 weighs the rules against values in [fail_va
 at every step; the mean (rather than the robustness of the conjunction) keeps every rule visible when one of
 them is far from satisfied.
 
-The tree is preallocated arrays (mctx-style): node i is the one created by simulation i (node 0 is the root),
-per node (N,) and per edge (N, A). Two histories that end at one point are different nodes.
+The tree is preallocated arrays (mctx-style), per node (N,) and per edge (N, A); node 0 is the root and nodes are
+numbered in the order they are created (a batch's new nodes get consecutive numbers), so with ``batch=1`` node i
+is the one created by simulation i. Two histories that end at one point are different nodes.
 """
 
 from __future__ import annotations
@@ -290,12 +291,12 @@ class SearchResult:
 
 
 def selection_scores(tree: Tree, node: int, config: SearchConfig) -> Array:
-    """U(s, a) for every action of ``node``: (A,)."""
-    explore = config.c1 * tree.prior[node] * math.sqrt(max(tree.node_visits[node], 1)) / (1.0 + tree.visits[node])
-    u = tree.q(node) + explore
-    if config.c2 > 0:
-        u = u + config.c2 * tree.h(node)
-    return u
+    """U(s, a) for every action of ``node``, exactly as selection maximises it: (A,).
+
+    ``tree.base`` holds Q + c2 H + tiebreak per edge (kept up to date by the backup, see ``Tree``), so this is
+    base + c1 P sqrt(N(s)) / (1 + N(s, a)); ``Search`` selects with this function and the snapshot logs it."""
+    k = config.c1 * math.sqrt(max(int(tree.node_visits[node]), 1))
+    return tree.base[node] + k * tree.prior[node] / (1.0 + tree.fvisits[node])
 
 
 class Search:
@@ -352,14 +353,12 @@ class Search:
 
     def _simulate(self, tree: Tree) -> tuple[list[tuple[int, int]], int, int]:
         """Walk down by U from the root to an unexpanded or terminal edge: (path, node, action)."""
-        c1 = self.config.c1
-        base, prior, fvisits = tree.base, tree.prior, tree.fvisits
-        child, child_event, node_visits = tree.child, tree.child_event, tree.node_visits
+        cfg = self.config
+        child, child_event = tree.child, tree.child_event
         node = ROOT_INDEX
         path: list[tuple[int, int]] = []
         while True:
-            k = c1 * math.sqrt(max(int(node_visits[node]), 1))
-            a = int(np.argmax(base[node] + k * prior[node] / (1.0 + fvisits[node])))
+            a = int(np.argmax(selection_scores(tree, node, cfg)))
             path.append((node, a))
             if child_event[node, a] != airfield.EVENT_NONE:
                 return path, node, a

@@ -1,7 +1,7 @@
 """Training loops of the learned policies: behaviour cloning and GoalGAIL, on windows of demonstrations.
 
 A window is 11 s of history and the next 20 s of one aircraft at 1 Hz (positions in metres, runway frame,
-z MSL) with the goal that flight reached (``planner.demos.Windows``). Windows are split into training and
+z MSL) with the goal that flight reached (``planner.demos.windows.Windows``). Windows are split into training and
 validation sets *by scene file* (windows of one flight overlap, so a split by window would leak), seeded.
 
 - BC: the TrajectoryModel's MSE on the future (in the model's scaled, heading-aligned units; see
@@ -29,7 +29,8 @@ from numpy.typing import ArrayLike, NDArray
 from torch import Tensor, nn
 
 from core.errors import ConfigError, DataError
-from planner.demos import Track, Windows, make_windows, split_tracks
+from planner.demos.tracks import Track, split_tracks
+from planner.demos.windows import Windows, make_windows
 from planner.learned import (
     ALGOS,
     FUTURE_SAMPLES,
@@ -61,8 +62,9 @@ def require_goals(windows: Windows) -> Windows:
 
 def windows_from_tracks(tracks: Sequence[Track], val_fraction: float, seed: int,
                         stride: int = 1) -> tuple[Windows, Windows]:
-    """(train, validation) windows of tracks with a goal, split by scene file (``demos.split_tracks``: windows
-    of one flight overlap, and aircraft of one scene fly together, so a split by window would leak)."""
+    """(train, validation) windows of tracks with a goal, split by scene file
+    (``planner.demos.tracks.split_tracks``: windows of one flight overlap, and aircraft of one scene fly together,
+    so a split by window would leak)."""
     if not 0.0 < val_fraction < 1.0:
         raise ConfigError(f"validation fraction must be in (0, 1), got {val_fraction!r}")
     train_tracks, val_tracks = split_tracks(tracks, val_fraction, seed)

@@ -13,13 +13,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from core.airfield import course_to_bearing_deg
-from core.kinematic import horizontal_speed
-from core.state import AircraftState, Setpoint
-from core.units import FPM_TO_M_S, G_M_S2
-
-#: Climb rate used for a level primitive's altitude capture (m/s): 500 ft/min.
-LEVEL_CLIMB_RATE_M_S = 500.0 * FPM_TO_M_S
+from core.units import G_M_S2
 
 
 @dataclass(frozen=True)
@@ -54,10 +48,6 @@ class AutopilotLimits:
         if self.max_bank_rad >= math.radians(60.0):
             raise ValueError(f"max_bank_rad must be below 60 degrees, got {math.degrees(self.max_bank_rad)}")
 
-
-def wrap_pi(angle_rad: float) -> float:
-    """Wrap an angle (rad) into [-pi, pi)."""
-    return (angle_rad + math.pi) % (2.0 * math.pi) - math.pi
 
 
 def rate_limit(current: float, target: float, max_rate: float, dt: float) -> float:
@@ -147,33 +137,3 @@ class PIController:
 
     def reset(self, integral: float = 0.0) -> None:
         self.integral = integral
-
-
-def primitive_setpoint(
-    state: AircraftState,
-    airspeed_m_s: float,
-    vs_m_s: float,
-    heading_change_rad: float,
-    duration_s: float = 20.0,
-) -> Setpoint:
-    """The GUIDED-mode setpoint that flies a motion primitive from ``state``.
-
-    Airspeed ``airspeed_m_s``; target altitude current + vs * duration (the current one when vs = 0), reached
-    at |vs| (500 ft/min when level); target heading = the current heading + ``heading_change_rad`` (CCW
-    positive, i.e. a positive change is a left turn); maximum centripetal acceleration v2D * |change| / duration,
-    which makes the turn rate the primitive's (0 change gives the default, so small disturbances are
-    corrected at a gentle rate).
-    """
-    if not (math.isfinite(duration_s) and duration_s > 0):
-        raise ValueError(f"duration_s must be finite and positive, got {duration_s!r}")
-    v2d = float(horizontal_speed(airspeed_m_s, vs_m_s))
-    rate = abs(heading_change_rad) / duration_s
-    heading = float(course_to_bearing_deg(state.heading_rad + heading_change_rad))
-    extra = {} if rate == 0.0 else {"max_centripetal_m_s2": v2d * rate}
-    return Setpoint(
-        airspeed_m_s=airspeed_m_s,
-        alt_m_msl=state.alt_m_msl + vs_m_s * duration_s,
-        climb_rate_m_s=abs(vs_m_s) if vs_m_s != 0.0 else LEVEL_CLIMB_RATE_M_S,
-        heading_deg=heading,
-        **extra,
-    )

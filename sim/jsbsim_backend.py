@@ -43,11 +43,12 @@ from core.airfield import (
     geodetic_to_runway,
     runway_to_geodetic,
 )
+from core.angles import wrap_pi
 from core.errors import SimulationError
 from core.state import AircraftState, Setpoint
 from core.units import FT_TO_M, G_M_S2, KT_TO_M_S
 from sim import jsbsim_properties as P
-from sim.autopilot import AutopilotLimits, PIController, bank_command, rate_limit, vs_command, wrap_pi
+from sim.autopilot import AutopilotLimits, PIController, bank_command, rate_limit, vs_command
 
 logger = logging.getLogger(__name__)
 

@@ -23,10 +23,11 @@ import numpy as np
 
 from core import kinematic
 from core.airfield import bearing_deg_to_course
+from core.angles import wrap_pi
 from core.errors import SimulationError
 from core.state import AircraftState, Setpoint
 from core.units import KT_TO_M_S
-from sim.autopilot import AutopilotLimits, bank_command, rate_limit, vs_command, wrap_pi
+from sim.autopilot import AutopilotLimits, bank_command, rate_limit, vs_command
 
 #: Default internal integration step (s); ``step(dt)`` splits dt into equal sub-steps no longer than this.
 DEFAULT_SUBSTEP_S = 0.05

@@ -16,7 +16,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from core import airfield, kinematic
 from core.state import AircraftState, Setpoint
 
-# --- vehicle (sim/vehicle.py) ----------------------------------------------------------------------------------
+# --- vehicle (sim/vehicle.py, mav/endpoint.py) -------------------------------------------------------------------
 
 #: Every wait of the vehicle tests ends after this many wall seconds at most.
 VEHICLE_TIMEOUT_S = 5.0
@@ -98,8 +98,9 @@ class VehicleStubBackend:
 class VehicleClient:
     """A minimal ground station for tests: a TCP or UDP socket, pymavlink's codec and a reader thread.
 
-    Received messages are kept in order; ``recv_match`` consumes up to the first match after the cursor.
-    Every wait has a timeout (seconds of wall time) and returns None when it expires.
+    Received messages are kept in order; ``recv_match`` consumes up to the first match after the cursor and
+    ``collect`` up to a count or a condition. Every wait has a timeout (seconds of wall time): ``recv_match``
+    returns None when it expires, ``collect`` fails the test.
     """
 
     def __init__(self, url: str) -> None:
@@ -183,14 +184,40 @@ class VehicleClient:
                     return None
                 self._cond.wait(remaining)
 
-    def collect(self, mtype: str, duration: float) -> list[Any]:
-        """Every message of ``mtype`` that arrives within the next ``duration`` wall seconds."""
-        self.clear()
-        time.sleep(duration)
+    def collect(
+        self,
+        mtype: str | tuple[str, ...] | None = None,
+        *,
+        count: int | None = None,
+        until: Callable[[Any], bool] | None = None,
+        timeout: float = VEHICLE_TIMEOUT_S,
+    ) -> list[Any]:
+        """Messages of ``mtype`` (any type for None) from the cursor on, until ``count`` of them arrived or one
+        meets ``until`` (it is the last one returned); the cursor moves past the last one returned.
+
+        Fails the test if that does not happen within ``timeout`` wall seconds (or the connection closes).
+        """
+        if (count is None) == (until is None):
+            raise ValueError("collect needs exactly one of count and until")
+        types = None if mtype is None else ((mtype,) if isinstance(mtype, str) else mtype)
+        deadline = time.monotonic() + timeout
+        out: list[Any] = []
         with self._cond:
-            out = [m for m in self.messages[self.cursor :] if m.get_type() == mtype]
-            self.cursor = len(self.messages)
-        return out
+            while True:
+                while self.cursor < len(self.messages):
+                    m = self.messages[self.cursor]
+                    self.cursor += 1
+                    if types is not None and m.get_type() not in types:
+                        continue
+                    out.append(m)
+                    if (count is not None and len(out) >= count) or (until is not None and until(m)):
+                        return out
+                remaining = deadline - time.monotonic()
+                if remaining <= 0 or self._closed.is_set():
+                    kinds = sorted({m.get_type() for m in out})
+                    pytest.fail(f"collect({mtype!r}): only {len(out)} messages ({kinds}) within {timeout:g} s, "
+                                f"{'count ' + str(count) if count is not None else 'until'} not met")
+                self._cond.wait(remaining)
 
     def _ours(self, ack: Any) -> bool:
         """Addressed to our current ids (so answers to messages sent under other ids do not match)."""

@@ -10,11 +10,12 @@ import pytest
 
 from core import kinematic
 from core.airfield import PATTERN_ALTITUDE_M_MSL, bearing_deg_to_course, course_to_bearing_deg
+from core.angles import wrap_pi
 from core.errors import SimulationError
 from core.state import AircraftState, Setpoint
 from core.units import KT_TO_M_S
-from planner.primitives import paper_library
-from sim.autopilot import AutopilotLimits, bank_command, primitive_setpoint, vs_command, wrap_pi
+from planner.primitives import paper_library, primitive_setpoint
+from sim.autopilot import AutopilotLimits, bank_command, vs_command
 from sim.backend import AircraftBackend
 from sim.jsbsim_backend import JSBSimBackend
 from sim.kinematic_backend import KinematicBackend

@@ -105,11 +105,13 @@ def test_bad_csv_row_names_the_line(tmp_path: Path, capsys: pytest.CaptureFixtur
     assert "t.csv, line 3: a field is not a number" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_usage_errors_exit_2() -> None:
     assert _run("fly", "--simulations", "0").returncode == 2
     assert _run("evaluate", "--episodes", "-1").returncode == 2
 
 
+@pytest.mark.slow
 def test_fly_json_last_line_and_exit_code(tmp_path: Path) -> None:
     log = tmp_path / "f.mcap"
     proc = _run("fly", "--json", "--start", "SW", "--goal", "R26", "--simulations", "80", "--max-steps", "2",
@@ -135,6 +137,7 @@ def test_evaluate_json_shape(capsys: pytest.CaptureFixture[str]) -> None:
         assert "mean_robustness" in c
 
 
+@pytest.mark.slow
 def test_bench_quick_json_keys() -> None:
     proc = _run("bench", "--quick", "--json")
     assert proc.returncode == 0, proc.stderr

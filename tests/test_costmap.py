@@ -10,8 +10,10 @@ import pytest
 
 from core import airfield
 from core.errors import DataError
-from planner import costmap, demos
+from planner import costmap
 from planner.costmap import CostMapValue
+from planner.demos import store
+from planner.demos.tracks import NO_GOAL, Track, read_tracks
 from planner.policy import ValueFunction
 
 L = airfield.RUNWAY_LENGTH_M
@@ -19,12 +21,12 @@ TPA = airfield.PATTERN_ALTITUDE_M_MSL
 
 
 @pytest.fixture(scope="module")
-def demo(tmp_path_factory: pytest.TempPathFactory) -> demos.DemoSet:
-    return demos.generate_demos(tmp_path_factory.mktemp("cm") / "set", days=4, seed=21)
+def demo(tmp_path_factory: pytest.TempPathFactory) -> store.DemoSet:
+    return store.generate_demos(tmp_path_factory.mktemp("cm") / "set", days=4, seed=21)
 
 
 @pytest.fixture(scope="module")
-def cmap(demo: demos.DemoSet) -> CostMapValue:
+def cmap(demo: store.DemoSet) -> CostMapValue:
     return CostMapValue.from_tracks(demo.tracks("all"))
 
 
@@ -34,10 +36,10 @@ def _states(xy: np.ndarray, z: float | np.ndarray, chi: float | np.ndarray) -> n
     return s
 
 
-def _track(xyz: np.ndarray, aircraft: str, goal: int, source: str = "scene.txt") -> demos.Track:
+def _track(xyz: np.ndarray, aircraft: str, goal: int, source: str = "scene.txt") -> Track:
     n = len(xyz)
-    return demos.Track(source, aircraft, np.arange(n, dtype=float), xyz, np.zeros((n, 2)), np.zeros(n, bool),
-                       goal, 1)
+    return Track(source, aircraft, np.arange(n, dtype=float), xyz, np.zeros((n, 2)), np.zeros(n, bool),
+                 goal, 1)
 
 
 def test_costmap_is_higher_on_the_pattern_than_off_it(cmap: CostMapValue) -> None:
@@ -111,7 +113,7 @@ def test_costmap_counts_pairs_of_one_aircraft_only(tmp_path: Path) -> None:
         for aid, p in (("1", xa[k]), ("2", xb[k])):
             rows.append(f"{k}.0 {aid}.0 {p[0] / 1000:.6f} {p[1] / 1000:.6f} {p[2] / 1000:.6f} 0.0 0.0")
     (tmp_path / "s.txt").write_text("\n".join(rows) + "\n")
-    tracks = demos.read_tracks(tmp_path / "s.txt")
+    tracks = read_tracks(tmp_path / "s.txt")
     assert len(tracks) == 2
     counts, total = CostMapValue.counts(tracks, by_phase=False)
     assert total == 2 * (n - 1)
@@ -140,7 +142,7 @@ def test_costmap_smoothing_reaches_beside_the_tracks_but_not_far() -> None:
     # phases: an arrival's map is empty for a departure of the same runway
     assert cm.value(beside[:1], airfield.Scenario("R26", "W"))[0] == 0.0
     with pytest.raises(ValueError, match="no demonstration samples"):
-        CostMapValue.from_tracks([_track(xyz, "1", demos.NO_GOAL)])
+        CostMapValue.from_tracks([_track(xyz, "1", NO_GOAL)])
 
 
 def test_costmap_save_and_load(cmap: CostMapValue, tmp_path: Path) -> None:
@@ -159,7 +161,7 @@ def test_costmap_save_and_load(cmap: CostMapValue, tmp_path: Path) -> None:
 
 
 def test_default_costmap_is_cached(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(demos, "DEFAULT_DAYS", 1)
+    monkeypatch.setattr(store, "DEFAULT_DAYS", 1)
     first = costmap.default_costmap(tmp_path)
     files = sorted(p.name for p in tmp_path.iterdir())
     assert any(f.endswith(".npz") for f in files) and len(files) == 2

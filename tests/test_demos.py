@@ -12,7 +12,10 @@ import pytest
 from app.cli import main
 from core import airfield
 from core.errors import ConfigError, DataError
-from planner import demos
+from planner.demos import store
+from planner.demos.pilot import ARRIVAL_INTENTS
+from planner.demos.tracks import NO_GOAL, Track, read_tracks, split_tracks, track_goal
+from planner.demos.windows import FUTURE_S, HISTORY_S, make_windows
 from planner.rules import load_rules
 from planner.stl import rtamt_robustness
 
@@ -60,31 +63,31 @@ def test_loader_rejects_malformed_rows_with_file_and_line(tmp_path: Path) -> Non
         (tmp_path / name).write_text("\n".join(lines) + "\n")
     for name, line in (("short.txt", 3), ("word.txt", 5), ("nan.txt", 2)):
         with pytest.raises(DataError, match=rf"{name}, line {line}\b"):
-            demos.read_tracks(tmp_path / name)
+            read_tracks(tmp_path / name)
     # a malformed file anywhere in a directory tree names that file
     tree = tmp_path / "tree" / "processed_data" / "train"
     tree.mkdir(parents=True)
     (tree / "a.txt").write_text("\n".join(good) + "\n")
     (tree / "b.txt").write_text("\n".join(cases["word.txt"]) + "\n")
     with pytest.raises(DataError, match=r"b\.txt, line 5\b"):
-        demos.read_tracks(tmp_path / "tree")
+        read_tracks(tmp_path / "tree")
 
 
 def test_loader_rejects_conflicting_repeat_and_fractional_frames(tmp_path: Path) -> None:
     rows = [_row(i, 3, np.array([50.0 * i, 0.0, 600.0])) for i in range(4)]
     (tmp_path / "dup.txt").write_text("\n".join(rows + [_row(2, 3, np.array([999.0, 0.0, 600.0]))]) + "\n")
     with pytest.raises(DataError, match=r"dup\.txt, line 5: aircraft 3 has frame 2 twice.*line 3"):
-        demos.read_tracks(tmp_path / "dup.txt")
+        read_tracks(tmp_path / "dup.txt")
     (tmp_path / "same.txt").write_text("\n".join(rows + [rows[2]]) + "\n")
-    assert len(demos.read_tracks(tmp_path / "same.txt")[0]) == 4  # an identical repeat is dropped
+    assert len(read_tracks(tmp_path / "same.txt")[0]) == 4  # an identical repeat is dropped
     (tmp_path / "half.txt").write_text("\n".join(rows + [_row(4.5, 3, np.array([0.0, 0.0, 600.0]))]) + "\n")
     with pytest.raises(DataError, match=r"half\.txt, line 5: .*whole number of seconds"):
-        demos.read_tracks(tmp_path / "half.txt")
+        read_tracks(tmp_path / "half.txt")
     with pytest.raises(DataError, match="no such file"):
-        demos.read_tracks(tmp_path / "missing")
+        read_tracks(tmp_path / "missing")
     (tmp_path / "empty_dir").mkdir()
     with pytest.raises(DataError, match="no TrajAir scene files"):
-        demos.read_tracks(tmp_path / "empty_dir")
+        read_tracks(tmp_path / "empty_dir")
 
 
 def test_reads_a_directory_of_trajair_scenes_into_tracks_and_windows(tmp_path: Path) -> None:
@@ -107,7 +110,7 @@ def test_reads_a_directory_of_trajair_scenes_into_tracks_and_windows(tmp_path: P
     (train / "sub" / "scene_b.txt").write_text("\n".join(rows2) + "\n")
     (tmp_path / "111_days" / "readme.md").write_text("not a scene\n")
 
-    tracks = demos.read_tracks(tmp_path / "111_days")
+    tracks = read_tracks(tmp_path / "111_days")
     assert [(Path(t.source).name, t.aircraft, len(t)) for t in tracks] == [
         ("scene_a.txt", "7", 70), ("scene_a.txt", "9", 300), ("scene_b.txt", "4", 70), ("scene_b.txt", "4", 40)]
     a7, a9, b4, b4b = tracks
@@ -124,13 +127,13 @@ def test_reads_a_directory_of_trajair_scenes_into_tracks_and_windows(tmp_path: P
     assert np.flatnonzero(b4.interpolated).tolist() == [20, 21]
     assert b4b.t[0] == 79.0 and not b4b.interpolated.any()
     # with max_gap_s=0 every gap splits
-    assert [len(t) for t in demos.read_tracks(train / "sub", max_gap_s=0)] == [20, 48, 40]
+    assert [len(t) for t in read_tracks(train / "sub", max_gap_s=0)] == [20, 48, 40]
 
-    w = demos.make_windows(tracks)
+    w = make_windows(tracks)
     n7, n9, n4 = 70 - 30, 300 - 30, 70 - 30  # the 40-sample departure piece has a goal but 40 - 30 windows
     n4b_goal = b4b.goal >= 0
     assert len(w) == n7 + n9 + n4 + (10 if n4b_goal else 0)
-    assert w.history.shape == (len(w), demos.HISTORY_S, 3) and w.future.shape == (len(w), demos.FUTURE_S, 3)
+    assert w.history.shape == (len(w), HISTORY_S, 3) and w.future.shape == (len(w), FUTURE_S, 3)
     assert w.history.dtype == np.float32 and w.goal.dtype == np.int64
     # window 0 of aircraft 7: history = samples 0..10, future = 11..30, in metres
     np.testing.assert_allclose(w.history[0], land[:11], atol=0.05)
@@ -150,23 +153,23 @@ def test_reads_a_directory_of_trajair_scenes_into_tracks_and_windows(tmp_path: P
     np.testing.assert_allclose(fh[0, :, 1], 0.0, atol=0.1)
     onehot = w.goal_onehot()
     assert onehot.shape == (len(w), airfield.N_GOALS) and np.all(onehot.sum(axis=1) == 1)
-    assert demos.make_windows(tracks, stride=5).history.shape[0] == sum(
+    assert make_windows(tracks, stride=5).history.shape[0] == sum(
         len(range(0, len(t) - 30, 5)) for t in tracks if t.goal >= 0)
     # split by scene file: no file in both halves
-    tr, va = demos.split_tracks(tracks, 0.5, seed=1)
+    tr, va = split_tracks(tracks, 0.5, seed=1)
     assert {t.source for t in tr}.isdisjoint({t.source for t in va}) and len(tr) + len(va) == len(tracks)
 
 
 def test_track_goal_labels() -> None:
-    assert demos.track_goal(_landing_positions()) == airfield.GOAL_R26
-    assert demos.track_goal(_departure_positions()) == airfield.GOAL_N
+    assert track_goal(_landing_positions()) == airfield.GOAL_R26
+    assert track_goal(_departure_positions()) == airfield.GOAL_N
     # an arrival from beyond 9 km is labelled by its landing, not by the sector where it started
     far_in = np.concatenate([_departure_positions()[::-1][:200], _landing_positions()])
-    assert demos.track_goal(far_in) == airfield.GOAL_R26
+    assert track_goal(far_in) == airfield.GOAL_R26
     # circling over the field: no goal
     a = np.linspace(0, 2 * np.pi, 100)
     circle = np.stack([700 + 2000 * np.cos(a), 2000 * np.sin(a), np.full_like(a, 700.0)], axis=1)
-    assert demos.track_goal(circle) == demos.NO_GOAL
+    assert track_goal(circle) == NO_GOAL
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -175,15 +178,15 @@ def test_track_goal_labels() -> None:
 
 
 @pytest.fixture(scope="module")
-def generated(tmp_path_factory: pytest.TempPathFactory) -> demos.DemoSet:
-    return demos.generate_demos(tmp_path_factory.mktemp("demos") / "set", days=6, seed=11)
+def generated(tmp_path_factory: pytest.TempPathFactory) -> store.DemoSet:
+    return store.generate_demos(tmp_path_factory.mktemp("demos") / "set", days=6, seed=11)
 
 
-def _tracks_by_flight(demo: demos.DemoSet) -> dict[tuple[str, str], demos.Track]:
+def _tracks_by_flight(demo: store.DemoSet) -> dict[tuple[str, str], Track]:
     return {(Path(t.source).relative_to(demo.root).as_posix(), t.aircraft): t for t in demo.tracks("all")}
 
 
-def test_generated_files_are_in_trajair_format(generated: demos.DemoSet) -> None:
+def test_generated_files_are_in_trajair_format(generated: store.DemoSet) -> None:
     files = sorted((generated.root / "processed_data").rglob("*.txt"))
     assert files and generated.train_dir.is_dir() and generated.test_dir.is_dir()
     assert any(f.parent == generated.test_dir for f in files)  # round(0.15 * 6) = 1 test day
@@ -207,12 +210,12 @@ def test_generated_files_are_in_trajair_format(generated: demos.DemoSet) -> None
     assert len(by_flight) == len(generated.flights)
     for fl in generated.flights:
         assert len(by_flight[fl.file, fl.aircraft]) == fl.samples
-    doc = json.loads((generated.root / demos.MANIFEST_NAME).read_text())
+    doc = json.loads((generated.root / store.MANIFEST_NAME).read_text())
     assert doc["seed"] == 11 and doc["days"] == 6 and len(doc["flights"]) == len(generated.flights)
-    assert demos.load_demo_set(generated.root).flights == generated.flights
+    assert store.load_demo_set(generated.root).flights == generated.flights
 
 
-def test_generated_traffic_is_varied_and_noisy(generated: demos.DemoSet) -> None:
+def test_generated_traffic_is_varied_and_noisy(generated: store.DemoSet) -> None:
     flights = generated.flights
     arrivals = [f for f in flights if f.kind == "arrival"]
     departures = [f for f in flights if f.kind == "departure"]
@@ -222,7 +225,7 @@ def test_generated_traffic_is_varied_and_noisy(generated: demos.DemoSet) -> None
     assert {f.runway for f in flights} == {"08", "26"}
     breaking = [f for f in arrivals if f.breaks_rules]
     assert 0.2 <= len(breaking) / len(arrivals) <= 0.45  # roughly a third
-    assert {f.intent for f in arrivals} == set(demos.ARRIVAL_INTENTS)
+    assert {f.intent for f in arrivals} == set(ARRIVAL_INTENTS)
     # every compliant flight reaches the goal it meant to
     assert all(f.reached == f.goal for f in flights if not f.breaks_rules)
     by_flight = _tracks_by_flight(generated)
@@ -244,10 +247,10 @@ def test_generated_traffic_is_varied_and_noisy(generated: demos.DemoSet) -> None
 
 
 def test_generator_is_reproducible_by_seed(tmp_path: Path) -> None:
-    a = demos.generate_demos(tmp_path / "a", days=1, seed=5)
-    b = demos.generate_demos(tmp_path / "b", days=1, seed=5)
-    c = demos.generate_demos(tmp_path / "c", days=1, seed=6)
-    d = demos.generate_demos(tmp_path / "d", days=2, seed=5)
+    a = store.generate_demos(tmp_path / "a", days=1, seed=5)
+    b = store.generate_demos(tmp_path / "b", days=1, seed=5)
+    c = store.generate_demos(tmp_path / "c", days=1, seed=6)
+    d = store.generate_demos(tmp_path / "d", days=2, seed=5)
 
     def texts(root: Path, day: int = 0) -> dict[str, str]:
         return {f.name: f.read_text() for f in sorted((root / "processed_data").rglob(f"{day:03d}_*.txt"))}
@@ -258,13 +261,13 @@ def test_generator_is_reproducible_by_seed(tmp_path: Path) -> None:
     assert texts(d.root, 0) == texts(a.root, 0)  # day 0 does not depend on how many days follow
 
 
-def _verdict(rule: str, scenario: airfield.Scenario, track: demos.Track) -> float:
+def _verdict(rule: str, scenario: airfield.Scenario, track: Track) -> float:
     rules = load_rules()
     compiled = next(r for r in rules.compile_scenario(scenario).rules if r.name == rule)
     return float(compiled.robustness(track.states()))
 
 
-def test_compliant_flights_satisfy_the_default_rules_and_rule_breakers_do_not(generated: demos.DemoSet) -> None:
+def test_compliant_flights_satisfy_the_default_rules_and_rule_breakers_do_not(generated: store.DemoSet) -> None:
     by_flight = _tracks_by_flight(generated)
     checked = {"compliant": 0, "straight_in": 0, "right_hand": 0, "early_base": 0, "early_turn": 0}
     for f in generated.flights:
@@ -288,7 +291,7 @@ def test_compliant_flights_satisfy_the_default_rules_and_rule_breakers_do_not(ge
         assert (rtamt_robustness(compiled.text, rules.signals(states, names)) > 0) == (f.intent == "compliant")
 
 
-def test_compliance_report_counts(generated: demos.DemoSet) -> None:
+def test_compliance_report_counts(generated: store.DemoSet) -> None:
     rows = {(c.rule, c.intent): c for c in generated.compliance}
     arrivals = [f for f in generated.flights if f.kind == "arrival"]
     assert rows["landing", "all"].flights == len(arrivals)
@@ -302,17 +305,17 @@ def test_compliance_report_counts(generated: demos.DemoSet) -> None:
 
 
 def test_default_demos_generate_once_into_the_cache(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(demos, "DEFAULT_DAYS", 1)
+    monkeypatch.setattr(store, "DEFAULT_DAYS", 1)
     calls: list[int] = []
-    first = demos.default_demos(tmp_path / "cache", progress=lambda done, total: calls.append(done))
+    first = store.default_demos(tmp_path / "cache", progress=lambda done, total: calls.append(done))
     assert calls and calls[-1] == 3
-    assert first.root == tmp_path / "cache" / demos.default_demos_name(demos.DEFAULT_SEED, 1)
-    assert first.seed == demos.DEFAULT_SEED and first.days == 1
-    mtime = (first.root / demos.MANIFEST_NAME).stat().st_mtime_ns
+    assert first.root == tmp_path / "cache" / store.default_demos_name(store.DEFAULT_SEED, 1)
+    assert first.seed == store.DEFAULT_SEED and first.days == 1
+    mtime = (first.root / store.MANIFEST_NAME).stat().st_mtime_ns
     calls.clear()
-    second = demos.default_demos(tmp_path / "cache", progress=lambda done, total: calls.append(done))
+    second = store.default_demos(tmp_path / "cache", progress=lambda done, total: calls.append(done))
     assert not calls and second.flights == first.flights  # loaded, not generated again
-    assert (first.root / demos.MANIFEST_NAME).stat().st_mtime_ns == mtime
+    assert (first.root / store.MANIFEST_NAME).stat().st_mtime_ns == mtime
     assert [p.name for p in (tmp_path / "cache").iterdir()] == [first.root.name]  # no temporary left behind
     assert second.tracks("train")
 
@@ -331,13 +334,13 @@ def test_cli_demos_generate(tmp_path: Path, capsys: pytest.CaptureFixture[str]) 
 
 
 def test_generating_again_replaces_the_set_and_refuses_foreign_scenes(tmp_path: Path) -> None:
-    demos.generate_demos(tmp_path / "g", days=3, seed=1)
-    again = demos.generate_demos(tmp_path / "g", days=1, seed=1)
+    store.generate_demos(tmp_path / "g", days=3, seed=1)
+    again = store.generate_demos(tmp_path / "g", days=1, seed=1)
     files = {f.relative_to(again.root).as_posix() for f in (again.root / "processed_data").rglob("*.txt")}
     assert files == {f.file for f in again.flights}  # no scene of day 1 or 2 left behind
     foreign = tmp_path / "f" / "processed_data" / "train"
     foreign.mkdir(parents=True)
     (foreign / "real.txt").write_text("0 1 0.0 0.0 0.5 0.0 0.0\n")
     with pytest.raises(ConfigError, match="not a generated set"):
-        demos.generate_demos(tmp_path / "f", days=1, seed=1)
+        store.generate_demos(tmp_path / "f", days=1, seed=1)
     assert (foreign / "real.txt").exists()

@@ -5,7 +5,9 @@ from __future__ import annotations
 import numpy as np
 
 from core import airfield
-from planner.episode import RESULT_GOAL, RESULT_TIMEOUT, RESULT_WRONG_GOAL, fly_episode, result_of_event
+from planner.decision import Planner
+from planner.episode import fly_episode
+from planner.flight import RESULT_GOAL, RESULT_TIMEOUT, RESULT_WRONG_GOAL, FlownHistory, result_of_event
 from planner.policy import HeuristicPolicy, ProgressValue
 from planner.primitives import build_library
 from planner.rules import load_rules
@@ -17,15 +19,15 @@ LIB = build_library()
 def _run(scenario: str, fly=None, max_steps: int = 30, sims: int = 60):  # type: ignore[no-untyped-def]
     sc = airfield.Scenario.parse(scenario)
     rules = load_rules().compile_scenario(sc)
-    return fly_episode(sc, HeuristicPolicy(LIB), ProgressValue(), LIB, rules, SearchConfig(simulations=sims),
-                       seed=0, max_steps=max_steps, fly=fly, keep_decisions=True)
+    planner = Planner(sc, HeuristicPolicy(LIB), ProgressValue(), LIB, rules, SearchConfig(simulations=sims), seed=0)
+    return fly_episode(planner, max_steps=max_steps, fly=fly, keep_decisions=True)
 
 
 def test_success_is_judged_on_the_flown_trajectory_not_on_the_plan() -> None:
     """The aircraft ignores the planner and flies straight ahead: a landing from the west cannot succeed, and
     the result is what the straight flight met (leaving the area on the far side)."""
     straight = LIB.index("90kt/0fpm/S0")
-    ep = _run("W->R26", fly=lambda state, action, rng: LIB.rollout_one(state, straight))
+    ep = _run("W->R26", fly=lambda state, decision: LIB.rollout_one(state, straight))
     assert ep.result == RESULT_WRONG_GOAL and ep.event == "E"
     code, idx = airfield.first_event(ep.trace)
     assert int(idx) == ep.trace.shape[0] - 1  # trimmed at the first event sample
@@ -52,3 +54,28 @@ def test_result_of_event() -> None:
     assert result_of_event(airfield.GOAL_R08, wanted) == "wrong_goal"
     assert result_of_event(airfield.EVENT_GROUND, wanted) == "ground"
     assert result_of_event(airfield.EVENT_OUT_OF_BOUNDS, wanted) == "out_of_bounds"
+
+
+def test_flown_history_resamples_telemetry_to_1_hz_and_stops_at_the_first_event() -> None:
+    """Telemetry at 10 Hz with a gap: each whole second gets the first sample at or after it (a gap repeats it);
+    the history ends with the first sample after the start that meets an event, and takes nothing after."""
+    start = airfield.start_state("SW")
+    h = FlownHistory(start, t0_s=100.0)
+    for k in range(1, 26):  # 100.1 .. 102.5 s
+        assert not h.add(100.0 + 0.1 * k, start + [k, 0, 0, 0, 0, 0])
+    assert len(h) == 3  # t0, 101.0 (sample k=10), 102.0 (k=20)
+    np.testing.assert_array_equal(h.samples[:, 0], [start[0], start[0] + 10, start[0] + 20])
+    assert not h.add(105.0, start + [50, 0, 0, 0, 0, 0])  # 103, 104 and 105 s all get it
+    assert len(h) == 6 and h.samples[3, 0] == h.samples[5, 0] == start[0] + 50
+    np.testing.assert_array_equal(h.upto(103.5), h.samples[:4])
+    below = start.copy()
+    below[2] = airfield.FIELD_ELEVATION_M - 1.0
+    assert h.add(106.0, below) and h.ended and h.event == airfield.EVENT_GROUND
+    assert h.add(107.0, start) and len(h) == 7  # still ended: nothing is taken after the event
+    # the same rule for primitives flown in-process: extend stops at the event
+    h2 = FlownHistory(start)
+    flown = np.repeat(start[None, :], 5, axis=0)
+    flown[3, 2] = airfield.FIELD_ELEVATION_M
+    assert h2.extend(flown) and len(h2) == 1 + 4 and h2.event == airfield.EVENT_GROUND
+    # the start itself is never an event
+    assert not FlownHistory(below).ended

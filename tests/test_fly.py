@@ -32,6 +32,7 @@ from core.errors import DataError
 from core.kinematic import X, Y
 from logs import topics
 from logs.reader import FlightLog, LoggedMessage, read_flight
+from planner import flight as fl
 from planner.primitives import DURATION_S
 
 #: Wall seconds a whole short flight may take (simulator start included) before it counts as hung.
@@ -182,7 +183,7 @@ def _check_flight(log: FlightLog, out: dict[str, Any], sim: str, steps: int, url
     _decision_commands(log)
 
     events = log.payloads(topics.FLIGHT_EVENT.name)
-    assert [e["kind"] for e in events] == [topics.EVENT_START, topics.EVENT_END]
+    assert [e["kind"] for e in events] == [fl.EVENT_START, fl.EVENT_END]
     # The flight lasts from the first telemetry (start event) until the last primitive's end.
     decision0 = log.payloads(topics.PLANNER_DECISION.name)[0]["sim_time_s"]
     flown_s = decision0 - events[0]["sim_time_s"] + steps * DURATION_S
@@ -234,15 +235,18 @@ def _check_default_timeout(tmp_path: Path, sim: str, steps: int) -> None:
     _check_flight(read_flight(log_path), out, sim, steps, url)
 
 
+@pytest.mark.slow
 def test_fly_kinematic_times_out_and_records_everything(tmp_path: Path) -> None:
     _check_default_timeout(tmp_path, "kinematic", 3)
 
 
+@pytest.mark.slow
 def test_fly_jsbsim_times_out_and_records_everything(tmp_path: Path) -> None:
     pytest.importorskip("jsbsim")
     _check_default_timeout(tmp_path, "jsbsim", 2)
 
 
+@pytest.mark.slow
 def test_fly_setpoints_follow_the_boundaries(tmp_path: Path) -> None:
     steps = 6
     log_path = tmp_path / "t.mcap"
@@ -330,11 +334,12 @@ def _check_lost_flight(fly: subprocess.Popen[str], log_path: Path, url: str, cut
     assert not log.recovered, log.recovery_note  # fly finished its recording despite the lost link
     _validate(log)
     kinds = [e["kind"] for e in log.payloads(topics.FLIGHT_EVENT.name)]
-    assert kinds == [topics.EVENT_START, topics.EVENT_LINK_LOST, topics.EVENT_END]
+    assert kinds == [fl.EVENT_START, fl.EVENT_LINK_LOST, fl.EVENT_END]
     assert log.payloads(topics.FLIGHT_EVENT.name)[-1]["detail"]["result"] == "link_lost"
     assert log.counts[topics.PLANNER_DECISION.name] == out["steps"]
 
 
+@pytest.mark.slow
 def test_fly_reports_a_killed_simulator_as_link_lost(
         tmp_path: Path, fly_simulator: tuple[subprocess.Popen[str], str]) -> None:
     sim, url = fly_simulator
@@ -351,6 +356,7 @@ def test_fly_reports_a_killed_simulator_as_link_lost(
         _kill_group(fly)
 
 
+@pytest.mark.slow
 def test_fly_reports_a_silent_simulator_as_link_lost(
         tmp_path: Path, fly_simulator: tuple[subprocess.Popen[str], str]) -> None:
     """A vehicle that stops answering without closing the connection (SIGSTOP): the link timeout (3 s) ends it."""
@@ -367,16 +373,23 @@ def test_fly_reports_a_silent_simulator_as_link_lost(
         _kill_group(fly)
 
 
-def test_fly_to_a_closed_port_exits_3_with_one_sentence(tmp_path: Path) -> None:
+def test_fly_to_a_closed_port_exits_3_with_one_sentence(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                       capsys: pytest.CaptureFixture[str]) -> None:
+    """In-process, with the connect timeout cut to 0.5 s (the command waits CONNECT_TIMEOUT_S for a vehicle that
+    may still be starting; nothing here depends on how long)."""
+    import app.fly
+    from app.cli import main
+
+    monkeypatch.setattr(app.fly, "CONNECT_TIMEOUT_S", 0.5)
     # A bound socket that never listens: connections to it are refused, and no one else can take the port.
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as holder:
         holder.bind(("127.0.0.1", 0))
         port = holder.getsockname()[1]
-        run = _fly(tmp_path, "--connect", f"tcp:127.0.0.1:{port}", "--log", str(tmp_path / "none.mcap"),
-                   timeout_s=30.0)
-    assert run.returncode == 3
-    assert run.wall_s <= 15.0
-    assert "Traceback" not in run.stderr
-    lines = run.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: ") and str(port) in lines[0], run.stderr
+        code = main(["fly", "--connect", f"tcp:127.0.0.1:{port}", "--log", str(tmp_path / "none.mcap")])
+    err = capsys.readouterr().err
+    assert code == 3
+    assert "Traceback" not in err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and str(port) in lines[0], err
+    assert "connection refused" in lines[0]
     assert not (tmp_path / "none.mcap").exists()

@@ -22,6 +22,7 @@ from logs import foxglove as fg
 from logs import topics as t
 from logs.reader import read_flight
 from logs.recorder import Recorder
+from planner import flight as fl
 from planner.rules import Region, load_rules
 
 FORMULA = "eventually(downwind_26 and eventually(base_26 and eventually(always(final_26))))"
@@ -142,10 +143,10 @@ def test_map_transform_matches_the_geodesy() -> None:
 
 
 def test_log_entry_levels() -> None:
-    start = fg.log_entry(t.event_message(1.0, t.EVENT_START, "flying W->R26"))
+    start = fg.log_entry(t.event_message(1.0, fl.EVENT_START, "flying W->R26"))
     assert (start.level, start.message, start.name) == (Log.INFO, "flying W->R26", "flight.start")
-    assert fg.log_entry(t.event_message(2.0, t.EVENT_LINK_LOST, "gone")).level == Log.WARNING
-    assert fg.log_entry(t.event_message(2.0, t.EVENT_ERROR, "bad")).level == Log.ERROR
+    assert fg.log_entry(t.event_message(2.0, fl.EVENT_LINK_LOST, "gone")).level == Log.WARNING
+    assert fg.log_entry(t.event_message(2.0, fl.EVENT_ERROR, "bad")).level == Log.ERROR
     with pytest.raises(ValueError, match="not a Foxglove topic"):
         fg.decode("/vehicle/state", b"")
 
@@ -163,12 +164,12 @@ def _record(enable_after_first: bool) -> bytes:
         rec.state(state_at(7.0, -3000.0, -1000.0, 685.0))
         if enable_after_first:
             rec.enable_foxglove(rules.regions, [FORMULA])
-        rec.event(t.event_message(7.0, t.EVENT_START, "flying W->R26"))
+        rec.event(t.event_message(7.0, fl.EVENT_START, "flying W->R26"))
         rec.state({"sim_time_s": 7.5, "mode": "GUIDED"})  # no position: no LocationFix
         rec.state(state_at(8.0, -2960.0, -1000.0, 686.0))
         rec.tree({"step": 0, "sim_time_s": 8.0, "position": [[0, 0, 600], [900, 0, 600]], "parent": [-1, 0],
                   "visits": [3, 3]})
-        rec.event(t.event_message(9.0, t.EVENT_END, "flight ended: timeout"))
+        rec.event(t.event_message(9.0, fl.EVENT_END, "flight ended: timeout"))
         assert rec.foxglove
         with pytest.raises(RuntimeError, match="already"):
             rec.enable_foxglove(rules.regions)

@@ -1,5 +1,6 @@
-"""Ground stations (app/gcs.py): the pieces in memory, then MAVProxy as the station of ``fly --gcs`` and
-``replay --gcs``, and a station that takes control with ``mode LOITER``.
+"""Ground stations (app/gcs.py, app/restream.py, mav/station.py, mav/mission.py): the pieces in memory, then
+MAVProxy as the station of ``fly --gcs`` and ``replay --gcs``, and a station that takes control with
+``mode LOITER``.
 
 The MAVProxy tests read MAVProxy's own telemetry log (.tlog, every message it received and sent, stamped with
 its wall clock in microseconds) with pymavlink's log reader, and the flight's MCAP with logs.reader.
@@ -28,22 +29,15 @@ import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from app.gcs import (
-    DEFAULT_HOME,
-    MissionServer,
-    StationStream,
-    Waypoint,
-    commanded_mode,
-    frame_seq,
-    heartbeat,
-    path_waypoints,
-    resequence,
-    telemetry,
-    value_names,
-)
-from app.link import StateDecoder
+from app.gcs import GroundStation, path_waypoints, rule_value_names
 from core import airfield
 from logs.reader import read_flight
+from logs.sink import telemetry_of
+from mav.messages import SEVERITY, MAVMessage, frame_seq, resequence, value_names
+from mav.mission import DEFAULT_HOME, MissionServer, Waypoint
+from mav.plane import StateDecoder, custom_mode_of, requested_mode, telemetry_message, vehicle_heartbeat
+from mav.station import StationBridge, StationStream
+from planner.flight import EVENT_MODE_CHANGE, DecisionRecord, EventRecord
 
 REPO = Path(__file__).resolve().parent.parent
 GUIDED = mavlink.PLANE_MODE_GUIDED
@@ -51,6 +45,13 @@ LOITER = mavlink.PLANE_MODE_LOITER
 #: Wall seconds any one wait of the process tests may take.
 WAIT_S = 30.0
 needs_mavproxy = pytest.mark.skipif(importlib.util.find_spec("MAVProxy") is None, reason="MAVProxy is not installed")
+#: What ``app.restream`` sends of each recorded /vehicle/state sample, in this order.
+REPLAYED = ("GLOBAL_POSITION_INT", "ATTITUDE", "VFR_HUD", "GPS_RAW_INT")
+
+
+def heartbeat(mode: int) -> MAVMessage:
+    """An armed ArduPlane's HEARTBEAT in ``mode`` (what the old ``app.gcs.heartbeat`` made: always armed)."""
+    return vehicle_heartbeat(mode, armed=True)
 
 
 # --- in memory -----------------------------------------------------------------------------------------------
@@ -176,7 +177,11 @@ def test_mission_server_download_of_the_planned_path() -> None:
     for seq, kind in ((0, "int"), (1, "float"), (2, "int"), (3, "int")):
         assert server.handle(_req(kind, seq))
     items = sent[1:]
-    assert [m.get_type() for m in items] == ["MISSION_ITEM_INT"] * 4
+    # Changed on purpose with the move to mav.mission: the (deprecated) MISSION_REQUEST of item 1 is answered with
+    # a MISSION_ITEM (float degrees), as the mission protocol says and the vehicle always did; it used to get a
+    # MISSION_ITEM_INT like the MISSION_REQUEST_INTs.
+    assert [m.get_type() for m in items] == ["MISSION_ITEM_INT", "MISSION_ITEM", "MISSION_ITEM_INT",
+                                             "MISSION_ITEM_INT"]
     assert [m.seq for m in items] == [0, 1, 2, 3]
     home = items[0]
     assert home.frame == mavlink.MAV_FRAME_GLOBAL_INT
@@ -184,7 +189,12 @@ def test_mission_server_download_of_the_planned_path() -> None:
     assert home.z == pytest.approx(DEFAULT_HOME.alt_m_msl, abs=1e-3)
     for m, wp in zip(items[1:], path, strict=True):
         assert m.frame == mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT and m.command == mavlink.MAV_CMD_NAV_WAYPOINT
-        assert (m.x, m.y) == (round(wp.lat_deg * 1e7), round(wp.lon_deg * 1e7))
+        if m.get_type() == "MISSION_ITEM":
+            assert (m.x, m.y) == (pytest.approx(wp.lat_deg, abs=1e-7), pytest.approx(wp.lon_deg, abs=1e-7))
+            wired = _wire(m)  # float32 on the wire: about 1e-6 degrees
+            assert (wired.x, wired.y) == (pytest.approx(wp.lat_deg, abs=1e-5), pytest.approx(wp.lon_deg, abs=1e-5))
+        else:
+            assert (m.x, m.y) == (round(wp.lat_deg * 1e7), round(wp.lon_deg * 1e7))
         assert m.z == pytest.approx(wp.alt_m_msl - DEFAULT_HOME.alt_m_msl, abs=1e-3)
         assert (m.target_system, m.target_component, m.mission_type) == (255, 190, 0)
     assert server.served == 1 and server.active
@@ -218,6 +228,13 @@ def test_mission_server_push_gives_up_quietly() -> None:
     assert sent[-1].x == round(40.72 * 1e7)
 
 
+def commanded_mode(msg: Any, system_id: int) -> int | None:
+    """The ArduPlane mode a station's message asks ``system_id`` for (what the old ``app.gcs.commanded_mode``
+    returned): ``mav.plane.requested_mode`` then ``custom_mode_of``, as ``mav.station.StationBridge`` reads it."""
+    request = requested_mode(msg, system_id)
+    return None if request is None else custom_mode_of(*request)
+
+
 def test_commanded_mode_reads_set_mode_and_do_set_mode() -> None:
     custom = float(mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED)
     long = mavlink.MAVLink_command_long_message(1, 1, mavlink.MAV_CMD_DO_SET_MODE, 0, custom, LOITER, 0, 0, 0, 0, 0)
@@ -233,14 +250,24 @@ def test_commanded_mode_reads_set_mode_and_do_set_mode() -> None:
     assert commanded_mode(_wire(no_custom, 255, 190), 1) is None
     speed = mavlink.MAVLink_command_long_message(1, 1, mavlink.MAV_CMD_DO_CHANGE_SPEED, 0, 0, 30, 0, 0, 0, 0, 0)
     assert commanded_mode(_wire(speed, 255, 190), 1) is None
+    # requested_mode passes the values as received; custom_mode_of judges them.
+    assert requested_mode(_wire(no_custom, 255, 190), 1) == (0.0, float(LOITER))
+    assert requested_mode(_wire(speed, 255, 190), 1) is None
+    for bad in ((math.nan, LOITER), (custom, 2.5), (custom, math.inf), (256.0, LOITER), (-1.0, LOITER)):
+        assert custom_mode_of(*bad) is None, bad
+    assert custom_mode_of(custom, 99) == 99  # not an ArduPlane mode, but a valid request: the vehicle judges it
 
 
 def test_value_names_fit_mavlink() -> None:
-    names = value_names(["landing", "landing_x", "takeoff climb", "rho"])
+    names = rule_value_names(["landing", "landing_x", "takeoff climb", "rho"])
     assert names["landing"] == "rho_landin"
     assert all(len(n) <= 10 for n in names.values())
     assert len(set(names.values()) | {"rho"}) == 5  # distinct, and none is the combined value's name
     assert names["takeoff climb"] == "rho_takeof"
+    # The generic form in mav.messages: any prefix, names already taken are avoided too.
+    generic = value_names(["a b", "a_b", "landing", "landing_x"], "x_", taken={"x_a_b", "x_landing"})
+    assert generic["landing"] == "x_landing1" and len(set(generic.values())) == 4
+    assert all(n.startswith("x_") and len(n) <= 10 and n not in {"x_a_b", "x_landing"} for n in generic.values())
 
 
 class _FakeVehicleLink(_Sink):
@@ -252,12 +279,17 @@ class _Result:
     action: int
 
 
-def test_ground_station_forwards_and_a_mode_change_takes_control() -> None:
-    from app.gcs import GroundStation
+def _decision(step: int, sim_time_s: float, primitive: str, predicted: np.ndarray,
+              flown: dict[str, float]) -> DecisionRecord:
+    return DecisionRecord(step=step, sim_time_s=sim_time_s, result=_Result(1),  # type: ignore[arg-type]
+                          primitive=primitive, start=predicted[0], predicted=predicted, flown_robustness=flown,
+                          children_robustness={})
 
+
+def test_ground_station_forwards_and_a_mode_change_takes_control() -> None:
     vehicle, station = _FakeVehicleLink(name="vehicle"), _Sink(name="station")
     stops: list[str] = []
-    gs = GroundStation(vehicle, station, ["70kt/0fpm/S0", "70kt/0fpm/L45"], rules=["landing"])  # type: ignore[arg-type]
+    gs = GroundStation(StationBridge(vehicle, station), rules=["landing"])  # type: ignore[arg-type]
     gs.bind(stops.append)
     (from_vehicle,), (from_station,) = vehicle.callbacks, station.callbacks
     try:
@@ -267,14 +299,16 @@ def test_ground_station_forwards_and_a_mode_change_takes_control() -> None:
         from_station(_wire(rds, 255, 190))  # not forwarded: the planner sets the rates
         predicted = np.column_stack([np.linspace(-5000, -4400, 20), np.full(20, -3000.0), np.full(20, 700.0),
                                      np.zeros(20), np.full(20, 36.0), np.zeros(20)])
-        gs.on_decision(2, 40.0, _Result(1), predicted, {"landing": -12.4})
-        assert gs.stream.flush(2.0)
+        gs.on_decision(_decision(2, 40.0, "70kt/0fpm/L45", predicted, {"landing": -12.4}))
+        assert gs.bridge.stream.flush(2.0)
         got = _decode_all(station.frames)
         kinds = [m.get_type() for m in got]
         assert kinds[:2] == ["HEARTBEAT", "STATUSTEXT"]
         assert got[1].text == "step 3: 70kt/0fpm/L45 rho -12 m"
         values = {m.name: m.value for m in got if m.get_type() == "NAMED_VALUE_FLOAT"}
         assert values == {"rho": pytest.approx(-12.4), "rho_landin": pytest.approx(-12.4)}
+        # No vehicle clock seen yet (a heartbeat carries none): stamped with the decision's simulation time.
+        assert {m.time_boot_ms for m in got if m.get_type() == "NAMED_VALUE_FLOAT"} == {40_000}
         (count,) = [m for m in got if m.get_type() == "MISSION_COUNT"]
         assert count.count == 21 and (count.target_system, count.target_component) == (255, 190)
         assert vehicle.frames and _decode_all(vehicle.frames)[0].get_type() == "HEARTBEAT"  # the station's
@@ -294,24 +328,29 @@ def test_ground_station_forwards_and_a_mode_change_takes_control() -> None:
         from_station(_req("list"))  # the station may fetch the vehicle's own mission again
         assert _decode_all(vehicle.frames[-1:])[0].get_type() == "MISSION_REQUEST_LIST"
         assert [m.get_type() for m in _decode_all(vehicle.frames)].count("REQUEST_DATA_STREAM") == 0
+
+        # Flight events reach the station as STATUSTEXT; a take-over is a warning.
+        gs.on_event(EventRecord(41.0, EVENT_MODE_CHANGE, "ground station switched to LOITER"))
+        assert gs.bridge.stream.flush(2.0)
+        (event,) = [m for m in _decode_all(station.frames) if m.get_type() == "STATUSTEXT"
+                    and m.text.startswith("planner: ")]
+        assert (event.text, event.severity) == ("planner: ground station switched to LOITER", SEVERITY["WARNING"])
     finally:
         gs.close()
-    assert station.closed
+    assert station.closed and gs.bridge.closed
 
 
 def test_vehicle_leaving_guided_stops_the_planner_once_it_was_guided() -> None:
-    from app.gcs import GroundStation
-
     vehicle, station = _FakeVehicleLink(name="vehicle"), _Sink(name="station")
     stops: list[str] = []
-    gs = GroundStation(vehicle, station, ["a"])  # type: ignore[arg-type]
+    gs = GroundStation(StationBridge(vehicle, station), ["a"])  # type: ignore[arg-type]
     (from_vehicle,) = vehicle.callbacks
     try:
         from_vehicle(_wire(heartbeat(mavlink.PLANE_MODE_FLY_BY_WIRE_A)))  # before the planner took over
         from_vehicle(_wire(heartbeat(GUIDED)))
         from_vehicle(_wire(heartbeat(mavlink.PLANE_MODE_RTL)))
         gs.bind(stops.append)  # a stop that came before bind is told at bind
-        assert stops == ["the vehicle left GUIDED for RTL"]
+        assert stops == ["the vehicle left GUIDED for RTL"] and gs.takeover_reason == stops[0]
     finally:
         gs.close()
 
@@ -324,13 +363,16 @@ def test_replayed_telemetry_decodes_to_the_recorded_state() -> None:
              "vs_m_s": -2.5, "roll_deg": 20.0, "pitch_deg": -3.0, "mode": "GUIDED"}
     decoder = StateDecoder()
     decoder.feed(_wire(heartbeat(GUIDED)))
-    msgs = [_wire(m) for m in telemetry(state)]
+    sample = telemetry_of(state)
+    assert sample is not None and sample.mode == "GUIDED"
+    msgs = [_wire(telemetry_message(name, sample)) for name in REPLAYED]
     assert [m.get_type() for m in msgs] == ["GLOBAL_POSITION_INT", "ATTITUDE", "VFR_HUD", "GPS_RAW_INT"]
     for m in msgs[1:]:
         decoder.feed(m)
-    s = decoder.feed(msgs[0])
-    assert s is not None
-    assert s.sim_time_s == pytest.approx(12.5) and s.mode == "GUIDED" and s.armed
+    t = decoder.feed(msgs[0])
+    assert t is not None
+    s = t.state
+    assert t.sim_time_s == pytest.approx(12.5) and t.mode == "GUIDED" and t.armed
     assert (s.x_m, s.y_m, s.alt_m_msl) == (pytest.approx(x, abs=0.05), pytest.approx(y, abs=0.05),
                                            pytest.approx(alt, abs=1e-3))
     assert s.heading_deg == pytest.approx(75.0) and s.course_deg == pytest.approx(80.0, abs=0.05)
@@ -338,7 +380,7 @@ def test_replayed_telemetry_decodes_to_the_recorded_state() -> None:
     assert s.airspeed_m_s == pytest.approx(46.3, abs=1e-4)
     assert math.degrees(s.roll_rad) == pytest.approx(20.0, abs=1e-4)
     assert msgs[0].relative_alt == round((alt - airfield.FIELD_ELEVATION_M) * 1000)
-    assert telemetry({**state, "lat_deg": None}) == []
+    assert telemetry_of({**state, "lat_deg": None}) is None  # no position: nothing to send
 
 
 def test_path_waypoints_are_the_runway_points() -> None:
@@ -377,7 +419,7 @@ def _synthetic_flight(path: Path, seconds: float = 30.0) -> None:
 
 
 def test_restream_is_bounded_answers_the_mission_and_stops_on_ctrl_c(tmp_path: Path) -> None:
-    from app.gcs import restream
+    from app.restream import restream
 
     mcap = tmp_path / "flight.mcap"
     _synthetic_flight(mcap)
@@ -438,6 +480,70 @@ def test_restream_is_bounded_answers_the_mission_and_stops_on_ctrl_c(tmp_path: P
         station.bind(("127.0.0.1", 0))
         report = restream(mcap, f"udpout:127.0.0.1:{station.getsockname()[1]}", 1.0, sleep=interrupting_sleep)
     assert report.interrupted and report.wall_s < 1.0
+
+
+class _FakeClock:
+    """Wall time for ``restream``: only its own sleeps advance it (by at least 1 ns, so that no wait can stall)."""
+
+    def __init__(self) -> None:
+        self.t0 = self.t = 5000.0
+
+    def __call__(self) -> float:
+        return self.t
+
+    def sleep(self, seconds: float) -> None:
+        assert seconds >= 0.0
+        self.t += max(seconds, 1e-9)
+
+
+def test_restream_paces_the_recording_at_its_speed(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The pacing of ``restream`` on a fake clock: every sample leaves at its recorded time / speed, at most 20 per
+    wall second, heartbeats every wall second (the loopback test above and MAVProxy's check it in real time)."""
+    import app.restream
+    from app.restream import REPLAY_HEARTBEAT_S, REPLAY_MAX_RATE_HZ, restream
+
+    clock = _FakeClock()
+    sent: list[tuple[float, Any]] = []
+
+    class RecordingStream(StationStream):
+        def send(self, msg: Any) -> None:
+            sent.append((clock(), msg))
+            super().send(msg)
+
+    monkeypatch.setattr(app.restream, "StationStream", RecordingStream)
+    mcap = tmp_path / "flight.mcap"
+    _synthetic_flight(mcap)  # 100 .. 130 s at 10 Hz, the decision at 115 s
+    speed = 15.0
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as station:  # a station that never answers
+        station.bind(("127.0.0.1", 0))
+        report = restream(mcap, f"udpout:127.0.0.1:{station.getsockname()[1]}", speed, linger_s=0.5, clock=clock,
+                          sleep=clock.sleep)
+    assert not report.interrupted and report.decisions == 1 and report.missions_served == 0
+    assert report.wall_s == pytest.approx(30.0 / speed + 0.5, abs=1e-6)  # the span at 15x, then the linger
+    wall0, first = sent[0]
+    assert wall0 == clock.t0 and first.get_type() == "STATUSTEXT" and first.text == "replay of flight.mcap at 15x"
+
+    def due(sim_time_s: float) -> float:
+        return wall0 + (sim_time_s - 100.0) / speed
+
+    positions = [(t, m) for t, m in sent if m.get_type() == "GLOBAL_POSITION_INT"]
+    assert len(positions) == report.states and 30 <= report.states <= 30.0 / speed * REPLAY_MAX_RATE_HZ + 2
+    for t, m in positions:  # each sample leaves when its recorded time comes, with the rest of its sample
+        assert t == pytest.approx(due(m.time_boot_ms / 1000.0), abs=1e-6)
+    assert positions[-1][1].time_boot_ms == 130_000  # the last sample is always sent
+    gaps = [b - a for (a, _), (b, _) in zip(positions[:-2], positions[1:-1], strict=True)]  # the last is exempt
+    assert min(gaps) >= 1.0 / REPLAY_MAX_RATE_HZ - 1e-6  # at most 20 samples per wall second
+    for name in REPLAYED:
+        assert len([m for _, m in sent if m.get_type() == name]) == report.states
+    beats = [(t, m) for t, m in sent if m.get_type() == "HEARTBEAT"]
+    assert beats[0][0] == wall0 and all(m.custom_mode == GUIDED and m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+                                        for _, m in beats)
+    beat_times = [t for t, _ in beats] + [wall0 + report.wall_s]
+    assert max(b - a for a, b in zip(beat_times, beat_times[1:], strict=False)) <= REPLAY_HEARTBEAT_S + 1e-6
+    (decision,) = [(t, m) for t, m in sent if m.get_type() == "STATUSTEXT" and m.text.startswith("step ")]
+    assert decision[0] == pytest.approx(due(115.0), abs=1e-6) and decision[1].text == "step 1: 70kt/0fpm/S0 rho -50 m"
+    values = {m.name: (m.value, m.time_boot_ms) for _, m in sent if m.get_type() == "NAMED_VALUE_FLOAT"}
+    assert values == {"rho": (-50.0, 115_000), "rho_landin": (-50.0, 115_000)}
 
 
 # --- MAVProxy as the station ---------------------------------------------------------------------------------
@@ -609,6 +715,7 @@ def _check_robustness(msgs: list[Any], flown: list[dict[str, Any]]) -> None:
     assert per_rule == {"rho_landin"}
 
 
+@pytest.mark.slow
 @needs_mavproxy
 def test_mavproxy_sees_the_vehicle_and_the_plan_on_fly_gcs(tmp_path: Path, mavproxy: Any) -> None:
     station, port, tlog = mavproxy("set param_ftp 0;repeat add 1 wp list")
@@ -644,6 +751,7 @@ def _check_decision_texts(msgs: list[Any], flight: Any) -> None:
     assert [m.text for m in _from(msgs, "STATUSTEXT") if m.text.startswith("step ")] == wanted
 
 
+@pytest.mark.slow
 @needs_mavproxy
 def test_mavproxy_sees_a_replayed_flight(tmp_path: Path, mavproxy: Any) -> None:
     mcap = tmp_path / "flight.mcap"
@@ -678,16 +786,18 @@ def test_mavproxy_sees_a_replayed_flight(tmp_path: Path, mavproxy: Any) -> None:
         assert abs(p.lat * 1e-7 - s["lat_deg"]) < 2e-7 and abs(p.lon * 1e-7 - s["lon_deg"]) < 2e-7
         assert abs(p.alt * 1e-3 - s["alt_m_msl"]) < 2e-3
     assert {"ATTITUDE", "VFR_HUD", "GPS_RAW_INT"} <= {m.get_type() for m in msgs if m.get_srcSystem() == 1}
-    # K times real time: the samples' wall spacing is their simulation spacing / K
+    # About K times real time, as MAVProxy's wall clock saw it (loosely: two busy processes stamp these; the exact
+    # pacing is test_restream_paces_the_recording_at_its_speed's)
     wall = positions[-1]._timestamp - positions[0]._timestamp
     sim = (positions[-1].time_boot_ms - positions[0].time_boot_ms) / 1000.0
-    assert wall == pytest.approx(sim / speed, abs=0.5)
+    assert 0.5 * sim / speed <= wall <= 1.5 * sim / speed + 0.5, (wall, sim / speed)
     assert _gaps(msgs) == 0
     _check_mission(msgs, flight.payloads("/planner/decision"))
     _check_robustness(msgs, [r["flown"] for r in flight.payloads("/rules/robustness")])
     _check_decision_texts(msgs, flight)
 
 
+@pytest.mark.slow
 @needs_mavproxy
 def test_station_mode_loiter_stops_the_planner_within_a_second(tmp_path: Path, mavproxy: Any) -> None:
     station, port, tlog = mavproxy("set param_ftp 0", interactive=True)

@@ -8,11 +8,12 @@ import math
 import pytest
 
 from core.airfield import PATTERN_ALTITUDE_M_MSL, bearing_deg_to_course, course_to_bearing_deg, start_state
+from core.angles import wrap_pi
 from core.errors import SimulationError
 from core.state import AircraftState, Setpoint
 from core.units import FPM_TO_M_S, KT_TO_M_S
+from planner.primitives import primitive_setpoint
 from sim import jsbsim_properties
-from sim.autopilot import primitive_setpoint, wrap_pi
 from sim.jsbsim_backend import JSBSimBackend
 
 V70 = 70.0 * KT_TO_M_S

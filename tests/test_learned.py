@@ -15,7 +15,9 @@ import torch
 from core import airfield, units
 from core.errors import ConfigError, DataError
 from core.kinematic import CHI, VS, V, X, Z
-from planner import demos
+from planner.demos import store
+from planner.demos.tracks import split_tracks
+from planner.demos.windows import Windows
 from planner.learned import (
     FUTURE_SAMPLES,
     HISTORY_SAMPLES,
@@ -56,9 +58,9 @@ def _one_thread() -> Iterator[None]:
 
 
 @pytest.fixture(scope="module")
-def learned_demo(tmp_path_factory: pytest.TempPathFactory) -> demos.DemoSet:
+def learned_demo(tmp_path_factory: pytest.TempPathFactory) -> store.DemoSet:
     """Two days of generated traffic (about a second to generate)."""
-    return demos.generate_demos(tmp_path_factory.mktemp("demos"), days=2, seed=3)
+    return store.generate_demos(tmp_path_factory.mktemp("demos"), days=2, seed=3)
 
 
 def _flown(state: np.ndarray, action: str, seconds: int) -> np.ndarray:
@@ -74,7 +76,7 @@ def _state(x: float = 2000.0, y: float = -3000.0, z: float = airfield.PATTERN_AL
     return np.array([x, y, z, chi, v, 0.0])
 
 
-def _goal_windows(n: int, seed: int) -> demos.Windows:
+def _goal_windows(n: int, seed: int) -> Windows:
     """Windows where only the goal decides the future: straight 11 s histories from random states, then 20 s
     of a left 90-degree turn for goal N, a right one for goal S."""
     rng = np.random.default_rng(seed)
@@ -87,8 +89,8 @@ def _goal_windows(n: int, seed: int) -> demos.Windows:
         hist.append(h[:, :3])
         fut.append(f[:, :3])
         goal.append(airfield.GOAL_N if g == 0 else airfield.GOAL_S)
-    return demos.Windows(np.array(hist, np.float32), np.array(fut, np.float32), np.array(goal, np.int64),
-                         np.zeros((n, 2), np.float32), np.arange(n, dtype=np.int64), np.zeros(n))
+    return Windows(np.array(hist, np.float32), np.array(fut, np.float32), np.array(goal, np.int64),
+                   np.zeros((n, 2), np.float32), np.arange(n, dtype=np.int64), np.zeros(n))
 
 
 # --- features and the prior --------------------------------------------------------------------------------
@@ -220,7 +222,7 @@ def test_generator_loss_includes_the_discriminator_term() -> None:
     assert float(t_bc.detach()) == float(m_bc.detach()) and float(a_bc) == 0.0
 
 
-def test_goalgail_trains_its_discriminator_and_logs_it_every_epoch(learned_demo: demos.DemoSet) -> None:
+def test_goalgail_trains_its_discriminator_and_logs_it_every_epoch(learned_demo: store.DemoSet) -> None:
     tr, va = windows_from_tracks(learned_demo.tracks("train"), 0.3, seed=0, stride=5)
     logged: list[dict[str, float]] = []
     res = train(tr, va, TrainConfig(algo="goalgail", epochs=3, batch_size=64, max_steps_per_epoch=6, seed=0,
@@ -253,11 +255,11 @@ def test_goalgail_trains_its_discriminator_and_logs_it_every_epoch(learned_demo:
 # --- training and checkpoints --------------------------------------------------------------------------------
 
 
-def test_windows_are_split_by_scene_file(learned_demo: demos.DemoSet) -> None:
+def test_windows_are_split_by_scene_file(learned_demo: store.DemoSet) -> None:
     tracks = learned_demo.tracks("train")
     tr, va = windows_from_tracks(tracks, 0.3, seed=0)
     sources_tr = {tracks[i].source for i in np.unique(tr.track)}
-    train_tracks, val_tracks = demos.split_tracks(tracks, 0.3, 0)
+    train_tracks, val_tracks = split_tracks(tracks, 0.3, 0)
     sources_va = {val_tracks[i].source for i in np.unique(va.track)}
     assert len(tr) > 0 and len(va) > 0
     assert sources_va and not (sources_va & {t.source for t in train_tracks})
@@ -265,7 +267,7 @@ def test_windows_are_split_by_scene_file(learned_demo: demos.DemoSet) -> None:
     assert tr.history.shape[1:] == (HISTORY_SAMPLES, 3) and va.future.shape[1:] == (FUTURE_SAMPLES, 3)
 
 
-def test_training_is_seeded(learned_demo: demos.DemoSet) -> None:
+def test_training_is_seeded(learned_demo: store.DemoSet) -> None:
     tr, va = windows_from_tracks(learned_demo.tracks("train"), 0.3, seed=0, stride=7)
 
     def run(seed: int) -> dict[str, torch.Tensor]:
@@ -334,7 +336,7 @@ def test_app_loads_learned_policies_by_name_and_path(tmp_path: Path) -> None:
     assert isinstance(setup.policy, LearnedPolicy)
 
 
-def test_train_command_writes_a_checkpoint_that_flies(learned_demo: demos.DemoSet, tmp_path: Path,
+def test_train_command_writes_a_checkpoint_that_flies(learned_demo: store.DemoSet, tmp_path: Path,
                                                       capsys: pytest.CaptureFixture[str]) -> None:
     import json
 

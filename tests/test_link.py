@@ -1,10 +1,11 @@
-"""The app's MAVLink link (app/link.py): decoding and commands in memory, then against sim.vehicle over loopback."""
+"""The planner's MAVLink link (mav/link.py, its decoding in mav/plane.py): decoding and commands in memory, then
+against sim.vehicle over loopback."""
 
 from __future__ import annotations
 
 import math
-import queue
 import socket
+import statistics
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -13,22 +14,13 @@ from typing import Any
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from app.link import (
-    GCS_SYSTEM_ID,
-    PLANNER_COMPONENT_ID,
-    Link,
-    LinkUrl,
-    StateDecoder,
-    Transport,
-    VehicleState,
-    command_name,
-    mode_name,
-    mode_number,
-    parse_link_url,
-    result_name,
-)
 from core import airfield
 from core.errors import ConfigError, LinkError
+from core.state import Setpoint, Telemetry
+from mav.link import GCS_SYSTEM_ID, PLANNER_COMPONENT_ID, Link
+from mav.messages import command_name, result_name
+from mav.plane import StateDecoder, mode_name, mode_number
+from mav.transport import MemoryTransport
 from sim.kinematic_backend import KinematicBackend
 
 Serve = Callable[..., Any]
@@ -119,36 +111,40 @@ def test_decoder_assembles_states_from_hand_built_messages() -> None:
     assert d.feed(c.hud()) is None
     assert d.feed(pos) is None
     assert d.feed(c.attitude()) is None
-    s = d.feed(pos)
-    assert isinstance(s, VehicleState)
-    assert s.sim_time_s == pytest.approx(12.345)
+    t = d.feed(pos)
+    assert isinstance(t, Telemetry)
+    s = t.state
+    assert t.sim_time_s == s.time_s == pytest.approx(12.345)
     assert s.x_m == pytest.approx(1200.0, abs=0.02) and s.y_m == pytest.approx(-800.0, abs=0.02)
     assert s.alt_m_msl == pytest.approx(700.0)
     lat, lon, _ = airfield.runway_to_geodetic(1200.0, -800.0, 700.0)
-    assert s.lat_deg == pytest.approx(float(lat), abs=1e-7) and s.lon_deg == pytest.approx(float(lon), abs=1e-7)
+    assert t.lat_deg == pytest.approx(float(lat), abs=1e-7) and t.lon_deg == pytest.approx(float(lon), abs=1e-7)
     assert s.heading_deg == pytest.approx(130.0)  # GLOBAL_POSITION_INT.hdg wins over VFR_HUD's 131
     assert s.course_deg == pytest.approx(135.0)  # south-east: vx (north) < 0, vy (east) > 0
     assert s.groundspeed_m_s == pytest.approx(math.hypot(20.0, 20.0))
     assert s.vs_m_s == pytest.approx(1.5)  # vz is down-positive
     assert s.airspeed_m_s == pytest.approx(30.5)
     assert (s.roll_rad, s.pitch_rad) == (pytest.approx(0.2), pytest.approx(0.05))
-    assert (s.mode, s.armed) == ("GUIDED", True)
+    assert s.throttle == pytest.approx(0.55)  # VFR_HUD.throttle is in percent
+    assert (t.mode, t.armed) == ("GUIDED", True)
 
     # Unknown hdg falls back to VFR_HUD; standing still, the course is the heading; later messages take over.
     d.feed(c.heartbeat(custom_mode=5, base_mode=mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED))
-    s2 = d.feed(c.position(0.0, 0.0, 400.0, vx=10, vy=-10, vz=0, hdg=65535))
-    assert s2 is not None
-    assert (s2.heading_deg, s2.course_deg) == (131.0, 131.0)
-    assert (s2.mode, s2.armed) == ("FBWA", False)
+    t2 = d.feed(c.position(0.0, 0.0, 400.0, vx=10, vy=-10, vz=0, hdg=65535))
+    assert t2 is not None
+    assert (t2.state.heading_deg, t2.state.course_deg) == (pytest.approx(131.0), pytest.approx(131.0))
+    assert (t2.mode, t2.armed) == ("FBWA", False)
     # Due west: course 270, and a course just west of north stays in [0, 360).
-    s3 = d.feed(c.position(0.0, 0.0, 400.0, vx=0, vy=-3000, vz=0, hdg=35999))
-    assert s3 is not None and s3.course_deg == pytest.approx(270.0) and s3.heading_deg == pytest.approx(359.99)
-    s4 = d.feed(c.position(0.0, 0.0, 400.0, vx=3000, vy=-1, vz=0, hdg=0))
-    assert s4 is not None and 359.9 < s4.course_deg < 360.0
+    t3 = d.feed(c.position(0.0, 0.0, 400.0, vx=0, vy=-3000, vz=0, hdg=35999))
+    assert t3 is not None and t3.state.course_deg == pytest.approx(270.0)
+    assert t3.state.heading_deg == pytest.approx(359.99)
+    t4 = d.feed(c.position(0.0, 0.0, 400.0, vx=3000, vy=-1, vz=0, hdg=0))
+    assert t4 is not None and 359.9 < t4.state.course_deg < 360.0
     assert d.feed(c.hud()) is None
 
 
-def test_names_and_urls() -> None:
+def test_names() -> None:
+    """Mode, command and result names (URLs: tests/test_transport.py)."""
     assert (mode_name(15), mode_name(0), mode_name(99)) == ("GUIDED", "MANUAL", "MODE_99")
     assert (mode_number("guided"), mode_number("FBWA")) == (15, 5)
     with pytest.raises(ConfigError, match="unknown ArduPlane mode 'HOVER'"):
@@ -156,42 +152,32 @@ def test_names_and_urls() -> None:
     assert command_name(43000) == "MAV_CMD_GUIDED_CHANGE_SPEED"
     assert command_name(43002) == "MAV_CMD_GUIDED_CHANGE_HEADING"
     assert (result_name(0), result_name(4), result_name(3)) == ("ACCEPTED", "FAILED", "UNSUPPORTED")
-    assert parse_link_url("tcp:127.0.0.1:5760") == LinkUrl("tcp", "127.0.0.1", 5760)
-    assert parse_link_url("udpin:0.0.0.0:14550") == LinkUrl("udpin", "0.0.0.0", 14550)
-    assert parse_link_url("udp:14551") == LinkUrl("udpin", "127.0.0.1", 14551)
-    assert parse_link_url("udpout:10.0.0.2:14550") == LinkUrl("udpout", "10.0.0.2", 14550)
-    for bad in ("serial:/dev/ttyUSB0", "tcp:host:x", "tcp:127.0.0.1:0", "udpout:1.2.3.4:70000", "5760"):
-        with pytest.raises(ConfigError):
-            parse_link_url(bad)
+    # PlaneMode names every ArduPlane mode now, not only the simulator's.
+    assert (mode_name(1), mode_name(17), mode_number("qhover")) == ("CIRCLE", "QSTABILIZE", 18)
+    assert mode_number("MODE_99") == 99
 
 
-class _MemoryVehicle(Transport):
-    """A socket-free vehicle (system 1/1): answers every command with ``answer(msg)`` (None = stay silent)."""
+class _MemoryVehicle(MemoryTransport):
+    """A socket-free vehicle (system 1/1) on ``mav.transport.MemoryTransport``: answers every command with
+    ``answer(msg)`` (None = stay silent)."""
 
     def __init__(self, answer: Callable[[Any], int | None]) -> None:
-        self.name = "memory"
+        super().__init__("memory", on_send=self._heard)
         self.answer = answer
         self.codec = _Codec()
         self.parser = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
-        self.inbox: queue.Queue[bytes] = queue.Queue()
-        self.sent: list[Any] = []  # every message the link sent, with its arrival wall time
+        self.heard: list[Any] = []  # every message the link sent, with its arrival wall time
         self.times: list[float] = []
         self.lock = threading.Lock()
         self.ack_target: tuple[int, int] | None = None  # None: address acks to the sender
 
     def push(self, msg: Any) -> None:
-        self.inbox.put(msg.pack(self.codec.enc))
+        self.deliver(msg.pack(self.codec.enc))
 
-    def recv(self, timeout_s: float) -> bytes:
-        try:
-            return self.inbox.get(timeout=timeout_s)
-        except queue.Empty:
-            return b""
-
-    def send(self, data: bytes) -> None:
+    def _heard(self, data: bytes) -> None:
         for m in self.parser.parse_buffer(data) or []:
             with self.lock:
-                self.sent.append(m)
+                self.heard.append(m)
                 self.times.append(time.monotonic())
             if m.get_type() in ("COMMAND_LONG", "COMMAND_INT"):
                 result = self.answer(m)
@@ -199,12 +185,13 @@ class _MemoryVehicle(Transport):
                     ts, tc = self.ack_target or (m.get_srcSystem(), m.get_srcComponent())
                     self.push(self.codec.enc.command_ack_encode(m.command, result, 0, 0, ts, tc))
 
-    def close(self) -> None:
-        pass
-
     def of_type(self, kind: str) -> list[Any]:
         with self.lock:
-            return [m for m in self.sent if m.get_type() == kind]
+            return [m for m in self.heard if m.get_type() == kind]
+
+    def times_of(self, kind: str) -> list[float]:
+        with self.lock:
+            return [t for m, t in zip(self.heard, self.times, strict=True) if m.get_type() == kind]
 
 
 def _memory_link(vehicle: _MemoryVehicle, **kwargs: Any) -> Link:
@@ -230,11 +217,12 @@ def test_commands_in_memory() -> None:
     link = _memory_link(v)
     try:
         t0 = time.monotonic()
-        speed, alt, heading = link.send_setpoint(36.0, 700.0, 2.54, 359.99999999, 3.6, timeout_s=0.8)
+        speed, alt, heading = link.send_setpoint(Setpoint(36.0, 700.0, 2.54, 359.99999999, 3.6), timeout_s=0.8)
         assert time.monotonic() - t0 < 1.0
         assert (speed.command, speed.result) == ("MAV_CMD_GUIDED_CHANGE_SPEED", "ACCEPTED") and speed.ok
         assert speed.latency_s < 0.1
         assert (alt.result, heading.result) == ("ACCEPTED", "TIMEOUT")
+        assert speed.acknowledged and alt.acknowledged and not heading.acknowledged and not heading.ok
         assert 0.45 < alt.latency_s < 0.7  # acked after one resend interval
         assert heading.latency_s == pytest.approx(0.8, abs=0.1)
         ints = v.of_type("COMMAND_INT")
@@ -256,15 +244,20 @@ def test_commands_in_memory() -> None:
         last = v.of_type("COMMAND_LONG")[-1]
         assert (last.param1, last.param2) == (mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 15.0)
 
+        n_sent = len(v.heard)
         with pytest.raises(ConfigError):
             link.set_mode("HOVER")
-        for bad in ({"airspeed_m_s": math.nan}, {"climb_rate_m_s": 0.0}, {"heading_deg": math.inf}):
+        # An invalid setpoint cannot be made (Setpoint refuses it, naming the field), so it is never sent.
+        for bad, names in (({"airspeed_m_s": math.nan}, r"airspeed_m_s must be finite"),
+                           ({"climb_rate_m_s": 0.0}, r"must be positive.*climb_rate_m_s=0\.0"),
+                           ({"heading_deg": math.inf}, r"heading_deg must be finite")):
             args: dict[str, float] = dict(
                 airspeed_m_s=36.0, alt_m_msl=700.0, climb_rate_m_s=2.0, heading_deg=90.0, max_centripetal_m_s2=1.0
             )
             args.update(bad)
-            with pytest.raises(ValueError, match=next(iter(bad))):
-                link.send_setpoint(**args)
+            with pytest.raises(ValueError, match=names):
+                link.send_setpoint(Setpoint(**args))
+        assert [m.get_type() for m in v.heard[n_sent:] if m.get_type() != "HEARTBEAT"] == []
     finally:
         link.close()
     with pytest.raises(LinkError, match="closed"):
@@ -274,11 +267,12 @@ def test_commands_in_memory() -> None:
 def test_heartbeat_rate_and_vehicle_filter_in_memory() -> None:
     v = _MemoryVehicle(lambda m: mavlink.MAV_RESULT_ACCEPTED)
     link = Link(v, heartbeat_hz=10.0)
+    started = time.monotonic()
     link.start()
     try:
         gcs = _Codec(255, 190)
         # A ground station's heartbeat (forwarded, say) does not make it the vehicle.
-        v.inbox.put(
+        v.deliver(
             gcs.enc.heartbeat_encode(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 4, 3).pack(gcs.enc)
         )
         with pytest.raises(LinkError, match="no heartbeat from a vehicle at memory within 0.2 s"):
@@ -291,20 +285,28 @@ def test_heartbeat_rate_and_vehicle_filter_in_memory() -> None:
         for msg in (c.enc.vfr_hud_encode(30.0, 30.0, 90, 50, 500.0, 0.0), c.enc.attitude_encode(0, 0, 0, 0, 0, 0, 0)):
             v.push(msg)
         other = _Codec(2, 1)  # another vehicle on the same link: ignored
-        v.inbox.put(other.enc.global_position_int_encode(5000, 0, 0, 0, 0, 0, 0, 0, 0).pack(other.enc))
+        v.deliver(other.enc.global_position_int_encode(5000, 0, 0, 0, 0, 0, 0, 0, 0).pack(other.enc))
         lat, lon, _ = airfield.runway_to_geodetic(100.0, 50.0, 500.0)
         v.push(c.enc.global_position_int_encode(7000, round(float(lat) * 1e7), round(float(lon) * 1e7), 500_000, 0,
                                                 0, 3000, 0, 9000))  # fmt: skip
         s = link.wait_state(7.0, timeout_s=1.0)
-        assert (s.sim_time_s, round(s.x_m), round(s.y_m), s.course_deg) == (7.0, 100, 50, 90.0)
+        assert (s.sim_time_s, round(s.state.x_m), round(s.state.y_m), s.state.course_deg) == (7.0, 100, 50, 90.0)
+        assert link.latest() == s
         assert link.drain_states() == [s] and link.drain_states() == []
         with pytest.raises(LinkError, match="did not reach simulation time 8.00 s within 0.2 s"):
             link.wait_state(8.0, timeout_s=0.2)
 
+        # 10 Hz of wall time: wait (with a deadline) for eight more, then look at their spacing. The link schedules
+        # beat k no earlier than k periods after its start, so the count is bounded by the elapsed time; a busy
+        # machine may delay single beats, so the typical (median) spacing is what shows the rate.
         n0 = len(v.of_type("HEARTBEAT"))
-        time.sleep(0.55)
-        beats = v.of_type("HEARTBEAT")[n0:]
-        assert 4 <= len(beats) <= 7  # 10 Hz
+        _wait_until(lambda: len(v.of_type("HEARTBEAT")) >= n0 + 8, "eight more heartbeats")
+        all_beats = v.of_type("HEARTBEAT")
+        elapsed = time.monotonic() - started
+        assert len(all_beats) <= elapsed * 10.0 + 1
+        beats = all_beats[n0:]
+        times = v.times_of("HEARTBEAT")[n0:]
+        assert statistics.median(b - a for a, b in zip(times, times[1:], strict=False)) == pytest.approx(0.1, abs=0.04)
         hb = beats[0]
         assert (hb.type, hb.autopilot, hb.get_srcSystem(), hb.get_srcComponent()) == (
             mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 255, 195,
@@ -335,10 +337,11 @@ def test_heartbeat_and_state_at_kbtp(vehicle_serve: Serve, link_open: OpenLink) 
     vehicle = _kinematic_vehicle(vehicle_serve, start="W")
     link = link_open(vehicle.url)
     assert link.wait_heartbeat(2.0) == (1, 1)
-    s = link.wait_state(timeout_s=2.0)
-    # The W start flies straight and level toward the field until told otherwise: where is it at s.sim_time_s?
+    sample = link.wait_state(timeout_s=2.0)
+    s = sample.state
+    # The W start flies straight and level toward the field until told otherwise: where is it at s.time_s?
     x0, y0, z0, chi, v, _ = (float(a) for a in airfield.start_state("W"))
-    t = s.sim_time_s
+    t = sample.sim_time_s
     assert s.x_m == pytest.approx(x0 + v * t * math.cos(chi), abs=2.0)
     assert s.y_m == pytest.approx(y0 + v * t * math.sin(chi), abs=2.0)
     assert s.alt_m_msl == pytest.approx(z0, abs=0.01)
@@ -346,9 +349,10 @@ def test_heartbeat_and_state_at_kbtp(vehicle_serve: Serve, link_open: OpenLink) 
     assert s.heading_deg == pytest.approx(bearing, abs=0.02) and s.course_deg == pytest.approx(bearing, abs=0.1)
     assert s.airspeed_m_s == pytest.approx(v, abs=0.01) and s.groundspeed_m_s == pytest.approx(v, abs=0.05)
     assert s.vs_m_s == pytest.approx(0.0, abs=0.01) and s.roll_rad == pytest.approx(0.0, abs=1e-3)
-    assert (s.mode, s.armed) == ("FBWA", True)
+    assert (sample.mode, sample.armed) == ("FBWA", True)
     lat, lon, _ = airfield.runway_to_geodetic(s.x_m, s.y_m, s.alt_m_msl)
-    assert (s.lat_deg, s.lon_deg) == (pytest.approx(float(lat), abs=1e-7), pytest.approx(float(lon), abs=1e-7))
+    assert (sample.lat_deg, sample.lon_deg) == (pytest.approx(float(lat), abs=1e-7),
+                                                pytest.approx(float(lon), abs=1e-7))
 
 
 def test_request_streams_sets_the_rate(vehicle_serve: Serve, link_open: OpenLink) -> None:
@@ -371,8 +375,11 @@ def test_setpoints_need_guided(vehicle_serve: Serve, link_open: OpenLink) -> Non
     link = link_open(vehicle.url)
     link.wait_heartbeat(2.0)
     before = vehicle.setpoint
-    results = link.send_setpoint(40.0, 800.0, 2.0, 45.0, 2.0)
+    wanted = Setpoint(airspeed_m_s=40.0, alt_m_msl=800.0, climb_rate_m_s=2.0, heading_deg=45.0,
+                      max_centripetal_m_s2=2.0)
+    results = link.send_setpoint(wanted)
     assert [r.result for r in results] == ["FAILED"] * 3
+    assert all(r.acknowledged and not r.ok for r in results)  # a refusal is an answer
     assert vehicle.setpoint == before
 
     result = link.set_mode("GUIDED")
@@ -380,7 +387,7 @@ def test_setpoints_need_guided(vehicle_serve: Serve, link_open: OpenLink) -> Non
     state = link.wait_state(link.wait_state(timeout_s=2.0).sim_time_s + 1.5, timeout_s=2.0)  # a heartbeat later
     assert state.mode == "GUIDED"
 
-    results = link.send_setpoint(40.0, 800.0, 2.0, 45.0, 2.0)
+    results = link.send_setpoint(wanted)
     assert [r.command for r in results] == [
         "MAV_CMD_GUIDED_CHANGE_SPEED", "MAV_CMD_GUIDED_CHANGE_ALTITUDE", "MAV_CMD_GUIDED_CHANGE_HEADING",
     ]  # fmt: skip
@@ -389,8 +396,9 @@ def test_setpoints_need_guided(vehicle_serve: Serve, link_open: OpenLink) -> Non
     assert (sp.airspeed_m_s, sp.alt_m_msl, sp.climb_rate_m_s, sp.heading_deg, sp.max_centripetal_m_s2) == (
         40.0, 800.0, 2.0, 45.0, 2.0,
     )  # fmt: skip
+    assert vehicle.setpoint == wanted
     # Out of the vehicle's range: a refusal is a result, not an error.
-    assert link.send_setpoint(150.0, 800.0, 2.0, 45.0, 2.0)[0].result == "DENIED"
+    assert link.send_setpoint(wanted.replace(airspeed_m_s=150.0))[0].result == "DENIED"
 
 
 def test_ninety_degree_turn_takes_twenty_seconds(vehicle_serve: Serve, link_open: OpenLink) -> None:
@@ -398,30 +406,30 @@ def test_ninety_degree_turn_takes_twenty_seconds(vehicle_serve: Serve, link_open
     link = link_open(vehicle.url)
     link.wait_heartbeat(2.0)
     assert link.set_mode("GUIDED").ok
-    s0 = link.wait_state(timeout_s=2.0)
+    s0 = link.wait_state(timeout_s=2.0).state
     target = (s0.heading_deg + 90.0) % 360.0  # a right turn
     accel = s0.airspeed_m_s * math.radians(90.0) / 20.0
     link.drain_states()
-    results = link.send_setpoint(s0.airspeed_m_s, s0.alt_m_msl, 2.54, target, accel)
+    results = link.send_setpoint(Setpoint(s0.airspeed_m_s, s0.alt_m_msl, 2.54, target, accel))
     assert all(r.ok for r in results), results
     t_end = None
-    seen: list[VehicleState] = []
+    seen: list[Telemetry] = []
     while t_end is None:
-        state = link.wait_state(seen[-1].sim_time_s + 0.01 if seen else s0.sim_time_s, timeout_s=3.0)
+        sample = link.wait_state(seen[-1].sim_time_s + 0.01 if seen else s0.time_s, timeout_s=3.0)
         new = link.drain_states()
-        seen.extend(new or [state])
-        for s in new:
-            if abs((s.heading_deg - target + 180.0) % 360.0 - 180.0) < 1.0:
-                t_end = s.sim_time_s
+        seen.extend(new or [sample])
+        for t in new:
+            if abs((t.state.heading_deg - target + 180.0) % 360.0 - 180.0) < 1.0:
+                t_end = t.sim_time_s
                 break
-        assert seen[-1].sim_time_s - s0.sim_time_s < 40.0, "the turn did not finish"
-    duration = t_end - s0.sim_time_s
+        assert seen[-1].sim_time_s - s0.time_s < 40.0, "the turn did not finish"
+    duration = t_end - s0.time_s
     assert duration == pytest.approx(20.0, abs=2.0)
     # It turned right all the way (heading increasing), level.
-    turned = [(s.heading_deg - s0.heading_deg) % 360.0 for s in seen if s.sim_time_s <= t_end]
+    turned = [(t.state.heading_deg - s0.heading_deg) % 360.0 for t in seen if t.sim_time_s <= t_end]
     assert all(b >= a - 0.01 for a, b in zip(turned, turned[1:], strict=False))
-    assert max(abs(s.alt_m_msl - s0.alt_m_msl) for s in seen) < 1.0
-    assert max(s.roll_rad for s in seen) == pytest.approx(math.atan(accel / 9.81), abs=0.02)
+    assert max(abs(t.state.alt_m_msl - s0.alt_m_msl) for t in seen) < 1.0
+    assert max(t.state.roll_rad for t in seen) == pytest.approx(math.atan(accel / 9.81), abs=0.02)
 
 
 def test_link_loss_when_the_vehicle_stops_tcp(vehicle_serve: Serve, link_open: OpenLink) -> None:
@@ -445,10 +453,11 @@ def test_link_loss_when_the_vehicle_stops_udp(vehicle_serve: Serve, link_open: O
     link.wait_state(timeout_s=2.0)
     vehicle.stop()
     t0 = time.monotonic()
-    with pytest.raises(LinkError, match="no telemetry for 3.0 s"):
+    # The age is printed to 0.1 s and polled every 50 ms, so it may read 3.0 or 3.1; the bound below is the check.
+    with pytest.raises(LinkError, match=r"no telemetry for 3\.[01] s .*\(link timeout 3 s\)"):
         while time.monotonic() - t0 < 10.0:
             link.check_alive()
-            time.sleep(0.05)
+            time.sleep(0.05)  # paces the poll
     # The timeout counts from the last message, which came at most a few ms before the stop.
     assert 2.9 <= time.monotonic() - t0 <= 5.0
 
@@ -462,11 +471,15 @@ def test_wait_heartbeat_times_out_where_nobody_listens(link_open: OpenLink) -> N
 
 
 def test_tcp_connect_refused(link_open: OpenLink) -> None:
-    port = _free_port(socket.SOCK_STREAM)
-    t0 = time.monotonic()
-    with pytest.raises(LinkError, match=f"cannot connect to tcp:127.0.0.1:{port} within 0.5 s: connection refused"):
-        link_open(f"tcp:127.0.0.1:{port}", timeout_s=0.5)
-    assert 0.5 <= time.monotonic() - t0 < 1.0
+    # A bound socket that never listens: connections to it are refused, and no one else can take the port.
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as holder:
+        holder.bind(("127.0.0.1", 0))
+        port = holder.getsockname()[1]
+        t0 = time.monotonic()
+        with pytest.raises(LinkError,
+                           match=f"cannot connect to tcp:127.0.0.1:{port} within 0.5 s: connection refused"):
+            link_open(f"tcp:127.0.0.1:{port}", timeout_s=0.5)  # retried until the timeout
+        assert 0.5 <= time.monotonic() - t0 < 1.0
 
 
 def test_raw_hooks_see_and_send_messages(vehicle_serve: Serve, link_open: OpenLink) -> None:
@@ -496,10 +509,16 @@ def test_raw_hooks_see_and_send_messages(vehicle_serve: Serve, link_open: OpenLi
     link.send_bytes(
         other.command_long_encode(1, 1, mavlink.MAV_CMD_GET_HOME_POSITION, 0, 0, 0, 0, 0, 0, 0, 0).pack(other)
     )
-    deadline = time.monotonic() + 2.0
-    while time.monotonic() < deadline:
-        acks = [m for m in list(seen) if m.get_type() == "COMMAND_ACK" and m.target_system == 254]
-        if acks:
-            break
-        time.sleep(0.02)
+    _wait_until(lambda: any(m.get_type() == "COMMAND_ACK" and m.target_system == 254 for m in list(seen)),
+                "the other station's ack", timeout_s=2.0)
+    acks = [m for m in list(seen) if m.get_type() == "COMMAND_ACK" and m.target_system == 254]
     assert acks and acks[0].command == mavlink.MAV_CMD_GET_HOME_POSITION
+
+
+def _wait_until(condition: Callable[[], bool], what: str, timeout_s: float = 5.0) -> None:
+    """Poll ``condition`` until it holds; fail after ``timeout_s`` wall seconds (the sleep only paces the poll)."""
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if time.monotonic() > deadline:
+            pytest.fail(f"not within {timeout_s:g} s: {what}")
+        time.sleep(0.01)

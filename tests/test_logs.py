@@ -24,6 +24,7 @@ from core.errors import DataError
 from logs import topics as t
 from logs.reader import FlightLog, read_flight
 from logs.recorder import Recorder, default_log_path, encode_json
+from planner import flight as fl
 from planner.policy import ProgressValue, make_policy
 from planner.primitives import PrimitiveLibrary, build_library
 from planner.rules import ScenarioRules, load_rules
@@ -84,7 +85,7 @@ def record_flight(target: Any, planner: tuple[PrimitiveLibrary, ScenarioRules, S
 
     rec.config({"scenario": str(SCENARIO), "search": SearchConfig(simulations=24, batch=4), "seed": 7})
     trace = airfield.start_state(SCENARIO.start)[None, :]
-    put(rec.event, t.FLIGHT_EVENT.name, t.event_message(0.0, t.EVENT_START, "flight started",
+    put(rec.event, t.FLIGHT_EVENT.name, t.event_message(0.0, fl.EVENT_START, "flight started",
                                                          {"start": SCENARIO.start, "goal": SCENARIO.goal}))
     put(rec.state, t.VEHICLE_STATE.name, state_of(trace[-1], 0.0))
     for step in range(N_DECISIONS):
@@ -105,7 +106,7 @@ def record_flight(target: Any, planner: tuple[PrimitiveLibrary, ScenarioRules, S
         for k, sample in enumerate(path):
             put(rec.state, t.VEHICLE_STATE.name, state_of(sample, now + k + 1))
         trace = np.concatenate([trace, path])
-    put(rec.event, t.FLIGHT_EVENT.name, t.event_message(float(trace.shape[0] - 1), t.EVENT_END, "flight ended",
+    put(rec.event, t.FLIGHT_EVENT.name, t.event_message(float(trace.shape[0] - 1), fl.EVENT_END, "flight ended",
                                                          {"result": "timeout"}))
     if finish:
         rec.close()
@@ -148,7 +149,7 @@ def test_schemas_reject_missing_extra_and_wrong_fields() -> None:
     for bad in ({k: v for k, v in state.items() if k != "mode"}, {**state, "extra": 1}, {**state, "x_m": "1"},
                 {**state, "sim_time_s": -1.0}):
         assert not validator.is_valid(bad)
-    event = t.event_message(3.0, t.EVENT_GOAL, "goal reached")
+    event = t.event_message(3.0, fl.EVENT_GOAL, "goal reached")
     jsonschema.validate(event, t.FLIGHT_EVENT.schema)
     assert not jsonschema.Draft202012Validator(t.FLIGHT_EVENT.schema).is_valid({**event, "kind": "landed"})
     with pytest.raises(ValueError, match="landed"):
@@ -321,7 +322,7 @@ def test_killed_process_loses_at_most_the_last_decision(tmp_path: Path) -> None:
     marker = tmp_path / "flushed"
     code = textwrap.dedent(f"""
         import pathlib, time
-        from logs import Recorder
+        from logs.recorder import Recorder
         rec = Recorder({str(path)!r}).start()
         rec.config({{"scenario": "W->R26"}})
         for step in range(2):

@@ -71,6 +71,7 @@ def _stop(proc: subprocess.Popen[Any]) -> int:
     return proc.wait(timeout=10.0)
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(importlib.util.find_spec("MAVProxy") is None, reason="MAVProxy is not installed")
 def test_mavproxy_sees_guided_vehicle_at_kbtp(tmp_path: Path) -> None:
     home = tmp_path / "home"

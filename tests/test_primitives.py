@@ -76,7 +76,7 @@ def test_action_order_is_speed_major_then_vs_then_turn() -> None:
 
 
 def test_paper_bank_angles_match_the_design() -> None:
-    # DESIGN: about 8 and 16 deg at 70 kt, 10 and 20 deg at 90 kt (level flight), left turns negative.
+    # The paper's library: about 8 and 16 deg at 70 kt, 10 and 20 deg at 90 kt (level flight), left turns negative.
     for speed_i, small, large in ((0, 8.0, 16.0), (1, 10.0, 20.0)):
         banks = np.degrees(PAPER.bank_rad[[pr.action_index(speed_i, 0, t) for t in range(5)]])
         assert banks[0] == 0.0
@@ -100,7 +100,7 @@ def test_paper_heading_change_is_exact_at_20_s() -> None:
 
 
 def test_authors_heading_changes() -> None:
-    # DESIGN: bank 7 / 15 deg gives about 38 / 84 deg of turn at 70 kt and 30 / 65 deg at 90 kt.
+    # The authors' library: bank 7 / 15 deg gives about 38 / 84 deg of turn at 70 kt and 30 / 65 deg at 90 kt.
     np.testing.assert_allclose(np.degrees(AUTHORS.bank_rad[:5]), [0, -7, 7, -15, 15], atol=1e-12)
     for speed_i, small, large in ((0, 38.0, 84.0), (1, 30.0, 65.0)):
         turns = np.degrees(AUTHORS.heading_change_rad[[pr.action_index(speed_i, 0, t) for t in range(5)]])

@@ -23,6 +23,9 @@ from core.errors import DataError
 from logs import topics as t
 from logs.reader import read_flight
 
+#: Every test here reads a flight flown by ``python -m app fly`` (a subprocess with its simulator).
+pytestmark = pytest.mark.slow
+
 ROOT = Path(__file__).resolve().parents[1]
 #: Every wait on a flight process ends after this many wall seconds at most.
 FLIGHT_TIMEOUT_S = 120.0

@@ -124,9 +124,27 @@ def test_selection_scores_follow_the_formula() -> None:
     n = t.visits[ROOT_INDEX]
     q = np.where(n > 0, t.value_sum[ROOT_INDEX] / np.maximum(n, 1), t.node_value[ROOT_INDEX])
     h = np.where(n > 0, t.h_sum[ROOT_INDEX] / np.maximum(n, 1), t.h_init[ROOT_INDEX])
-    expected = q + 1.3 * t.prior[ROOT_INDEX] * math.sqrt(n.sum()) / (1 + n) + 0.7 * h
+    expected = q + 1.3 * t.prior[ROOT_INDEX] * math.sqrt(n.sum()) / (1 + n) + 0.7 * h + t.tiebreak[ROOT_INDEX]
     np.testing.assert_allclose(selection_scores(t, ROOT_INDEX, cfg), expected, rtol=0, atol=1e-12)
     np.testing.assert_allclose(t.h_init[ROOT_INDEX], np.tanh(t.rho[ROOT_INDEX] / cfg.robustness_scale_m))
+
+
+def test_the_logged_scores_are_the_ones_selection_maximises() -> None:
+    """The snapshot's root_u (what the log shows) and the selection step use one function: at every visited node
+    of a finished tree the next selection takes the argmax of the scores the log would show."""
+    for c2 in (0.0, 1.0):
+        cfg = SearchConfig(simulations=120, c2=c2)
+        search = _landing_search(cfg)
+        res = search.run(airfield.start_state("SW")[None, :], seed=4)
+        tree = res.tree
+        np.testing.assert_array_equal(res.snapshot().root_u, selection_scores(tree, ROOT_INDEX, cfg))
+        path, _, _ = search._simulate(tree)
+        for node, action in path:
+            assert action == int(np.argmax(selection_scores(tree, node, cfg)))
+        # base is Q + c2 H + tiebreak on every edge of every node, visited or not
+        for node in range(tree.size):
+            expected = tree.q(node) + (c2 * tree.h(node) if c2 > 0 else 0.0) + tree.tiebreak[node]
+            np.testing.assert_allclose(tree.base[node], expected, rtol=0, atol=1e-9)
 
 
 def test_snapshot_is_plain_data_and_consistent() -> None:

@@ -1,7 +1,9 @@
-"""The MAVLink vehicle (sim/vehicle.py): codec in memory, then loopback TCP/UDP, then ``python -m sim``."""
+"""The simulated vehicle (sim/vehicle.py, its protocol in mav/endpoint.py): codec in memory, the clock with a fake
+wall clock, then loopback TCP/UDP, then ``python -m sim``."""
 
 from __future__ import annotations
 
+import logging
 import math
 import os
 import signal
@@ -10,6 +12,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Callable
+from types import SimpleNamespace
 from typing import Any
 
 import pytest
@@ -18,16 +21,10 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from core import airfield
 from core.errors import ConfigError
 from core.state import Setpoint
-from sim.vehicle import (
-    FLIGHT_SW_VERSION,
-    SET_MODE_ACK_COMMAND,
-    MemoryPeer,
-    PlaneMode,
-    Vehicle,
-    base_mode_for,
-    initial_conditions,
-    parse_listen_url,
-)
+from mav.plane import FLIGHT_SW_VERSION, SET_MODE_ACK_COMMAND, PlaneMode, base_mode_for
+from mav.transport import MemoryPeer
+from sim import vehicle as vehicle_module
+from sim.vehicle import Vehicle, initial_conditions
 
 Serve = Callable[..., Any]
 Connect = Callable[[str], Any]
@@ -46,6 +43,34 @@ STABILIZE_BIT = mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED
 ARMED_BIT = mavlink.MAV_MODE_FLAG_SAFETY_ARMED
 NAN = float("nan")
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+#: Wall seconds any one wait on a condition may take.
+WAIT_S = 5.0
+
+
+def _wait_until(condition: Callable[[], bool], what: str, timeout_s: float = WAIT_S) -> None:
+    """Poll ``condition`` until it holds; fail after ``timeout_s`` wall seconds (the sleep only paces the poll)."""
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if time.monotonic() > deadline:
+            pytest.fail(f"not within {timeout_s:g} s: {what}")
+        time.sleep(0.01)
+
+
+def _sim_window(client: Any, seconds: float, clock: str = "GLOBAL_POSITION_INT") -> list[Any]:
+    """Every message from the client's cursor on until the vehicle's clock, as stamped in its ``clock`` messages
+    (time_boot_ms, or GPS_RAW_INT's time_usec), has advanced ``seconds`` from the first of them."""
+    first: list[float] = []
+
+    def done(m: Any) -> bool:
+        if m.get_type() != clock:
+            return False
+        t = m.time_usec * 1e-6 if clock == "GPS_RAW_INT" else m.time_boot_ms * 1e-3
+        if not first:
+            first.append(t)
+        return t >= first[0] + seconds - 1e-6
+
+    out: list[Any] = client.collect(until=done)
+    return out
 
 
 def _gcs() -> mavlink.MAVLink:
@@ -180,22 +205,19 @@ def test_base_mode_bits() -> None:
         assert base_mode_for(mode, True) == CUSTOM | GUIDED_BIT | STABILIZE_BIT | ARMED_BIT
 
 
-def test_parse_listen_url() -> None:
-    assert parse_listen_url("tcp:127.0.0.1:5760").kind == "tcp"
-    assert parse_listen_url("tcpin:0.0.0.0:0").host == "0.0.0.0"
-    spec = parse_listen_url("udpin:localhost:14551")
-    assert (spec.kind, spec.host, spec.port) == ("udp", "localhost", 14551)
-    assert parse_listen_url("tcp:5760").host == "127.0.0.1"
-    for bad in ("udpout:127.0.0.1:14550", "tcp:127.0.0.1:99999", "tcp:127.0.0.1:x", "serial:/dev/ttyS0", ""):
-        with pytest.raises(ConfigError):
-            parse_listen_url(bad)
+# Listen URLs (``mav.transport.parse_url(url, listen=True)``, formerly ``sim.vehicle.parse_listen_url``) are
+# tested in tests/test_transport.py; here only that the vehicle refuses bad ones.
 
 
 def test_constructor_rejects_bad_arguments(vehicle_stub_backend: Callable[[], Any]) -> None:
     initial, setpoint = initial_conditions(airfield.start_state("N"))
-    for kwargs in ({"speedup": 0.0}, {"speedup": NAN}, {"tick_hz": -1.0}, {"mode": 99}):
+    # PlaneMode now names every ArduPlane mode; the simulator still starts only in a mode it flies.
+    for kwargs in ({"speedup": 0.0}, {"speedup": NAN}, {"tick_hz": -1.0}, {"mode": 99}, {"mode": PlaneMode.CIRCLE}):
         with pytest.raises(ValueError):
             Vehicle(vehicle_stub_backend(), initial, setpoint, **kwargs)
+    for listen in ("udpout:127.0.0.1:14550", "tcp:127.0.0.1:99999", "serial:/dev/ttyS0", []):
+        with pytest.raises(ConfigError):
+            Vehicle(vehicle_stub_backend(), initial, setpoint, listen=listen)
     with pytest.raises(TypeError):
         Vehicle(object(), initial, setpoint)  # type: ignore[arg-type]
 
@@ -240,7 +262,9 @@ def test_mode_changes(vehicle_serve: Serve, vehicle_connect: Connect) -> None:
     assert ack is not None and ack.result == ACCEPTED
     assert client.recv_match("HEARTBEAT", lambda m: m.custom_mode == PlaneMode.LOITER) is not None
 
-    for params in ((CUSTOM, 99), (CUSTOM, 2.5), (0, PlaneMode.GUIDED), (CUSTOM, NAN)):
+    # PlaneMode names every ArduPlane mode now; those the simulator does not fly (CIRCLE, QHOVER) are refused.
+    for params in ((CUSTOM, 99), (CUSTOM, 2.5), (0, PlaneMode.GUIDED), (CUSTOM, NAN), (CUSTOM, PlaneMode.CIRCLE),
+                   (CUSTOM, PlaneMode.QHOVER)):
         ack = client.command_long(SET_MODE, *params)
         assert ack is not None and ack.result == DENIED, params
     assert vehicle.mode == PlaneMode.LOITER
@@ -259,9 +283,12 @@ def test_leaving_guided_holds_current_state(vehicle_serve: Serve, vehicle_connec
     assert 45.0 <= hold.heading_deg <= 72.0
     assert hold.airspeed_m_s == pytest.approx(30.0)
     assert hold.alt_m_msl == pytest.approx(airfield.PATTERN_ALTITUDE_M_MSL, abs=0.5)
-    time.sleep(0.3)  # ~6 s of sim time: the heading stays where it was held
-    hud = client.recv_match("VFR_HUD")
-    assert abs(hud.heading - hold.heading_deg) <= 1.0
+    # Everything after the ack is flown in RTL: for the next 6 s of simulation time (the vehicle's own clock, in
+    # its telemetry) the heading stays where it was held.
+    window = _sim_window(client, 6.0)
+    huds = [m for m in window if m.get_type() == "VFR_HUD"]
+    assert len(huds) >= 20  # 4 Hz
+    assert all(abs(hud.heading - hold.heading_deg) <= 1.0 for hud in huds), [h.heading for h in huds]
 
 
 def test_setpoint_acks(vehicle_serve: Serve, vehicle_connect: Connect) -> None:
@@ -330,10 +357,16 @@ def test_messages_for_other_systems_are_ignored(vehicle_serve: Serve, vehicle_co
     vehicle = vehicle_serve()
     client = vehicle_connect(vehicle.url)
     client.clear()
+    mark = client.cursor
     for target in ((2, 1), (1, 5)):
         client.send(client.mav.command_long_encode(*target, SET_MODE, 0, CUSTOM, PlaneMode.GUIDED, 0, 0, 0, 0, 0))
         client.send(client.mav.param_request_list_encode(*target))
-    assert client.recv_match(("COMMAND_ACK", "PARAM_VALUE"), timeout=0.5) is None
+    # A command to us sent after them is handled after them (one TCP stream, read in order): any answer to them
+    # would have arrived before its ack.
+    barrier = client.command_long(mavlink.MAV_CMD_GET_HOME_POSITION)
+    assert barrier is not None and barrier.result == ACCEPTED
+    before_barrier = client.messages[mark : client.cursor - 1]
+    assert [m for m in before_barrier if m.get_type() in ("COMMAND_ACK", "PARAM_VALUE")] == []
     assert vehicle.mode == PlaneMode.FBWA
     client.clear()
     client.send(client.mav.command_long_encode(0, 0, SET_MODE, 0, CUSTOM, PlaneMode.GUIDED, 0, 0, 0, 0, 0))
@@ -430,6 +463,11 @@ def test_mission_protocol(vehicle_serve: Serve, vehicle_connect: Connect) -> Non
     client.send(client.mav.mission_request_int_encode(1, 1, 2, mavlink.MAV_MISSION_TYPE_MISSION))
     item = client.recv_match("MISSION_ITEM_INT")
     assert item is not None and (item.seq, item.x, item.y, item.z) == (2, lat0 + 2000, lon0, 302.0)
+    # The deprecated MISSION_REQUEST gets a MISSION_ITEM (float degrees), as the mission protocol says.
+    client.send(client.mav.mission_request_encode(1, 1, 1, mavlink.MAV_MISSION_TYPE_MISSION))
+    item = client.recv_match(("MISSION_ITEM", "MISSION_ITEM_INT"))
+    assert item is not None and item.get_type() == "MISSION_ITEM" and (item.seq, item.z) == (1, 301.0)
+    assert item.x == pytest.approx((lat0 + 1000) * 1e-7, abs=1e-5) and item.y == pytest.approx(lon0 * 1e-7, abs=2e-5)
     # Fence and rally lists are empty.
     client.send(client.mav.mission_request_list_encode(1, 1, mavlink.MAV_MISSION_TYPE_FENCE))
     fence = client.recv_match("MISSION_COUNT")
@@ -492,20 +530,29 @@ def test_message_interval(vehicle_serve: Serve, vehicle_connect: Connect) -> Non
     assert (interval.message_id, interval.interval_us) == (attitude, 100_000)
 
     assert client.command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, attitude, -1).result == ACCEPTED
-    client.clear()
-    assert client.recv_match("ATTITUDE", timeout=0.4) is None  # 4 s of sim time without one
-    assert client.recv_match("HEARTBEAT", timeout=1.0) is not None  # still alive
+    window = _sim_window(client, 4.0)  # 4 s of sim time (by its position reports) without one
+    assert [m for m in window if m.get_type() == "ATTITUDE"] == []
+    assert any(m.get_type() == "HEARTBEAT" for m in window)  # still alive
+    assert client.recv_match("HEARTBEAT", timeout=1.0) is not None
+
+    def interval_of(msg_id: int) -> int:
+        """MAV_CMD_GET_MESSAGE_INTERVAL's answer. It also orders: REQUEST_DATA_STREAM has no ack, but a command
+        sent after it is handled after it (one TCP stream), so what follows the ack comes at the new rate."""
+        assert client.command_long(mavlink.MAV_CMD_GET_MESSAGE_INTERVAL, msg_id).result == ACCEPTED
+        reply = next(m for m in reversed(client.messages) if m.get_type() == "MESSAGE_INTERVAL")
+        assert reply.message_id == msg_id
+        return int(reply.interval_us)
 
     # REQUEST_DATA_STREAM: position at 2 Hz, then stop it; 0 restores the default rate.
+    position = mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT
     client.send(client.mav.request_data_stream_encode(1, 1, mavlink.MAV_DATA_STREAM_POSITION, 2, 1))
-    time.sleep(0.1)
-    client.clear()
+    assert interval_of(position) == 500_000
     stamps = _stamps(client, "GLOBAL_POSITION_INT", 4)
     assert all(b - a == 500 for a, b in zip(stamps, stamps[1:], strict=False)), stamps
     client.send(client.mav.request_data_stream_encode(1, 1, mavlink.MAV_DATA_STREAM_POSITION, 2, 0))
-    time.sleep(0.1)
-    client.clear()
-    assert client.recv_match("GLOBAL_POSITION_INT", timeout=0.4) is None
+    assert interval_of(position) == -1
+    window = _sim_window(client, 4.0, clock="GPS_RAW_INT")  # 4 s of sim time (by GPS_RAW_INT) without one
+    assert [m for m in window if m.get_type() == "GLOBAL_POSITION_INT"] == []
     assert client.command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, attitude, 0).result == ACCEPTED
     stamps = _stamps(client, "ATTITUDE", 5)
     assert all(b - a in (240, 260) for a, b in zip(stamps, stamps[1:], strict=False)), stamps
@@ -516,17 +563,96 @@ def test_message_interval(vehicle_serve: Serve, vehicle_connect: Connect) -> Non
 
 
 def test_speedup_runs_simulation_time_faster(vehicle_serve: Serve, vehicle_connect: Connect) -> None:
+    """Loosely, over loopback: at speedup 20 the vehicle's clock runs many times faster than the wall clock (the
+    exact pacing is checked with a fake wall clock in the two tests below)."""
     vehicle = vehicle_serve(speedup=20.0)
     client = vehicle_connect(vehicle.url)
     first = client.recv_match("GLOBAL_POSITION_INT")
+    assert first is not None
     t0 = time.monotonic()
-    time.sleep(1.0)
-    client.clear()
-    last = client.recv_match("GLOBAL_POSITION_INT")
+    last = client.recv_match("GLOBAL_POSITION_INT", lambda m: m.time_boot_ms >= first.time_boot_ms + 10_000)
     wall = time.monotonic() - t0
+    assert last is not None, "10 s of simulation time did not pass within 5 s of wall time"
     sim = (last.time_boot_ms - first.time_boot_ms) / 1000.0
-    assert sim / wall == pytest.approx(20.0, rel=0.2)
-    assert vehicle.sim_time_s == pytest.approx(vehicle.state.time_s, abs=0.05)
+    assert 20.0 / 4 <= sim / wall <= 20.0 * 2, (sim, wall)  # 0.5 s expected; a busy machine may take longer
+    vehicle.stop()
+    assert vehicle.sim_time_s == pytest.approx(vehicle.state.time_s, abs=1e-6)  # ticks and backend agree
+
+
+class _FakeWall:
+    """A wall clock for ``Vehicle.run``: advanced only by the (patched) socket poll and by a slow backend."""
+
+    def __init__(self) -> None:
+        self.t0 = self.t = 1000.0
+
+    def monotonic(self) -> float:
+        return self.t
+
+    @property
+    def elapsed(self) -> float:
+        return self.t - self.t0
+
+
+def _run_on_fake_wall(monkeypatch: pytest.MonkeyPatch, backend: Any, speedup: float, wall_s: float,
+                      tick_cost: float = 0.0) -> tuple[Vehicle, list[tuple[float, float]]]:
+    """``Vehicle.run`` for ``wall_s`` fake wall seconds: the socket poll waits by advancing the fake clock, and each
+    backend step costs ``tick_cost`` ticks' worth of wall time. Returns the vehicle and (wall s, sim s) at each
+    poll."""
+    wall = _FakeWall()
+    monkeypatch.setattr(vehicle_module, "time", SimpleNamespace(monotonic=wall.monotonic))
+    initial, setpoint = initial_conditions(airfield.start_state("W"))
+    vehicle = Vehicle(backend, initial, setpoint, listen="tcp:127.0.0.1:0", speedup=speedup)
+    wall_period = 1.0 / (vehicle.tick_hz * speedup)
+    if tick_cost:
+        step = backend.step
+
+        def slow_step(dt: float) -> Any:
+            wall.t += tick_cost * wall_period
+            return step(dt)
+
+        backend.step = slow_step
+    polls: list[tuple[float, float]] = []
+
+    def poll(timeout_s: float) -> None:
+        assert 0.0 <= timeout_s <= 0.05  # never waits longer than a poll
+        polls.append((wall.elapsed, vehicle.sim_time_s))
+        wall.t += max(timeout_s, 1e-6)
+        if wall.elapsed >= wall_s:
+            vehicle.request_stop()
+
+    monkeypatch.setattr(vehicle.endpoint, "poll", poll)
+    vehicle.run()
+    return vehicle, polls
+
+
+@pytest.mark.parametrize("speedup", [0.5, 20.0])
+def test_run_keeps_simulation_time_at_speedup_times_wall_time(
+    monkeypatch: pytest.MonkeyPatch, vehicle_stub_backend: Callable[[], Any], speedup: float
+) -> None:
+    vehicle, polls = _run_on_fake_wall(monkeypatch, vehicle_stub_backend(), speedup, wall_s=2.0)
+    dt = vehicle.dt_s
+    assert vehicle.sim_time_s == pytest.approx(2.0 * speedup, abs=2 * dt)
+    # Whenever it waits for the sockets, simulation time is where the wall clock says, at most a tick behind.
+    assert all(-1e-9 <= wall * speedup - sim <= dt * 1.01 for wall, sim in polls), max(
+        wall * speedup - sim for wall, sim in polls)
+    assert vehicle.sim_time_s == pytest.approx(vehicle.state.time_s, abs=1e-6)
+    assert vehicle.urls == []  # run() closed its socket
+
+
+def test_run_drops_the_backlog_when_the_host_cannot_keep_up(
+    monkeypatch: pytest.MonkeyPatch, vehicle_stub_backend: Callable[[], Any], caplog: pytest.LogCaptureFixture
+) -> None:
+    caplog.set_level(logging.WARNING, logger="sim.vehicle")
+    speedup = 20.0
+    # Every tick takes twice its share of wall time: simulation time runs at about half the speedup.
+    vehicle, polls = _run_on_fake_wall(monkeypatch, vehicle_stub_backend(), speedup, wall_s=3.0, tick_cost=2.0)
+    ratio = vehicle.sim_time_s / 3.0
+    assert 0.4 * speedup <= ratio <= 0.55 * speedup, ratio
+    assert [r.getMessage() for r in caplog.records if "keep up" in r.getMessage()] == [
+        "cannot keep up with speedup 20; running slower"]  # once
+    # Never in bursts: between two polls of the sockets at most one batch (20 ms of wall time's ticks).
+    batch = int(0.02 * vehicle.tick_hz * speedup) * vehicle.dt_s
+    assert max(b - a for (_, a), (_, b) in zip(polls, polls[1:], strict=False)) <= batch + 1e-9
 
 
 def test_reconnect_and_two_clients(vehicle_serve: Serve, vehicle_connect: Connect) -> None:
@@ -552,7 +678,10 @@ def test_udp_listen(vehicle_serve: Serve, vehicle_connect: Connect) -> None:
     vehicle = vehicle_serve(listen=["udpin:127.0.0.1:0", "tcp:127.0.0.1:0"])
     assert vehicle.urls[0].startswith("udp:127.0.0.1:") and vehicle.urls[1].startswith("tcp:127.0.0.1:")
     client = vehicle_connect(vehicle.urls[0])
-    assert client.recv_match("HEARTBEAT", timeout=0.5) is None  # it has not heard from us yet
+    # It has not heard from us yet: nothing comes while two heartbeat periods of simulation time pass.
+    t0 = vehicle.sim_time_s
+    _wait_until(lambda: vehicle.sim_time_s >= t0 + 2.5, "2.5 s of simulation time")
+    assert client.recv_match("HEARTBEAT", timeout=0.1) is None and client.messages == []
     client.send(client.mav.heartbeat_encode(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3))
     assert client.recv_match("HEARTBEAT") is not None
     assert client.command_long(SET_MODE, CUSTOM, PlaneMode.GUIDED).result == ACCEPTED
@@ -578,6 +707,7 @@ def _run_sim(*args: str, timeout: float = 20.0) -> subprocess.CompletedProcess[s
     )
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "args",
     [
@@ -598,6 +728,7 @@ def test_cli_bad_arguments(args: list[str]) -> None:
     assert result.stdout == ""
 
 
+@pytest.mark.slow
 def test_cli_serves_and_stops_on_sigterm(vehicle_connect: Connect) -> None:
     proc = subprocess.Popen(
         [

@@ -1,4 +1,5 @@
-"""Fuzzing the vehicle over loopback TCP: random bytes, broken frames and random valid messages.
+"""Fuzzing the vehicle (sim/vehicle.py, mav/endpoint.py) over loopback TCP and in memory: random bytes, broken
+frames and random valid messages.
 
 Afterwards it must still serve heartbeats and answer valid commands, and its loop must not have failed.
 Seeds are fixed, so a failure reproduces.
@@ -15,7 +16,8 @@ from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from sim.vehicle import PlaneMode, default_params
+from mav.params import default_params
+from mav.plane import PlaneMode
 
 Serve = Callable[..., Any]
 Connect = Callable[[str], Any]
@@ -55,7 +57,7 @@ COMMANDS = (
     mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES,
     mavlink.MAV_CMD_COMPONENT_ARM_DISARM,
 )
-PARAM_NAMES = tuple(p.name for p in default_params(1.0))
+PARAM_NAMES = tuple(p.name for p in default_params(1, 1.0))
 CLASSES = {cls.msgname: cls for cls in mavlink.mavlink_map.values()}
 
 
@@ -195,7 +197,8 @@ def test_fuzz_keeps_serving(vehicle_serve: Serve, vehicle_connect: Connect) -> N
 def test_fuzz_in_memory_many_small_feeds(vehicle_stub_backend: Callable[[], Any]) -> None:
     """The same inputs fed byte-chunk by byte-chunk, without sockets, interleaved with simulation ticks."""
     from core import airfield
-    from sim.vehicle import MemoryPeer, Vehicle, initial_conditions
+    from mav.transport import MemoryPeer
+    from sim.vehicle import Vehicle, initial_conditions
 
     initial, setpoint = initial_conditions(airfield.start_state("S"))
     vehicle = Vehicle(vehicle_stub_backend(), initial, setpoint)

@@ -1,0 +1,432 @@
+"""The vehicle side of MAVLink: a simulated aircraft served as an ArduPlane (system 1, component 1).
+
+``PlaneEndpoint`` is ArduPlane's protocol and its mode logic, without a clock and without sockets of its own:
+
+- HEARTBEAT at 1 Hz (the caller's simulation time) with ArduPlane's mode numbers and base_mode bits
+  (``mav.plane``); it starts armed and airborne.
+- Telemetry streams (SYS_STATUS, GPS_RAW_INT, GLOBAL_POSITION_INT, ATTITUDE, VFR_HUD) at rates set by
+  REQUEST_DATA_STREAM or MAV_CMD_SET_MESSAGE_INTERVAL; time_boot_ms / time_usec carry simulation time.
+- HOME_POSITION (runway 08 threshold at field elevation) and AUTOPILOT_VERSION on request, the parameter table
+  (``mav.params``) and the mission store (``mav.mission``).
+- ArduPlane's GUIDED setpoint commands 43000-43002 and mode changes, each answered with a COMMAND_ACK:
+  ACCEPTED, DENIED (out of range, not finite), FAILED (not in GUIDED; disarming in flight), UNSUPPORTED.
+  Every mode change starts by holding the current heading, altitude and airspeed; GUIDED setpoints follow.
+
+The owner (``sim.vehicle.Vehicle``) feeds it the aircraft's state every tick (``update``) and lets it emit what
+is due (``emit_due``); new setpoints reach the aircraft through the ``command`` callback. Bytes come in through
+``feed(peer, data)`` (from ``mav.transport.Listeners`` or a ``MemoryPeer``) and go out to every attached peer.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any, Final
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from core import airfield
+from core.angles import wrap_bearing
+from core.state import DEFAULT_CLIMB_RATE_M_S, AircraftState, Setpoint, Telemetry
+from mav import plane
+from mav.messages import MAVMessage, clamp_int, codec, command_ack, finite, result_name, source
+from mav.mission import MissionItem, MissionStore, for_system
+from mav.params import ParamTable
+from mav.plane import Command, PlaneMode
+from mav.transport import Listeners, MavUrl, Peer
+
+log = logging.getLogger(__name__)
+
+SYSTEM_ID: Final = 1
+COMPONENT_ID: Final = 1
+#: Highest altitude a setpoint may ask for (m MSL); the lowest is the field elevation.
+MAX_ALTITUDE_M_MSL: Final = 5000.0
+#: The ArduPlane modes the simulated vehicle flies (others are DENIED).
+SIM_MODES: Final = frozenset({PlaneMode.MANUAL, PlaneMode.FBWA, PlaneMode.AUTO, PlaneMode.RTL, PlaneMode.LOITER,
+                              PlaneMode.TAKEOFF, PlaneMode.GUIDED})
+#: Messages the vehicle streams and their default rates (Hz, simulation time). HEARTBEAT is fixed at 1 Hz.
+DEFAULT_RATES_HZ: Final = {
+    "SYS_STATUS": 1.0,
+    "GPS_RAW_INT": 2.0,
+    "GLOBAL_POSITION_INT": 4.0,
+    "ATTITUDE": 4.0,
+    "VFR_HUD": 4.0,
+}
+_POSITIONAL: Final = frozenset({"GPS_RAW_INT", "GLOBAL_POSITION_INT"})
+
+
+@dataclass
+class _Stream:
+    interval_s: float  # simulation seconds between messages; <= 0 means disabled
+    next_due_s: float = 0.0
+
+    def due(self, t: float) -> bool:
+        """Whether the stream is due at simulation time ``t``; advances its schedule when it is."""
+        if self.interval_s <= 0 or t + 1e-9 < self.next_due_s:
+            return False
+        self.next_due_s += self.interval_s
+        if self.next_due_s <= t:  # fell behind (rate raised, or slower ticks than the rate): no bursts
+            self.next_due_s = t + self.interval_s
+        return True
+
+
+def hold_setpoint(state: AircraftState, previous: Setpoint | None, limits: tuple[float, float]) -> Setpoint:
+    """Hold the current heading, altitude (field elevation .. MAX_ALTITUDE) and airspeed (within limits)."""
+    low, high = limits
+    base = previous or Setpoint(airspeed_m_s=max(low, 1.0), alt_m_msl=airfield.FIELD_ELEVATION_M,
+                                climb_rate_m_s=DEFAULT_CLIMB_RATE_M_S, heading_deg=0.0)
+    airspeed = state.airspeed_m_s if math.isfinite(state.airspeed_m_s) else base.airspeed_m_s
+    alt = state.alt_m_msl if math.isfinite(state.alt_m_msl) else base.alt_m_msl
+    heading = state.heading_deg if math.isfinite(state.heading_rad) else base.heading_deg
+    return base.replace(airspeed_m_s=min(max(airspeed, low), high),
+                        alt_m_msl=min(max(alt, airfield.FIELD_ELEVATION_M), MAX_ALTITUDE_M_MSL),
+                        heading_deg=wrap_bearing(heading))
+
+
+class PlaneEndpoint:
+    """ArduPlane's side of the protocol for one simulated aircraft (see the module docstring).
+
+    command: called with every new setpoint for the aircraft; params: the parameter table; mode: the mode it
+    starts in (one of SIM_MODES); sim_time: the caller's simulation clock (s).
+    """
+
+    def __init__(self, command: Callable[[Setpoint], None], params: ParamTable, *, mode: PlaneMode,
+                 sim_time: Callable[[], float]) -> None:
+        if mode not in SIM_MODES:
+            raise ValueError(f"mode must be one of {sorted(m.name for m in SIM_MODES)}, got {mode!r}")
+        self._command = command
+        self.params = params
+        self._initial_mode = mode
+        self._sim_time = sim_time
+        self._encoder = codec(SYSTEM_ID, COMPONENT_ID)
+        self._memory_peers: list[Peer] = []
+        self._listeners: Listeners | None = None
+        lat, lon, alt = airfield.runway_to_geodetic(0.0, 0.0, airfield.FIELD_ELEVATION_M)
+        self.home = (float(lat), float(lon), float(alt))
+        self._geo_cache: tuple[float, tuple[float, float]] | None = None
+        self.mission = MissionStore()
+        self.mode = mode
+        self.armed = True
+        self.setpoint: Setpoint | None = None
+        self._state: AircraftState | None = None
+        self._prev: AircraftState | None = None
+        self._heartbeat = _Stream(1.0)
+        self._streams = {name: _Stream(1.0 / hz) for name, hz in DEFAULT_RATES_HZ.items()}
+        self._commands: dict[int, Callable[[Command], int]] = {
+            mavlink.MAV_CMD_GUIDED_CHANGE_SPEED: self._cmd_change_speed,
+            mavlink.MAV_CMD_GUIDED_CHANGE_ALTITUDE: self._cmd_change_altitude,
+            mavlink.MAV_CMD_GUIDED_CHANGE_HEADING: self._cmd_change_heading,
+            mavlink.MAV_CMD_DO_SET_MODE: lambda cmd: self._set_mode(cmd.p1, cmd.p2),
+            mavlink.MAV_CMD_SET_MESSAGE_INTERVAL: self._cmd_set_message_interval,
+            mavlink.MAV_CMD_COMPONENT_ARM_DISARM: self._cmd_arm_disarm,
+        }
+        #: Commands whose answer is a message besides the ack: (peer, command) -> result.
+        self._requests: dict[int, Callable[[Peer, Command], int]] = {
+            mavlink.MAV_CMD_GET_MESSAGE_INTERVAL: self._cmd_get_message_interval,
+            mavlink.MAV_CMD_REQUEST_MESSAGE: self._cmd_request_message,
+            mavlink.MAV_CMD_GET_HOME_POSITION: lambda peer, cmd: self._reply_ok(peer, self._home_msg()),
+            mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: self._cmd_request_capabilities,
+        }
+
+    # -- lifecycle ---------------------------------------------------------------------------------------------
+
+    def reset(self, state: AircraftState, setpoint: Setpoint) -> None:
+        """Start over at ``state`` flying ``setpoint``: initial mode, armed, default rates, no mission."""
+        self.mode = self._initial_mode
+        self.armed = True
+        self.setpoint = setpoint
+        self._state = self._prev = state
+        self._geo_cache = None
+        self._heartbeat = _Stream(1.0)
+        self._streams = {name: _Stream(1.0 / hz) for name, hz in DEFAULT_RATES_HZ.items()}
+        self.mission.clear()
+
+    def listen(self, urls: Sequence[MavUrl]) -> list[str]:
+        """Bind the listen URLs (OSError if one cannot be bound); return the bound URLs."""
+        if self._listeners is None:
+            self._listeners = Listeners(list(urls), (SYSTEM_ID, COMPONENT_ID))
+            for url in self._listeners.urls:
+                log.info("listening %s", url)
+        return self._listeners.urls
+
+    @property
+    def urls(self) -> list[str]:
+        return [] if self._listeners is None else self._listeners.urls
+
+    @property
+    def ports(self) -> list[int]:
+        return [] if self._listeners is None else self._listeners.ports
+
+    def close(self) -> None:
+        """Close every socket (idempotent)."""
+        if self._listeners is not None:
+            self._listeners.close()
+            self._listeners = None
+
+    def poll(self, timeout_s: float) -> None:
+        """Service the sockets for at most ``timeout_s`` wall seconds, and the mission upload's re-requests."""
+        self.mission.tick(closed=lambda peer: isinstance(peer, Peer) and peer.closed)
+        if self._listeners is None:
+            return
+        self._listeners.poll(timeout_s, self.feed, lambda peer: self._send([peer], self._heartbeat_msg()))
+
+    def attach(self, peer: Peer) -> None:
+        """Send telemetry to ``peer`` too (e.g. a MemoryPeer)."""
+        self._memory_peers.append(peer)
+
+    def detach(self, peer: Peer) -> None:
+        if peer in self._memory_peers:
+            self._memory_peers.remove(peer)
+
+    # -- the aircraft --------------------------------------------------------------------------------------------
+
+    def update(self, state: AircraftState) -> None:
+        """The aircraft's newest state (called every tick, before ``emit_due``)."""
+        self._prev, self._state = self._state, state
+
+    def emit_due(self, t: float) -> None:
+        """Send the heartbeat and the streams due at simulation time ``t`` to every peer."""
+        peers = self._all_peers()
+        if self._heartbeat.due(t) and peers:
+            self._send(peers, self._heartbeat_msg())
+        for name, stream in self._streams.items():
+            if stream.due(t) and peers:
+                self._send(peers, self._telemetry_msg(name))
+
+    def _limits(self) -> tuple[float, float]:
+        return self.params["AIRSPEED_MIN"], self.params["AIRSPEED_MAX"]
+
+    def initial_setpoint(self, state: AircraftState) -> Setpoint:
+        """Holding ``state`` within the airspeed limits (what the vehicle flies when given no setpoint)."""
+        return hold_setpoint(state, None, self._limits())
+
+    # -- receiving ---------------------------------------------------------------------------------------------
+
+    def feed(self, peer: Peer, data: bytes) -> None:
+        """Parse ``data`` received from ``peer`` and handle every complete, valid message; drop the rest."""
+        try:
+            messages = peer.parser.parse_buffer(data) or []
+        except Exception as exc:  # a parser bug must not kill the vehicle: start that peer's stream afresh
+            log.debug("%s: parser error %r; resetting its parser", peer.name, exc)
+            peer.reset_parser()
+            return
+        for msg in messages:
+            try:
+                self.handle(peer, msg)
+            except Exception:
+                log.exception("%s: failed to handle %s", peer.name, msg.get_type())
+
+    def handle(self, peer: Peer, msg: MAVMessage) -> None:
+        """Answer one message from ``peer``; messages for other systems are ignored, as ArduPilot does."""
+        kind = msg.get_type()
+        if kind == "SET_MODE":
+            request = plane.requested_mode(msg, SYSTEM_ID)
+            if request is not None:
+                self._ack(peer, msg, plane.SET_MODE_ACK_COMMAND, self._set_mode(*request))
+            return
+        if not hasattr(msg, "target_system") or not for_system(msg, SYSTEM_ID, COMPONENT_ID):
+            return  # BAD_DATA, heartbeats and everything else not addressed to us
+        if kind in ("COMMAND_LONG", "COMMAND_INT"):
+            cmd = Command.of(msg)
+            answer = self._requests.get(cmd.command)
+            if answer is not None:
+                result = answer(peer, cmd)
+            else:
+                handler = self._commands.get(cmd.command)
+                result = mavlink.MAV_RESULT_UNSUPPORTED if handler is None else handler(cmd)
+            self._ack(peer, msg, cmd.command, result)
+        elif kind == "REQUEST_DATA_STREAM":
+            rate = msg.req_message_rate
+            for name in plane.DATA_STREAMS.get(msg.req_stream_id, ()):
+                self._set_interval(name, 1.0 / rate if msg.start_stop and rate > 0 else 0.0)
+        elif not self.params.handle(msg, lambda reply: self._send([peer], reply)):
+            self.mission.handle(msg, peer, lambda reply: self._send([peer], reply))
+
+    # -- sending -----------------------------------------------------------------------------------------------
+
+    def _all_peers(self) -> list[Peer]:
+        peers: list[Peer] = [p for p in self._memory_peers if not p.closed]
+        if self._listeners is not None:
+            peers.extend(self._listeners.peers())
+        return peers
+
+    def _send(self, peers: Sequence[Peer], msg: MAVMessage) -> None:
+        try:
+            data = msg.pack(self._encoder)
+        except Exception as exc:  # an unencodable field value is a bug, but the vehicle keeps serving
+            log.error("cannot encode %s: %r", msg.get_type(), exc)
+            return
+        self._encoder.seq = (self._encoder.seq + 1) % 256
+        for peer in peers:
+            peer.send(data)
+
+    def _reply_ok(self, peer: Peer, msg: MAVMessage) -> int:
+        self._send([peer], msg)
+        return mavlink.MAV_RESULT_ACCEPTED
+
+    def _ack(self, peer: Peer, msg: Any, command: int, result: int) -> None:
+        log.debug("%s: command %d -> %s", peer.name, command, result_name(result))
+        self._send([peer], command_ack(command, result, source(msg)))
+
+    # -- messages ----------------------------------------------------------------------------------------------
+
+    def _heartbeat_msg(self) -> MAVMessage:
+        return plane.vehicle_heartbeat(self.mode, self.armed)
+
+    def _telemetry(self, positional: bool) -> Telemetry:
+        s = self._state
+        assert s is not None, "the endpoint has no state yet: call reset() first"
+        lat = lon = 0.0
+        if positional:  # geodesy only for the messages that carry a position
+            if self._geo_cache is None or self._geo_cache[0] != s.time_s:
+                la, lo, _ = airfield.runway_to_geodetic(s.x_m, s.y_m, s.alt_m_msl)
+                self._geo_cache = (s.time_s, (float(la), float(lo)))
+            lat, lon = self._geo_cache[1]
+        return Telemetry(s, lat, lon, self.mode.name, self.armed)
+
+    def _telemetry_msg(self, name: str) -> MAVMessage:
+        return plane.telemetry_message(name, self._telemetry(name in _POSITIONAL), self._prev)
+
+    def _home_msg(self) -> MAVMessage:
+        t = self._state.time_s if self._state is not None else 0.0
+        return plane.home_position(*self.home, time_s=t)
+
+    def _message_by_id(self, msg_id: int) -> MAVMessage | None:
+        if msg_id == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
+            return self._heartbeat_msg()
+        if msg_id == mavlink.MAVLINK_MSG_ID_HOME_POSITION:
+            return self._home_msg()
+        if msg_id == mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
+            return plane.autopilot_version()
+        if msg_id in plane.STREAM_BY_ID:
+            return self._telemetry_msg(plane.STREAM_BY_ID[msg_id])
+        return None
+
+    # -- setpoints ---------------------------------------------------------------------------------------------
+
+    def _apply_setpoint(self, **changes: float) -> int:
+        if self.mode != PlaneMode.GUIDED:
+            return mavlink.MAV_RESULT_FAILED
+        assert self.setpoint is not None
+        try:
+            new = self.setpoint.replace(**changes)
+        except ValueError:
+            return mavlink.MAV_RESULT_DENIED
+        self._command(new)
+        self.setpoint = new
+        return mavlink.MAV_RESULT_ACCEPTED
+
+    def _cmd_change_speed(self, cmd: Command) -> int:
+        if self.mode != PlaneMode.GUIDED:
+            return mavlink.MAV_RESULT_FAILED
+        low, high = self._limits()
+        if not finite(cmd.p1, cmd.p2, cmd.p3) or cmd.p1 != mavlink.SPEED_TYPE_AIRSPEED:
+            return mavlink.MAV_RESULT_DENIED
+        if not low <= cmd.p2 <= high:
+            return mavlink.MAV_RESULT_DENIED
+        return self._apply_setpoint(airspeed_m_s=cmd.p2)
+
+    def _cmd_change_altitude(self, cmd: Command) -> int:
+        if self.mode != PlaneMode.GUIDED:
+            return mavlink.MAV_RESULT_FAILED
+        if cmd.frame in (mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_FRAME_GLOBAL_INT):
+            offset = 0.0
+        elif cmd.frame in (mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT):
+            offset = self.home[2]
+        else:
+            return mavlink.MAV_RESULT_DENIED
+        if not finite(cmd.p3, cmd.p7) or cmd.p3 <= 0:
+            return mavlink.MAV_RESULT_DENIED
+        alt = cmd.p7 + offset
+        if not airfield.FIELD_ELEVATION_M <= alt <= MAX_ALTITUDE_M_MSL:
+            return mavlink.MAV_RESULT_DENIED
+        return self._apply_setpoint(alt_m_msl=alt, climb_rate_m_s=cmd.p3)
+
+    def _cmd_change_heading(self, cmd: Command) -> int:
+        if self.mode != PlaneMode.GUIDED:
+            return mavlink.MAV_RESULT_FAILED
+        if not finite(cmd.p1, cmd.p2, cmd.p3):
+            return mavlink.MAV_RESULT_DENIED
+        if cmd.p1 not in (mavlink.HEADING_TYPE_COURSE_OVER_GROUND, mavlink.HEADING_TYPE_HEADING):
+            return mavlink.MAV_RESULT_DENIED
+        if not (0.0 <= cmd.p2 < 360.0) or cmd.p3 <= 0:
+            return mavlink.MAV_RESULT_DENIED
+        return self._apply_setpoint(heading_deg=cmd.p2, max_centripetal_m_s2=cmd.p3)
+
+    # -- modes -------------------------------------------------------------------------------------------------
+
+    def _set_mode(self, base_mode: float, custom_mode: float) -> int:
+        number = plane.custom_mode_of(base_mode, custom_mode)
+        if number is None or number not in {int(m) for m in SIM_MODES}:
+            return mavlink.MAV_RESULT_DENIED
+        mode = PlaneMode(number)
+        if mode != self.mode:
+            assert self._state is not None
+            hold = hold_setpoint(self._state, self.setpoint, self._limits())
+            self._command(hold)
+            self.setpoint = hold
+            log.info("mode %s -> %s", self.mode.name, mode.name)
+            self.mode = mode
+        return mavlink.MAV_RESULT_ACCEPTED
+
+    def _cmd_arm_disarm(self, cmd: Command) -> int:
+        if not finite(cmd.p1):
+            return mavlink.MAV_RESULT_DENIED
+        if cmd.p1 == 1:
+            return mavlink.MAV_RESULT_ACCEPTED  # already armed
+        if cmd.p1 == 0:
+            return mavlink.MAV_RESULT_FAILED  # a flying aeroplane is not disarmed
+        return mavlink.MAV_RESULT_DENIED
+
+    # -- streams and requests ----------------------------------------------------------------------------------
+
+    def _set_interval(self, name: str, interval_s: float) -> None:
+        stream = self._streams[name]
+        stream.interval_s = interval_s
+        stream.next_due_s = self._sim_time() + interval_s if interval_s > 0 else 0.0
+
+    def _cmd_set_message_interval(self, cmd: Command) -> int:
+        if not finite(cmd.p1, cmd.p2) or cmd.p1 != int(cmd.p1):
+            return mavlink.MAV_RESULT_DENIED
+        name = plane.STREAM_BY_ID.get(int(cmd.p1))
+        if name is None:  # not streamable (HEARTBEAT stays at 1 Hz: it is the link's liveness signal)
+            return mavlink.MAV_RESULT_DENIED
+        if cmd.p2 == -1:
+            self._set_interval(name, 0.0)
+        elif cmd.p2 == 0:
+            self._set_interval(name, 1.0 / DEFAULT_RATES_HZ[name])
+        elif cmd.p2 > 0:
+            self._set_interval(name, cmd.p2 * 1e-6)
+        else:
+            return mavlink.MAV_RESULT_DENIED
+        return mavlink.MAV_RESULT_ACCEPTED
+
+    def _cmd_get_message_interval(self, peer: Peer, cmd: Command) -> int:
+        if not finite(cmd.p1) or cmd.p1 != int(cmd.p1) or not 0 <= cmd.p1 <= 0xFFFF:
+            return mavlink.MAV_RESULT_DENIED
+        msg_id = int(cmd.p1)
+        if msg_id == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
+            interval_us = 1_000_000
+        elif msg_id in plane.STREAM_BY_ID:
+            interval = self._streams[plane.STREAM_BY_ID[msg_id]].interval_s
+            interval_us = clamp_int(interval * 1e6, 0, 2**31 - 1) if interval > 0 else -1
+        else:
+            interval_us = 0  # not available
+        return self._reply_ok(peer, mavlink.MAVLink_message_interval_message(msg_id, interval_us))
+
+    def _cmd_request_message(self, peer: Peer, cmd: Command) -> int:
+        if not finite(cmd.p1) or cmd.p1 != int(cmd.p1):
+            return mavlink.MAV_RESULT_DENIED
+        reply = self._message_by_id(int(cmd.p1))
+        return mavlink.MAV_RESULT_DENIED if reply is None else self._reply_ok(peer, reply)
+
+    def _cmd_request_capabilities(self, peer: Peer, cmd: Command) -> int:
+        if cmd.p1 != 1:
+            return mavlink.MAV_RESULT_DENIED
+        return self._reply_ok(peer, plane.autopilot_version())
+
+    @property
+    def mission_items(self) -> tuple[MissionItem, ...]:
+        return tuple(self.mission.items)

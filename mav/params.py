@@ -1,0 +1,111 @@
+"""The parameter protocol as the vehicle serves it: a table of named values, PARAM_REQUEST_LIST / _READ and
+PARAM_SET answered as ArduPilot answers them (PARAM_VALUE with the value in force, unknown names unanswered).
+
+``default_params`` is the simulated ArduPlane's table: ArduPlane's names where ArduPlane has the parameter
+(AIRSPEED_MIN / _MAX / _CRUISE in m/s, ROLL_LIMIT_DEG, SYSID_THISMAV, SYSID_MYGCS) plus SIM_SPEEDUP.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Final
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from core.units import KT_TO_M_S
+from mav.messages import MAVMessage
+
+log = logging.getLogger(__name__)
+
+INT16: Final = mavlink.MAV_PARAM_TYPE_INT16
+REAL32: Final = mavlink.MAV_PARAM_TYPE_REAL32
+
+
+@dataclass
+class Param:
+    """A parameter: value, MAV_PARAM_TYPE, allowed range [low, high] and whether PARAM_SET may change it."""
+
+    name: str
+    value: float
+    param_type: int
+    low: float
+    high: float
+    writable: bool = True
+
+
+def default_params(system_id: int, speedup: float) -> list[Param]:
+    """The simulated vehicle's table. AIRSPEED_MIN / AIRSPEED_MAX (m/s) bound MAV_CMD_GUIDED_CHANGE_SPEED;
+    SYSID_THISMAV, ROLL_LIMIT_DEG and SIM_SPEEDUP describe the vehicle and are read-only."""
+    return [
+        Param("SYSID_THISMAV", float(system_id), INT16, 1, 255, writable=False),
+        Param("SYSID_MYGCS", 255.0, INT16, 1, 255),
+        Param("AIRSPEED_MIN", 20.0, REAL32, 5.0, 100.0),
+        Param("AIRSPEED_MAX", 80.0, REAL32, 5.0, 100.0),
+        Param("AIRSPEED_CRUISE", 90.0 * KT_TO_M_S, REAL32, 5.0, 100.0),
+        Param("ROLL_LIMIT_DEG", 30.0, REAL32, 0.0, 90.0, writable=False),
+        Param("SIM_SPEEDUP", float(speedup), REAL32, 0.0, math.inf, writable=False),
+    ]
+
+
+#: Pairs of parameters that must stay ordered (low < high) whatever PARAM_SET asks.
+ORDERED_PAIRS: Final = (("AIRSPEED_MIN", "AIRSPEED_MAX"),)
+
+
+class ParamTable:
+    """Named parameters served over MAVLink; ``handle(msg, reply)`` answers the parameter messages (returns
+    whether it was one) by calling ``reply`` with PARAM_VALUE messages."""
+
+    def __init__(self, params: Sequence[Param]) -> None:
+        self._params = list(params)
+        self._index = {p.name: i for i, p in enumerate(self._params)}
+
+    def __getitem__(self, name: str) -> float:
+        return self._params[self._index[name]].value
+
+    def values(self) -> dict[str, float]:
+        return {p.name: p.value for p in self._params}
+
+    def _value_msg(self, index: int) -> MAVMessage:
+        p = self._params[index]
+        return mavlink.MAVLink_param_value_message(p.name.encode("ascii"), p.value, p.param_type, len(self._params),
+                                                   index)
+
+    def handle(self, msg: MAVMessage, reply: Callable[[MAVMessage], None]) -> bool:
+        kind = msg.get_type()
+        if kind == "PARAM_REQUEST_LIST":
+            for index in range(len(self._params)):
+                reply(self._value_msg(index))
+        elif kind == "PARAM_REQUEST_READ":
+            if msg.param_index == -1:
+                found = self._index.get(msg.param_id)
+            else:
+                found = int(msg.param_index) if 0 <= msg.param_index < len(self._params) else None
+            if found is not None:  # unknown parameters get no answer, as ArduPilot does
+                reply(self._value_msg(found))
+        elif kind == "PARAM_SET":
+            found = self._index.get(msg.param_id)
+            if found is not None:
+                self._set(found, float(msg.param_value))
+                # Both outcomes are answered with the value now in force, as ArduPilot does.
+                reply(self._value_msg(found))
+        else:
+            return False
+        return True
+
+    def _set(self, index: int, value: float) -> None:
+        p = self._params[index]
+        if p.param_type != REAL32 and math.isfinite(value):
+            value = float(round(value))
+        ok = p.writable and math.isfinite(value) and p.low <= value <= p.high
+        for low_name, high_name in ORDERED_PAIRS:
+            if ok and p.name in (low_name, high_name):
+                low = value if p.name == low_name else self[low_name]
+                high = value if p.name == high_name else self[high_name]
+                ok = low < high
+        if ok:
+            p.value = value
+        else:
+            log.info("refused PARAM_SET %s = %r", p.name, value)

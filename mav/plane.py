@@ -1,0 +1,385 @@
+"""What ArduPlane means on the wire, written once for every side: the vehicle endpoint (``mav.endpoint``), the
+planner's link (``mav.link``) and the ground-station bridge and replay (``mav.station``, ``app.gcs``).
+
+- Modes: ``PlaneMode`` (HEARTBEAT.custom_mode numbers and the names ArduPlane and ground stations use),
+  ``base_mode_for`` (HEARTBEAT.base_mode as ArduPlane sets it), ``vehicle_heartbeat`` / ``gcs_heartbeat``, and
+  ``requested_mode`` (the mode a SET_MODE or MAV_CMD_DO_SET_MODE asks for).
+- Telemetry: ``telemetry_message`` encodes one stream (SYS_STATUS, GPS_RAW_INT, GLOBAL_POSITION_INT, ATTITUDE,
+  VFR_HUD) from a ``core.state.Telemetry`` with every field clamped to its wire range; ``StateDecoder`` assembles
+  ``Telemetry`` from a vehicle's GLOBAL_POSITION_INT, VFR_HUD, ATTITUDE and HEARTBEAT.
+- Setpoints: ``setpoint_commands`` are the three GUIDED commands (MAV_CMD_GUIDED_CHANGE_SPEED / _ALTITUDE /
+  _HEADING as COMMAND_INT) that fly a ``core.state.Setpoint``; ``Command`` brings a received COMMAND_LONG or
+  COMMAND_INT to one shape.
+
+Units: SI and the runway frame inside (``core``); degE7, mm, cm/s, centidegrees and degrees true only here.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from enum import IntEnum
+from typing import Any, Final
+
+import numpy as np
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from core import airfield
+from core.angles import wrap_bearing, wrap_pi
+from core.errors import ConfigError
+from core.state import AircraftState, Setpoint, Telemetry
+from mav.messages import MAVMessage, clamp_int, finite
+
+
+class PlaneMode(IntEnum):
+    """ArduPlane's flight modes (HEARTBEAT.custom_mode), named as ArduPlane and ground stations spell them."""
+
+    MANUAL = 0
+    CIRCLE = 1
+    STABILIZE = 2
+    TRAINING = 3
+    ACRO = 4
+    FBWA = 5
+    FBWB = 6
+    CRUISE = 7
+    AUTOTUNE = 8
+    AUTO = 10
+    RTL = 11
+    LOITER = 12
+    TAKEOFF = 13
+    AVOID_ADSB = 14
+    GUIDED = 15
+    INITIALISING = 16
+    QSTABILIZE = 17
+    QHOVER = 18
+    QLOITER = 19
+    QLAND = 20
+    QRTL = 21
+    QAUTOTUNE = 22
+    QACRO = 23
+    THERMAL = 24
+    LOITERALTQLAND = 25
+    AUTOLAND = 26
+
+
+def mode_name(custom_mode: int) -> str:
+    """ArduPlane mode name of a HEARTBEAT custom_mode ("MODE_<n>" for numbers ArduPlane does not define)."""
+    try:
+        return PlaneMode(int(custom_mode)).name
+    except ValueError:
+        return f"MODE_{int(custom_mode)}"
+
+
+def mode_number(name: str) -> int:
+    """ArduPlane mode number of ``name`` (case-insensitive; "MODE_<n>" gives n); ConfigError naming the valid
+    modes otherwise."""
+    text = str(name).strip().upper()
+    if text in PlaneMode.__members__:
+        return int(PlaneMode[text])
+    if text.startswith("MODE_") and text[5:].isdigit():
+        return int(text[5:])
+    raise ConfigError(f"unknown ArduPlane mode {name!r}; known modes: {', '.join(PlaneMode.__members__)}")
+
+
+#: Modes in which ArduPlane reports the GUIDED flag (it navigates by itself).
+_GUIDED_LIKE: Final = frozenset({PlaneMode.AUTO, PlaneMode.RTL, PlaneMode.LOITER, PlaneMode.TAKEOFF,
+                                 PlaneMode.GUIDED, PlaneMode.CIRCLE, PlaneMode.AVOID_ADSB, PlaneMode.QRTL})
+_MANUAL_LIKE: Final = frozenset({PlaneMode.MANUAL, PlaneMode.TRAINING, PlaneMode.ACRO})
+
+
+def base_mode_for(mode: int, armed: bool) -> int:
+    """HEARTBEAT.base_mode as ArduPlane sets it (no stick mixing): custom-mode flag, mode bits, armed bit."""
+    bits = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+    if mode in _MANUAL_LIKE:
+        bits |= mavlink.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
+    elif mode in _GUIDED_LIKE:
+        bits |= mavlink.MAV_MODE_FLAG_GUIDED_ENABLED | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED
+    else:
+        bits |= mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED
+    if armed:
+        bits |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+    return bits
+
+
+def vehicle_heartbeat(mode: int, armed: bool) -> MAVMessage:
+    """An ArduPlane's HEARTBEAT: fixed wing, ArduPilot, the mode as custom_mode, active."""
+    return mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_FIXED_WING, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                                             base_mode_for(mode, armed), int(mode), mavlink.MAV_STATE_ACTIVE, 3)
+
+
+def gcs_heartbeat() -> MAVMessage:
+    """A ground station's (or companion's) HEARTBEAT: MAV_TYPE_GCS, no autopilot."""
+    return mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
+                                             mavlink.MAV_STATE_ACTIVE, 3)
+
+
+def is_vehicle_heartbeat(msg: MAVMessage) -> bool:
+    """A HEARTBEAT from an autopilot (not from a ground station, an onboard computer or another GCS-like peer)."""
+    return bool(msg.get_type() == "HEARTBEAT" and msg.type != mavlink.MAV_TYPE_GCS
+                and msg.autopilot != mavlink.MAV_AUTOPILOT_INVALID)
+
+
+def requested_mode(msg: MAVMessage, system_id: int) -> tuple[float, float] | None:
+    """(base_mode, custom_mode) that a SET_MODE, or a COMMAND_LONG / COMMAND_INT MAV_CMD_DO_SET_MODE (p1, p2),
+    addressed to ``system_id`` (or to all, for commands) asks for; None for any other message. The values are
+    as received (not validated): see ``custom_mode_of``."""
+    kind = msg.get_type()
+    if kind == "SET_MODE":
+        return (float(msg.base_mode), float(msg.custom_mode)) if msg.target_system == system_id else None
+    if kind in ("COMMAND_LONG", "COMMAND_INT") and msg.command == mavlink.MAV_CMD_DO_SET_MODE:
+        return (float(msg.param1), float(msg.param2)) if msg.target_system in (0, system_id) else None
+    return None
+
+
+def custom_mode_of(base_mode: float, custom_mode: float) -> int | None:
+    """The ArduPlane mode number of a mode request, or None when it is not a valid custom-mode request (non-finite
+    values, base_mode outside 0..255 or without MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, a fractional mode)."""
+    if not finite(base_mode, custom_mode) or not 0 <= base_mode <= 255 or custom_mode != int(custom_mode):
+        return None
+    if not int(base_mode) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+        return None
+    return int(custom_mode)
+
+
+# --- telemetry -----------------------------------------------------------------------------------------------
+
+#: The telemetry an ArduPlane streams and that ``telemetry_message`` encodes, by name and message id.
+STREAM_IDS: Final = {
+    "SYS_STATUS": mavlink.MAVLINK_MSG_ID_SYS_STATUS,
+    "GPS_RAW_INT": mavlink.MAVLINK_MSG_ID_GPS_RAW_INT,
+    "GLOBAL_POSITION_INT": mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+    "ATTITUDE": mavlink.MAVLINK_MSG_ID_ATTITUDE,
+    "VFR_HUD": mavlink.MAVLINK_MSG_ID_VFR_HUD,
+}
+STREAM_BY_ID: Final = {v: k for k, v in STREAM_IDS.items()}
+#: REQUEST_DATA_STREAM groups, as ArduPilot assigns these messages to them.
+DATA_STREAMS: Final = {
+    mavlink.MAV_DATA_STREAM_ALL: tuple(STREAM_IDS),
+    mavlink.MAV_DATA_STREAM_EXTENDED_STATUS: ("SYS_STATUS", "GPS_RAW_INT"),
+    mavlink.MAV_DATA_STREAM_POSITION: ("GLOBAL_POSITION_INT",),
+    mavlink.MAV_DATA_STREAM_EXTRA1: ("ATTITUDE",),
+    mavlink.MAV_DATA_STREAM_EXTRA2: ("VFR_HUD",),
+}
+#: The telemetry a ``Telemetry`` sample is assembled from (``mav.link.Link.request_streams`` sets their rates).
+STATE_MESSAGES: Final = ("GLOBAL_POSITION_INT", "ATTITUDE", "VFR_HUD")
+SENSORS: Final = (
+    mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO
+    | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+    | mavlink.MAV_SYS_STATUS_SENSOR_3D_MAG
+    | mavlink.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+    | mavlink.MAV_SYS_STATUS_SENSOR_DIFFERENTIAL_PRESSURE
+    | mavlink.MAV_SYS_STATUS_SENSOR_GPS
+    | mavlink.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
+    | mavlink.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
+    | mavlink.MAV_SYS_STATUS_SENSOR_YAW_POSITION
+    | mavlink.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL
+    | mavlink.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
+    | mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+)
+CAPABILITIES: Final = (
+    mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+    | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+    | mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+)
+#: Reported as AUTOPILOT_VERSION.flight_sw_version: 4.5.0, official (ArduPilot's encoding).
+FLIGHT_SW_VERSION: Final = (4 << 24) | (5 << 16) | (0 << 8) | mavlink.FIRMWARE_VERSION_TYPE_OFFICIAL
+#: SET_MODE is acknowledged with its message id as the command, as ArduPilot does.
+SET_MODE_ACK_COMMAND: Final = mavlink.MAVLINK_MSG_ID_SET_MODE
+#: GPS_RAW_INT accuracy fields (cm): horizontal and vertical dilution as a small aircraft's GPS reports them.
+GPS_EPH_CM: Final = 100
+GPS_EPV_CM: Final = 150
+GPS_SATELLITES: Final = 12
+_INT32: Final = (-(2**31), 2**31 - 1)
+_INT16: Final = (-32768, 32767)
+_UNKNOWN_HDG: Final = 65535  # GLOBAL_POSITION_INT.hdg when the heading is not known
+_MIN_GROUNDSPEED_FOR_COURSE_M_S: Final = 0.5
+
+
+def deg_e7(deg: float, limit_deg: float = 180.0) -> int:
+    """Degrees as MAVLink's degE7 integer, clamped to +-``limit_deg``."""
+    return clamp_int(deg * 1e7, -int(limit_deg * 1e7), int(limit_deg * 1e7))
+
+
+def time_boot_ms(time_s: float) -> int:
+    """A vehicle clock (s) as MAVLink's time_boot_ms (uint32)."""
+    return clamp_int(time_s * 1000.0, 0, 0xFFFFFFFF)
+
+
+def telemetry_message(name: str, telemetry: Telemetry, previous: AircraftState | None = None) -> MAVMessage:
+    """One telemetry message (``STREAM_IDS``) of ``telemetry``; ATTITUDE's rates come from ``previous`` (the state
+    one tick earlier; zero without it). Every field is clamped into its wire range, so no value can fail to pack."""
+    s = telemetry.state
+    if name == "SYS_STATUS":
+        # No fence is present, yet ArduPilot reports its health bit set (unbreached); ground stations read a
+        # cleared bit as a breach.
+        health = SENSORS | mavlink.MAV_SYS_STATUS_GEOFENCE
+        return mavlink.MAVLink_sys_status_message(SENSORS, SENSORS, health, 200, 12600, -1, -1, 0, 0, 0, 0, 0, 0)
+    heading = s.heading_deg if math.isfinite(s.heading_rad) else 0.0
+    if name == "ATTITUDE":
+        yaw = math.radians(heading if heading < 180.0 else heading - 360.0)
+        rates = (0.0, 0.0, 0.0)
+        if previous is not None and s.time_s > previous.time_s:
+            dt = s.time_s - previous.time_s
+            # Euler-angle rates; the yaw rate is clockwise-positive, the heading counter-clockwise.
+            rates = ((s.roll_rad - previous.roll_rad) / dt, (s.pitch_rad - previous.pitch_rad) / dt,
+                     -wrap_pi(s.heading_rad - previous.heading_rad) / dt)
+        return mavlink.MAVLink_attitude_message(time_boot_ms(s.time_s), s.roll_rad, s.pitch_rad, yaw, *rates)
+    if name == "VFR_HUD":
+        return mavlink.MAVLink_vfr_hud_message(s.airspeed_m_s, s.groundspeed_m_s, clamp_int(heading, 0, 360) % 360,
+                                               clamp_int(s.throttle * 100.0, 0, 100), s.alt_m_msl, s.vs_m_s)
+    lat_e7, lon_e7 = deg_e7(telemetry.lat_deg, 90.0), deg_e7(telemetry.lon_deg)
+    alt_mm = clamp_int(s.alt_m_msl * 1000.0, *_INT32)
+    course = s.course_deg if math.isfinite(s.course_rad) else heading
+    if name == "GPS_RAW_INT":
+        return mavlink.MAVLink_gps_raw_int_message(
+            clamp_int(s.time_s * 1e6, 0, 2**64 - 1), mavlink.GPS_FIX_TYPE_3D_FIX, lat_e7, lon_e7, alt_mm, GPS_EPH_CM,
+            GPS_EPV_CM, clamp_int(s.groundspeed_m_s * 100.0, 0, 65534), clamp_int(course * 100.0, 0, 36000) % 36000,
+            GPS_SATELLITES)
+    if name == "GLOBAL_POSITION_INT":
+        c = math.radians(course)
+        return mavlink.MAVLink_global_position_int_message(
+            time_boot_ms(s.time_s), lat_e7, lon_e7, alt_mm, clamp_int(s.agl_m * 1000.0, *_INT32),
+            clamp_int(s.groundspeed_m_s * math.cos(c) * 100.0, *_INT16),
+            clamp_int(s.groundspeed_m_s * math.sin(c) * 100.0, *_INT16),
+            clamp_int(-s.vs_m_s * 100.0, *_INT16), clamp_int(heading * 100.0, 0, 36000) % 36000)
+    raise ValueError(f"not a streamed message: {name!r}")
+
+
+def home_position(lat_deg: float, lon_deg: float, alt_m_msl: float, time_s: float = 0.0) -> MAVMessage:
+    """HOME_POSITION at (lat, lon, alt MSL), no approach vector; ``time_s`` the vehicle's clock."""
+    return mavlink.MAVLink_home_position_message(
+        deg_e7(lat_deg, 90.0), deg_e7(lon_deg), clamp_int(alt_m_msl * 1000.0, *_INT32), 0.0, 0.0, 0.0,
+        [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, clamp_int(time_s * 1e6, 0, 2**64 - 1))
+
+
+def autopilot_version() -> MAVMessage:
+    """AUTOPILOT_VERSION: ArduPlane 4.5.0 with MAVLink 2, COMMAND_INT and MISSION_INT."""
+    zeros8 = [0] * 8
+    return mavlink.MAVLink_autopilot_version_message(CAPABILITIES, FLIGHT_SW_VERSION, 0, 0, 0, zeros8, zeros8, zeros8,
+                                                     0, 0, 0, [0] * 18)
+
+
+class StateDecoder:
+    """Assembles ``Telemetry`` from ONE vehicle's messages (no socket, not thread-safe).
+
+    ``feed(msg)`` keeps the latest HEARTBEAT, VFR_HUD and ATTITUDE and returns a sample for every
+    GLOBAL_POSITION_INT once all three have been seen (earlier position samples return None, so every sample
+    is complete); any other message returns None. The course is that of the NED velocity (the heading below
+    0.5 m/s of groundspeed).
+    """
+
+    def __init__(self) -> None:
+        self._heartbeat: Any = None
+        self._hud: Any = None
+        self._attitude: Any = None
+
+    def feed(self, msg: MAVMessage) -> Telemetry | None:
+        kind = msg.get_type()
+        if kind == "HEARTBEAT":
+            self._heartbeat = msg
+        elif kind == "VFR_HUD":
+            self._hud = msg
+        elif kind == "ATTITUDE":
+            self._attitude = msg
+        elif kind == "GLOBAL_POSITION_INT":
+            if self._heartbeat is None or self._hud is None or self._attitude is None:
+                return None
+            return self._assemble(msg)
+        return None
+
+    def _assemble(self, pos: Any) -> Telemetry:
+        hb, hud, att = self._heartbeat, self._hud, self._attitude
+        lat, lon, alt = pos.lat * 1e-7, pos.lon * 1e-7, pos.alt * 1e-3
+        x, y, _ = airfield.geodetic_to_runway(lat, lon, alt)
+        vn, ve = pos.vx * 0.01, pos.vy * 0.01  # m/s north, east
+        heading = wrap_bearing(pos.hdg * 0.01 if pos.hdg != _UNKNOWN_HDG else float(hud.heading))
+        groundspeed = math.hypot(vn, ve)
+        course = (wrap_bearing(math.degrees(math.atan2(ve, vn)))
+                  if groundspeed >= _MIN_GROUNDSPEED_FOR_COURSE_M_S else heading)
+        state = AircraftState(
+            time_s=pos.time_boot_ms * 1e-3, x_m=float(x), y_m=float(y), alt_m_msl=alt,
+            course_rad=float(airfield.bearing_deg_to_course(course)),
+            heading_rad=float(airfield.bearing_deg_to_course(heading)),
+            airspeed_m_s=float(hud.airspeed), groundspeed_m_s=groundspeed, vs_m_s=-pos.vz * 0.01,
+            roll_rad=float(att.roll), pitch_rad=float(att.pitch), throttle=float(hud.throttle) / 100.0)
+        return Telemetry(state, lat, lon, mode_name(hb.custom_mode),
+                         bool(hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED))
+
+
+# --- commands ------------------------------------------------------------------------------------------------
+
+#: The GUIDED commands of one setpoint, in the order ``setpoint_commands`` returns them.
+SETPOINT_COMMANDS: Final = (mavlink.MAV_CMD_GUIDED_CHANGE_SPEED, mavlink.MAV_CMD_GUIDED_CHANGE_ALTITUDE,
+                            mavlink.MAV_CMD_GUIDED_CHANGE_HEADING)
+
+
+def setpoint_commands(target: tuple[int, int], sp: Setpoint) -> list[MAVMessage]:
+    """The COMMAND_INTs that fly ``sp`` in GUIDED: MAV_CMD_GUIDED_CHANGE_SPEED (p1 airspeed, p2 m/s),
+    _ALTITUDE (frame MAV_FRAME_GLOBAL: MSL, p3 climb rate m/s, z target m) and _HEADING (p1 heading, p2 degrees
+    true in [0, 360), p3 maximum centripetal acceleration m/s^2), addressed to ``target`` (system, component)."""
+    heading = wrap_bearing(sp.heading_deg)
+    if float(np.float32(heading)) >= 360.0:  # 359.99999... rounds to 360 in the float32 field
+        heading = 0.0
+    ts, tc = target
+    frame = mavlink.MAV_FRAME_GLOBAL
+    speed, altitude, turn = SETPOINT_COMMANDS
+    return [
+        mavlink.MAVLink_command_int_message(ts, tc, frame, speed, 0, 0, float(mavlink.SPEED_TYPE_AIRSPEED),
+                                            float(sp.airspeed_m_s), 0.0, 0.0, 0, 0, 0.0),
+        mavlink.MAVLink_command_int_message(ts, tc, frame, altitude, 0, 0, 0.0, 0.0, float(sp.climb_rate_m_s), 0.0,
+                                            0, 0, float(sp.alt_m_msl)),
+        mavlink.MAVLink_command_int_message(ts, tc, frame, turn, 0, 0, float(mavlink.HEADING_TYPE_HEADING), heading,
+                                            float(sp.max_centripetal_m_s2), 0.0, 0, 0, 0.0),
+    ]
+
+
+def command_long(target: tuple[int, int], command: int, *params: float) -> MAVMessage:
+    """A COMMAND_LONG of ``command`` with up to seven parameters (the rest 0) to ``target``."""
+    p = [float(v) for v in params] + [0.0] * (7 - len(params))
+    return mavlink.MAVLink_command_long_message(target[0], target[1], command, 0, *p)
+
+
+def set_mode_command(target: tuple[int, int], mode: int) -> MAVMessage:
+    """MAV_CMD_DO_SET_MODE to ArduPlane mode ``mode`` (custom-mode flag in p1, the mode number in p2)."""
+    return command_long(target, mavlink.MAV_CMD_DO_SET_MODE, float(mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED),
+                        float(mode))
+
+
+def message_interval_command(target: tuple[int, int], name: str, rate_hz: float) -> MAVMessage:
+    """MAV_CMD_SET_MESSAGE_INTERVAL for stream ``name`` (``STREAM_IDS``) at ``rate_hz``."""
+    return command_long(target, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, float(STREAM_IDS[name]),
+                        float(round(1e6 / rate_hz)))
+
+
+@dataclass(frozen=True)
+class Command:
+    """A received COMMAND_LONG or COMMAND_INT brought to one shape: ``params`` p1..p7, where a COMMAND_INT's x, y
+    are p5, p6 and its z p7; ``frame`` is MAV_FRAME_GLOBAL for a COMMAND_LONG."""
+
+    command: int
+    frame: int
+    params: tuple[float, float, float, float, float, float, float]
+
+    @classmethod
+    def of(cls, msg: MAVMessage) -> Command:
+        if msg.get_type() == "COMMAND_INT":
+            return cls(msg.command, msg.frame, (msg.param1, msg.param2, msg.param3, msg.param4, float(msg.x),
+                                                float(msg.y), msg.z))
+        return cls(msg.command, mavlink.MAV_FRAME_GLOBAL, (msg.param1, msg.param2, msg.param3, msg.param4,
+                                                           msg.param5, msg.param6, msg.param7))
+
+    @property
+    def p1(self) -> float:
+        return self.params[0]
+
+    @property
+    def p2(self) -> float:
+        return self.params[1]
+
+    @property
+    def p3(self) -> float:
+        return self.params[2]
+
+    @property
+    def p7(self) -> float:
+        return self.params[6]
