@@ -298,6 +298,20 @@ def _anticipation(wps: Array, speeds: Array, bank: float, wind_m_s: float) -> Ar
     return out
 
 
+def _leg_frame(wps: Array, rows: IntArray, leg: IntArray, state: Array) -> tuple[Array, Array, Array, Array,
+                                                                                 Array, Array]:
+    """Each flight's current leg from waypoint leg - 1 to waypoint leg: its start and end points (B, 2), length (B,)
+    m, unit direction (B, 2), and the aircraft's along-track and cross-track (left positive) distances (B,) m."""
+    a_pt, b_pt = wps[rows, leg - 1], wps[rows, leg]
+    seg = b_pt - a_pt
+    seg_len = np.maximum(np.hypot(seg[:, 0], seg[:, 1]), 1e-6)
+    u = seg / seg_len[:, None]
+    rel = state[:, :2] - a_pt
+    along = rel[:, 0] * u[:, 0] + rel[:, 1] * u[:, 1]
+    cross = u[:, 0] * rel[:, 1] - u[:, 1] * rel[:, 0]
+    return a_pt, b_pt, seg_len, u, along, cross
+
+
 def _fly(plans: Sequence[_Plan], winds: Array, max_s: int) -> tuple[Array, IntArray]:
     """Fly every plan at once: positions (B, max_s, 3) m sampled at 1 Hz from the start state, and lengths (B,).
 
@@ -343,12 +357,7 @@ def _fly(plans: Sequence[_Plan], winds: Array, max_s: int) -> tuple[Array, IntAr
         out[:, t] = state[:, :3]
         # termination, judged on the recorded sample
         r = np.hypot(state[:, X] - cx, state[:, Y] - cy)
-        a_pt, b_pt = wps[rows, leg - 1], wps[rows, leg]
-        seg = b_pt - a_pt
-        seg_len = np.maximum(np.hypot(seg[:, 0], seg[:, 1]), 1e-6)
-        u = seg / seg_len[:, None]
-        rel = state[:, :2] - a_pt
-        along = rel[:, 0] * u[:, 0] + rel[:, 1] * u[:, 1]
+        _, _, seg_len, _, along, _ = _leg_frame(wps, rows, leg, state)
         done = np.where(is_dep, r >= end_radius, (leg >= n_wp - 1) & (along >= seg_len))
         finished = active & done
         length[finished] = t + 1
@@ -357,13 +366,7 @@ def _fly(plans: Sequence[_Plan], winds: Array, max_s: int) -> tuple[Array, IntAr
             break
         wind = winds[:, t]
         for _ in range(sub):
-            a_pt, b_pt = wps[rows, leg - 1], wps[rows, leg]
-            seg = b_pt - a_pt
-            seg_len = np.maximum(np.hypot(seg[:, 0], seg[:, 1]), 1e-6)
-            u = seg / seg_len[:, None]
-            rel = state[:, :2] - a_pt
-            along = rel[:, 0] * u[:, 0] + rel[:, 1] * u[:, 1]
-            cross = u[:, 0] * rel[:, 1] - u[:, 1] * rel[:, 0]
+            a_pt, b_pt, seg_len, u, along, cross = _leg_frame(wps, rows, leg, state)
             # leg switching: fly-by anticipation, or the departure's turn once high enough
             agl = state[:, Z] - _FIELD
             trig = turn_agl[rows, leg]
@@ -375,13 +378,7 @@ def _fly(plans: Sequence[_Plan], winds: Array, max_s: int) -> tuple[Array, IntAr
                 wps[hit, leg[hit]] = state[hit, :2]
                 alts[hit, leg[hit]] = state[hit, Z]
                 leg = np.where(switch, np.minimum(leg + 1, n_wp - 1), leg)
-                a_pt, b_pt = wps[rows, leg - 1], wps[rows, leg]
-                seg = b_pt - a_pt
-                seg_len = np.maximum(np.hypot(seg[:, 0], seg[:, 1]), 1e-6)
-                u = seg / seg_len[:, None]
-                rel = state[:, :2] - a_pt
-                along = rel[:, 0] * u[:, 0] + rel[:, 1] * u[:, 1]
-                cross = u[:, 0] * rel[:, 1] - u[:, 1] * rel[:, 0]
+                a_pt, b_pt, seg_len, u, along, cross = _leg_frame(wps, rows, leg, state)
             # L1 lateral guidance on the ground track
             v2d = horizontal_speed(state[:, V], state[:, VS])
             vg = np.stack([v2d * np.cos(state[:, CHI]) + wind[:, 0], v2d * np.sin(state[:, CHI]) + wind[:, 1]], 1)
