@@ -23,15 +23,20 @@ STOP_TIMEOUT_S = 5.0
 
 class SimulatorProcess:
     """``python -m sim --model MODEL --listen tcp:127.0.0.1:0 ...`` as a child process; ``url`` is the bound
-    address it reports. A context manager: leaving it stops the process (SIGTERM, then SIGKILL)."""
+    address it reports. ``wind`` is passed as ``--wind`` (calm, random or SPEED_KT@DIR_DEG[Ggust]; None leaves
+    the simulator's default, calm); the simulator draws it from ``seed``. A context manager: leaving it stops the
+    process (SIGTERM, then SIGKILL)."""
 
     def __init__(self, model: str, start: str, speedup: float = 1.0, seed: int | None = None,
-                 extra_args: Sequence[str] = (), start_timeout_s: float = START_TIMEOUT_S) -> None:
+                 extra_args: Sequence[str] = (), start_timeout_s: float = START_TIMEOUT_S,
+                 wind: str | None = None) -> None:
         self.model = model
         cmd = [sys.executable, "-m", "sim", "--model", model, "--listen", "tcp:127.0.0.1:0", "--start", start,
                "--speedup", repr(float(speedup))]
         if seed is not None:
             cmd += ["--seed", str(seed)]
+        if wind is not None:
+            cmd += ["--wind", str(wind)]
         cmd += list(extra_args)
         self.cmd = cmd
         self.start_timeout_s = start_timeout_s

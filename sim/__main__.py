@@ -1,10 +1,19 @@
 """``python -m sim``: run one simulated aircraft as an ArduPlane-like MAVLink vehicle.
 
     python -m sim --model {kinematic,jsbsim} --listen URL [--start NAME] [--speedup K] [--seed N]
+                  [--wind calm|random|SPEED_KT@DIR_DEG[Ggust]]
 
-Prints ``listening URL`` on stdout (one line per listen URL, flushed) once it is serving, so a parent that
-asked for port 0 can read the port. Exit status: 0 after SIGTERM / SIGINT, 1 when the simulation fails or a
-port cannot be bound, 2 for bad arguments (one plain sentence on stderr, never a traceback).
+``--wind`` (default calm; ``core.wind.WindSpec``) is drawn once from ``--seed`` (``WindSpec.draw``): a mean wind
+and its gusts. The kinematic model flies it with its Gauss-Markov gusts and the autopilot tracking error
+``sim.kinematic_backend.DEFAULT_TRACKING_ERROR``; JSBSim flies the mean wind with its gusts as JSBSim's own
+turbulence. ``--seed`` seeds the wind draw and all of these disturbances (without it the wind draw is that of
+seed 0 and the disturbances differ from run to run). The backends are made by ``sim.inprocess.make_backend``,
+the same as in-process evaluation flies.
+
+Prints the wind drawn on stderr (one line, ``wind ...``) and then ``listening URL`` on stdout (one line per
+listen URL, flushed) once it is serving, so a parent that asked for port 0 can read the port. Exit status: 0
+after SIGTERM / SIGINT, 1 when the simulation fails or a port cannot be bound, 2 for bad arguments, ``--wind``
+included (one plain sentence on stderr, never a traceback).
 """
 
 from __future__ import annotations
@@ -20,7 +29,7 @@ from typing import NoReturn
 
 from core import airfield
 from core.errors import ConfigError, ProjectError
-from sim.backend import AircraftBackend
+from core.wind import WindSpec
 
 MODELS = ("kinematic", "jsbsim")
 
@@ -46,6 +55,16 @@ def _speedup(text: str) -> float:
     return value
 
 
+def _seed(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a whole number, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be a non-negative whole number, got {text!r}")
+    return value
+
+
 def _parser() -> _Parser:
     p = _Parser(prog="python -m sim", description="Serve a simulated aircraft over MAVLink as an ArduPlane.")
     p.add_argument("--model", required=True, choices=MODELS, help="aircraft model")
@@ -61,25 +80,19 @@ def _parser() -> _Parser:
         help=f"start name ({', '.join(airfield.START_NAMES)}; default {airfield.DEFAULT_SCENARIO.start})",
     )
     p.add_argument("--speedup", type=_speedup, default=1.0, help="simulation seconds per wall second")
-    p.add_argument("--seed", type=int, default=None, help="seed of the kinematic model's gusts")
+    p.add_argument("--seed", type=_seed, default=None,
+                   help="seed of the wind draw, the gusts / turbulence and the tracking error")
+    p.add_argument("--wind", default="calm", metavar="SPEC",
+                   help="calm, random or SPEED_KT@DIR_DEG[Ggust] (e.g. 12@250G18; default calm)")
     p.add_argument("-v", "--verbose", action="store_true", help="log what the vehicle does (stderr)")
     return p
-
-
-def _backend(model: str, seed: int | None) -> AircraftBackend:
-    if model == "kinematic":
-        from sim.kinematic_backend import KinematicBackend
-
-        return KinematicBackend(seed=seed)
-    from sim.jsbsim_backend import JSBSimBackend  # deterministic: it takes no seed
-
-    return JSBSimBackend()
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     try:
         args = _parser().parse_args(argv)
-    except _UsageError as exc:
+        wind = WindSpec.parse(args.wind).draw(args.seed)
+    except (_UsageError, ValueError) as exc:  # ConfigError is a ValueError
         print(f"python -m sim: {exc}.", file=sys.stderr)
         return 2
     logging.basicConfig(
@@ -87,11 +100,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         stream=sys.stderr,
         format="%(asctime)s %(name)s %(levelname)s %(message)s",
     )
+    from sim.inprocess import make_backend
     from sim.vehicle import DEFAULT_LISTEN, Vehicle, initial_conditions
 
     try:
         initial, setpoint = initial_conditions(airfield.start_state(args.start))
-        backend = _backend(args.model, args.seed)
+        backend = make_backend(args.model, wind, args.seed)
         vehicle = Vehicle(backend, initial, setpoint, listen=args.listen or [DEFAULT_LISTEN], speedup=args.speedup)
     except (ConfigError, ValueError) as exc:
         print(f"python -m sim: {exc}.", file=sys.stderr)
@@ -105,6 +119,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
+    seeded = "unseeded" if args.seed is None else f"seed {args.seed}"
+    print(f"python -m sim: wind {wind} (--wind {args.wind}, {seeded})", file=sys.stderr, flush=True)
     try:
         urls = vehicle.open()
     except OSError as exc:

@@ -13,7 +13,8 @@ c172x has no airspeed or vertical-speed hold, so the project's autopilot is writ
 - airspeed -> throttle: PI with a vertical-speed feed-forward;
 - vertical speed -> pitch -> elevator: a PI on the vertical-speed error adds to the flight-path angle plus the
   angle of attack, limited in pitch and in angle of attack (stall protection); a PI with pitch-rate damping
-  then drives the elevator, through an inverse of the c172x elevator actuator's hysteresis;
+  then drives the elevator, through an inverse of the c172x elevator actuator's hysteresis; below 65 kt the
+  commanded vertical speed gives way to airspeed (underspeed protection; calm flights never get that slow);
 - bank -> aileron: PI with roll-rate damping and a roll-rate feed-forward; rudder: PI on the sideslip (turn
   coordination), a yaw damper and an aileron-rudder interconnect;
 - flaps 10 deg during descents at low airspeed, where c172x cannot hold -500 ft/min clean even at idle.
@@ -25,6 +26,24 @@ from psi, true airspeed, climb rate, roll, pitch, throttle position.
 
 Wind: a constant vector in the runway frame (m/s, the direction the air moves towards), like
 ``sim.kinematic_backend.KinematicBackend``; the aircraft starts with that airspeed relative to the air.
+
+Turbulence (``gust_std_m_s`` > 0; off by default): JSBSim's own MIL-F-8785C Dryden model, ``atmosphere/turb-type``
+3 (Milspec: the MIL-STD-1797A discretisation in Yeager, NASA CR-1998-206937), which disturbs all three velocity
+components and the body rates. Its intensity comes from two settings (JSBSim's ``FGWinds::Turbulence``): below
+1000 ft it is 0.1 x ``windspeed_at_20ft_AGL-fps`` per axis, above 2000 ft the severity's row of MIL-F-8785C
+Fig. 7 (an integer 1..7, 0 = off), linear in between; JSBSim evaluates these heights above SEA LEVEL, so at KBTP
+(field 1248 ft MSL) the field is in the blend and the pattern altitude (2248 ft MSL) above it.
+``milspec_turbulence`` maps a gust standard deviation sigma (m/s per horizontal axis) to them: the wind at 20 ft
+is 10 sigma (the intensity sigma near the field) and the severity is the row whose intensity at the pattern
+altitude is nearest sigma (on a log scale); the rows there are about 0.6, 1.1, 2.1, 3.0, 4.2, 5.8 and 7.1 m/s,
+so that is the resolution aloft, and the smallest turbulence JSBSim makes at altitude is about 0.6 m/s.
+The vertical component is as strong as the horizontal ones there (isotropic) and correlated over about 15 s:
+a climb at full throttle into such a downdraft is what the underspeed protection is for.
+The turbulence starts after the trim, from a seeded generator (``atmosphere/randomseed``, the winds' own; or
+``simulation/randomseed`` where JSBSim lacks it): the same seed flies the same trajectory, bit for bit, and
+each ``reset`` restarts it. While it is on, the heading loop closes on the velocity relative to the total wind
+(mean wind + turbulence), i.e. on the air-relative track the aircraft actually flies, so the gusts move the
+aircraft as they do in the kinematic model instead of being chased as course errors.
 """
 
 from __future__ import annotations
@@ -33,11 +52,14 @@ import logging
 import math
 import threading
 from dataclasses import dataclass
+from typing import Final
 
 import jsbsim
+import numpy as np
 
 from core.airfield import (
     FIELD_ELEVATION_FT,
+    PATTERN_ALTITUDE_FT_MSL,
     bearing_deg_to_course,
     course_to_bearing_deg,
     geodetic_to_runway,
@@ -69,6 +91,52 @@ _ELEVATOR_DEADBAND_RAD = 1e-4
 
 _FPS_TO_M_S = FT_TO_M
 
+#: JSBSim's turbulence model used for gusts (``atmosphere/turb-type``): 3 = Milspec (Dryden spectrum).
+TURBULENCE_TYPE_MILSPEC: Final = 3
+#: MIL-F-8785C Fig. 7 as JSBSim tabulates it (``FGWinds`` POE_Table): the turbulence intensity (ft/s) of the
+#: severities 1..7 at the two tabulated altitudes around the pattern altitude (ft, JSBSim reads them as MSL).
+_MILSPEC_SIGMA_FPS: Final = (
+    (1750.0, (2.2, 3.6, 6.9, 9.6, 13.0, 17.6, 21.5)),
+    (3750.0, (1.5, 3.3, 7.4, 10.6, 16.0, 23.0, 28.4)),
+)
+#: Stream of the turbulence seed: ``SeedSequence([seed, _TURBULENCE_STREAM])``.
+_TURBULENCE_STREAM = 2
+#: MIL-F-8785C low-altitude model: intensity = this x the wind speed at 20 ft.
+_MILSPEC_LOW_ALTITUDE_SIGMA_PER_WIND20 = 0.1
+
+
+@dataclass(frozen=True)
+class MilspecTurbulence:
+    """JSBSim Milspec turbulence settings for a gust standard deviation: ``severity`` (1..7),
+    ``windspeed_at_20ft_fps`` (ft/s), and ``sigma_m_s``, the intensity per axis (m/s) the severity gives at the
+    pattern altitude."""
+
+    severity: int
+    windspeed_at_20ft_fps: float
+    sigma_m_s: float
+
+
+def milspec_sigma_m_s(severity: int, altitude_ft_msl: float = PATTERN_ALTITUDE_FT_MSL) -> float:
+    """Turbulence intensity per axis (m/s) of a severity 1..7 at an altitude between 1750 and 3750 ft (clipped),
+    interpolated in JSBSim's table as JSBSim does."""
+    if not 1 <= severity <= len(_MILSPEC_SIGMA_FPS[0][1]):
+        raise ValueError(f"severity must be 1..{len(_MILSPEC_SIGMA_FPS[0][1])}, got {severity!r}")
+    (h0, row0), (h1, row1) = _MILSPEC_SIGMA_FPS
+    f = min(max((altitude_ft_msl - h0) / (h1 - h0), 0.0), 1.0)
+    return (row0[severity - 1] + f * (row1[severity - 1] - row0[severity - 1])) * _FPS_TO_M_S
+
+
+def milspec_turbulence(gust_std_m_s: float) -> MilspecTurbulence | None:
+    """The Milspec settings for gusts of ``gust_std_m_s`` per horizontal axis (None for 0: no turbulence)."""
+    if not (math.isfinite(gust_std_m_s) and gust_std_m_s >= 0):
+        raise ValueError(f"gust_std_m_s must be finite and non-negative, got {gust_std_m_s!r}")
+    if gust_std_m_s == 0.0:
+        return None
+    rows = range(1, len(_MILSPEC_SIGMA_FPS[0][1]) + 1)
+    severity = min(rows, key=lambda k: abs(math.log(milspec_sigma_m_s(k) / gust_std_m_s)))
+    wind20_fps = gust_std_m_s / _MILSPEC_LOW_ALTITUDE_SIGMA_PER_WIND20 / _FPS_TO_M_S
+    return MilspecTurbulence(severity, wind20_fps, milspec_sigma_m_s(severity))
+
 
 @dataclass(frozen=True)
 class JSBSimGains:
@@ -79,6 +147,10 @@ class JSBSimGains:
     beyond the commanded one, and a feed-forward of the commanded roll rate. Pitch: PI on the pitch error plus
     pitch-rate damping. Vertical speed: a PI correction (limited to +-``vs_correction_limit_rad``) on top of
     the flight-path angle and the modelled angle of attack; pitch limits and ``alpha_max_rad`` bound it.
+    Underspeed protection: below ``underspeed_floor_m_s`` the commanded vertical speed drops by
+    ``underspeed_vs_per_m_s`` per m/s of deficit (airspeed before vertical speed, e.g. when a climb meets a
+    sustained downdraft at full throttle); calm flights never reach the floor (their lowest airspeed is 67 kt in
+    the tests and 69 kt in ``benchmarks/jsbsim_fidelity.py``).
     Airspeed: PI (integrating only within ``speed_integral_zone_m_s``) with feed-forwards of the commanded
     vertical speed, airspeed change and acceleration. Rudder: PI on the sideslip, a yaw damper and an
     aileron-rudder interconnect. Flaps: 10 degrees (``flap_norm``) while the commanded vertical speed is below
@@ -98,6 +170,8 @@ class JSBSimGains:
     pitch_min_rad: float = math.radians(-10.0)
     pitch_max_rad: float = math.radians(14.0)
     alpha_max_rad: float = math.radians(11.0)
+    underspeed_floor_m_s: float = 65.0 * KT_TO_M_S
+    underspeed_vs_per_m_s: float = 4.0
     speed_kp_per_m_s: float = 0.2
     speed_ki_per_m: float = 0.02
     speed_integral_zone_m_s: float = 1.0
@@ -161,13 +235,17 @@ class JSBSimBackend:
     """JSBSim c172x flying a ``Setpoint`` with the project's autopilot.
 
     wind_m_s: constant wind (wx, wy) in the runway frame (m/s, direction the air moves towards);
-    limits: guidance limits shared with the kinematic backend; gains: inner-loop gains;
-    root_dir: JSBSim data directory (default: the wheel's own, ``jsbsim.get_default_root_dir()``).
+    gust_std_m_s: gusts (m/s per horizontal axis, 0 = off) flown as JSBSim's Milspec turbulence
+    (``milspec_turbulence``); seed: seed of the turbulence (each ``reset`` restarts the same sequence; None = a
+    fresh one at every ``reset``); limits: guidance limits shared with the kinematic backend; gains: inner-loop
+    gains; root_dir: JSBSim data directory (default: the wheel's own, ``jsbsim.get_default_root_dir()``).
     """
 
     def __init__(
         self,
         wind_m_s: tuple[float, float] = (0.0, 0.0),
+        gust_std_m_s: float = 0.0,
+        seed: int | None = None,
         limits: AutopilotLimits | None = None,
         gains: JSBSimGains | None = None,
         root_dir: str | None = None,
@@ -177,6 +255,10 @@ class JSBSimBackend:
             raise ValueError(f"wind_m_s must be two finite numbers, got {wind_m_s!r}")
         self._wind = (wx, wy)
         self._wind_ne = self._wind_north_east_m_s()
+        self.turbulence = milspec_turbulence(float(gust_std_m_s))
+        if seed is not None and (not isinstance(seed, int | np.integer) or seed < 0):
+            raise ValueError(f"seed must be a non-negative integer or None, got {seed!r}")
+        self._seed = None if seed is None else int(seed)
         self.limits = limits if limits is not None else AutopilotLimits()
         self.gains = gains if gains is not None else JSBSimGains()
         self._root_dir = root_dir if root_dir is not None else jsbsim.get_default_root_dir()
@@ -225,6 +307,7 @@ class JSBSimBackend:
         self._frames = 0
         self._time_goal = 0.0
         self._init_autopilot_state()
+        self._start_turbulence()
         self._state = self._make_state()
         return self._state
 
@@ -276,6 +359,15 @@ class JSBSimBackend:
         """Flap position (deg)."""
         return self._get(P.fcs_flap_pos_deg)
 
+    @property
+    def turbulence_ned_m_s(self) -> tuple[float, float, float]:
+        """JSBSim's turbulence velocity now (m/s toward north, east, down; zeros without turbulence)."""
+        return (
+            self._get(P.atmosphere_turb_north_fps) * _FPS_TO_M_S,
+            self._get(P.atmosphere_turb_east_fps) * _FPS_TO_M_S,
+            self._get(P.atmosphere_turb_down_fps) * _FPS_TO_M_S,
+        )
+
     # -- start-up ----------------------------------------------------------------------------------------------
 
     def _start(self, initial: AircraftState, gamma_deg: float, flap_norm: float) -> None:
@@ -320,6 +412,21 @@ class JSBSimBackend:
                 f"not ({wind_n:.3f}, {wind_e:.3f})"
             )
         self._set(P.simulation_do_simple_trim, 1)
+
+    def _start_turbulence(self) -> None:
+        """Turn the turbulence on (after the trim, which must not see it) and seed its generator."""
+        turbulence = self.turbulence
+        if turbulence is None:
+            return
+        self._set(P.atmosphere_turb_type_enum, TURBULENCE_TYPE_MILSPEC)
+        self._set(P.atmosphere_turbulence_milspec_windspeed_at_20ft_agl_fps, turbulence.windspeed_at_20ft_fps)
+        self._set(P.atmosphere_turbulence_milspec_severity_enum, turbulence.severity)
+        # JSBSim takes an int seed: fold ours into 31 bits through numpy's seed mixing (fresh entropy for None).
+        sequence = np.random.SeedSequence(None if self._seed is None else [self._seed, _TURBULENCE_STREAM])
+        jsbsim_seed = int(sequence.generate_state(1, np.uint32)[0]) >> 1
+        assert self._fdm is not None
+        has_own = self._fdm.get_property_manager().get_node(P.atmosphere_randomseed.name, False) is not None
+        self._set(P.atmosphere_randomseed if has_own else P.simulation_randomseed, jsbsim_seed)
 
     def _wind_north_east_m_s(self) -> tuple[float, float]:
         wx, wy = self._wind
@@ -417,8 +524,13 @@ class JSBSimBackend:
         self._vs_cmd = rate_limit(self._vs_cmd, vs_target, lim.vs_accel_m_s2, dt)
         # The loop closes on the direction of the air-relative velocity (the kinematic model's CHI), which
         # follows the bank without the adverse-yaw wobble of the nose heading.
-        air_n = self._get(P.velocities_v_north_fps) * _FPS_TO_M_S - self._wind_ne[0]
-        air_e = self._get(P.velocities_v_east_fps) * _FPS_TO_M_S - self._wind_ne[1]
+        if self.turbulence is None:
+            wind_n, wind_e = self._wind_ne
+        else:
+            wind_n = self._get(P.atmosphere_total_wind_north_fps) * _FPS_TO_M_S
+            wind_e = self._get(P.atmosphere_total_wind_east_fps) * _FPS_TO_M_S
+        air_n = self._get(P.velocities_v_north_fps) * _FPS_TO_M_S - wind_n
+        air_e = self._get(P.velocities_v_east_fps) * _FPS_TO_M_S - wind_e
         track = math.atan2(air_e, air_n) if air_n * air_n + air_e * air_e > 1.0 else psi
         heading_error = -wrap_pi(math.radians(sp.heading_deg) - track)
         v2d = math.sqrt(max(v * v - vs * vs, 1.0))
@@ -438,8 +550,12 @@ class JSBSimBackend:
         throttle = self._speed_pi.update(self._v_cmd - v, dt)
 
         # Vertical speed -> pitch: flight-path angle + angle of attack + a PI correction; then the limits.
-        gamma_cmd = math.asin(max(-0.5, min(0.5, self._vs_cmd / max(v, 1.0))))
-        correction = self._vs_pi.update(self._vs_cmd - vs, dt)
+        vs_cmd = self._vs_cmd
+        if v < g.underspeed_floor_m_s:
+            # Underspeed protection: below the floor, airspeed comes before vertical speed.
+            vs_cmd -= g.underspeed_vs_per_m_s * (g.underspeed_floor_m_s - v)
+        gamma_cmd = math.asin(max(-0.5, min(0.5, vs_cmd / max(v, 1.0))))
+        correction = self._vs_pi.update(vs_cmd - vs, dt)
         theta_cmd = gamma_cmd + self._alpha_model(v, phi) * math.cos(phi) + correction
         # Stall protection: never ask for more pitch than keeps alpha below its limit.
         theta_cmd = min(theta_cmd, theta + (g.alpha_max_rad - alpha))

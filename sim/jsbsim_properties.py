@@ -3,7 +3,8 @@
 This is the only module that spells JSBSim property paths; ``sim.jsbsim_backend`` refers to these constants
 and converts to SI at its edge. Units follow JSBSim's suffixes: ``_ft`` feet, ``_fps`` feet per second,
 ``_kts`` knots (true unless ``vc`` = calibrated), ``_deg`` degrees, ``_rad`` radians, ``_rad_s`` radians per
-second, ``_norm`` normalised control positions ([-1, 1] for surfaces, [0, 1] for throttle and flaps).
+second, ``_norm`` normalised control positions ([-1, 1] for surfaces, [0, 1] for throttle and flaps), ``_enum``
+an integer code (listed in the description); a seed has no unit.
 """
 
 from __future__ import annotations
@@ -38,6 +39,10 @@ simulation_do_simple_trim = Property(
     "simulation/do_simple_trim", "writing a trim mode runs the trim: 0 longitudinal, 1 full, 2 ground"
 )
 simulation_sim_time_s = Property("simulation/sim-time-sec", "simulation time, s")
+simulation_randomseed = Property(
+    "simulation/randomseed", "seed (int) of the executive's random generator, which the turbulence uses unless "
+    "atmosphere/randomseed gives it its own"
+)
 
 # -- position, velocity, attitude ----------------------------------------------------------------------------
 position_lat_geod_deg = Property("position/lat-geod-deg", "geodetic latitude, degrees")
@@ -62,6 +67,32 @@ aero_stall_hyst_norm = Property("aero/stall-hyst-norm", "c172x stall hysteresis 
 # -- atmosphere ----------------------------------------------------------------------------------------------
 atmosphere_wind_north_fps = Property("atmosphere/wind-north-fps", "wind velocity toward north, ft/s")
 atmosphere_wind_east_fps = Property("atmosphere/wind-east-fps", "wind velocity toward east, ft/s")
+atmosphere_total_wind_north_fps = Property(
+    "atmosphere/total-wind-north-fps", "wind + gust + turbulence toward north, ft/s (read only)"
+)
+atmosphere_total_wind_east_fps = Property(
+    "atmosphere/total-wind-east-fps", "wind + gust + turbulence toward east, ft/s (read only)"
+)
+atmosphere_turb_north_fps = Property("atmosphere/turb-north-fps", "turbulence velocity toward north, ft/s")
+atmosphere_turb_east_fps = Property("atmosphere/turb-east-fps", "turbulence velocity toward east, ft/s")
+atmosphere_turb_down_fps = Property("atmosphere/turb-down-fps", "turbulence velocity downward, ft/s")
+atmosphere_turb_type_enum = Property(
+    "atmosphere/turb-type", "turbulence model: 0 none, 1 standard, 2 Culp, 3 Milspec (Dryden, MIL-STD-1797A "
+    "discretisation, JSBSim's default), 4 Tustin (Dryden, bilinear discretisation)"
+)
+atmosphere_turbulence_milspec_windspeed_at_20ft_agl_fps = Property(
+    "atmosphere/turbulence/milspec/windspeed_at_20ft_AGL-fps",
+    "Milspec/Tustin: wind speed at 20 ft, ft/s; sets the intensity 0.1 x this below 1000 ft (JSBSim evaluates "
+    "the altitude above sea level) and blends to the severity's up to 2000 ft",
+)
+atmosphere_turbulence_milspec_severity_enum = Property(
+    "atmosphere/turbulence/milspec/severity",
+    "Milspec/Tustin: probability-of-exceedance curve of MIL-F-8785C Fig. 7 (int): 0 turbulence off, 1..7, "
+    "3 light, 4 moderate, 6 severe; sets the intensity above 2000 ft",
+)
+atmosphere_randomseed = Property(
+    "atmosphere/randomseed", "seed (int) of the turbulence's own random generator (JSBSim 1.3 has it)"
+)
 
 # -- controls ------------------------------------------------------------------------------------------------
 fcs_aileron_cmd_norm = Property("fcs/aileron-cmd-norm", "aileron command, [-1, 1], positive rolls right")

@@ -13,11 +13,21 @@ The dynamics are ``core.kinematic.step`` (never re-implemented here); this modul
 The setpoint's heading is the nose heading (degrees true), i.e. the model's CHI, which is air-relative: with
 wind the course over ground differs. Wind is a constant runway-frame vector (m/s, the direction the air moves
 towards) plus optional seeded gusts (first-order Gauss-Markov noise per axis, off by default).
+
+Autopilot tracking error (``TrackingError``, off by default): a real autopilot never holds its targets exactly.
+When it is on, every new set of targets (the setpoint of ``reset`` and of each ``command``) draws one bias per
+target (heading, altitude, airspeed: normal, zero mean, the given standard deviations) and the autopilot tracks
+the biased targets until the next set; ``setpoint`` still reports what was commanded. The gusts and the tracking
+error share the backend's seed but draw from separate generators (``default_rng(seed)`` for the gusts,
+``default_rng([seed, 1])`` for the tracking error), so turning one on never changes the other's draws, and
+``reset`` restarts both sequences.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
+from typing import Final
 
 import numpy as np
 
@@ -39,15 +49,50 @@ _THROTTLE_CRUISE = 0.55
 _THROTTLE_PER_M_S_AIRSPEED = 0.02
 _THROTTLE_PER_M_S_CLIMB = 0.12
 _THROTTLE_REF_AIRSPEED_M_S = 70.0 * KT_TO_M_S
+#: A biased airspeed target never goes below this fraction of the commanded airspeed (only matters for
+#: tracking errors far larger than an autopilot's).
+_MIN_AIRSPEED_TARGET_FRACTION = 0.5
+#: Stream of the tracking-error generator: ``default_rng([seed, _TRACKING_STREAM])``.
+_TRACKING_STREAM = 1
+
+
+@dataclass(frozen=True)
+class TrackingError:
+    """Standard deviations of the autopilot's tracking error, one bias per target drawn at every new setpoint.
+
+    heading_deg: added to the heading target (deg); altitude_m: added to the altitude target (m);
+    airspeed_m_s: added to the airspeed target (m/s). All finite and >= 0 (0 = that target is held exactly).
+    """
+
+    heading_deg: float
+    altitude_m: float
+    airspeed_m_s: float
+
+    def __post_init__(self) -> None:
+        for name in ("heading_deg", "altitude_m", "airspeed_m_s"):
+            value = getattr(self, name)
+            if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
+                raise ValueError(f"tracking error {name} must be a finite number >= 0, got {value!r}")
+
+    @property
+    def std(self) -> np.ndarray:
+        """(3,) the standard deviations in draw order: heading (deg), altitude (m), airspeed (m/s)."""
+        return np.array([self.heading_deg, self.altitude_m, self.airspeed_m_s], dtype=float)
+
+
+#: What a light aircraft's autopilot holds in smooth air: heading within a few degrees, altitude within about
+#: 10 ft (3 m) and airspeed within about 1 kt (0.5 m/s): one standard deviation each.
+DEFAULT_TRACKING_ERROR: Final = TrackingError(heading_deg=3.0, altitude_m=3.0, airspeed_m_s=0.5)
 
 
 class KinematicBackend:
     """The kinematic model flying a ``Setpoint``.
 
     wind_m_s: constant wind (wx, wy) in the runway frame (m/s, direction the air moves towards);
-    gust_std_m_s: standard deviation of the gust noise per axis (m/s, 0 = off); seed: seed of the gust noise
-    (each ``reset`` restarts the same sequence); substep_s: internal integration step (s);
-    limits: the autopilot's limits.
+    gust_std_m_s: standard deviation of the gust noise per axis (m/s, 0 = off); tracking: the autopilot's
+    tracking error (None = off: the targets are flown exactly); seed: seed of the gust noise and of the
+    tracking error (separate generators; each ``reset`` restarts both sequences; None = fresh ones at every
+    ``reset``); substep_s: internal integration step (s); limits: the autopilot's limits.
     """
 
     def __init__(
@@ -57,6 +102,7 @@ class KinematicBackend:
         seed: int | None = None,
         substep_s: float = DEFAULT_SUBSTEP_S,
         limits: AutopilotLimits | None = None,
+        tracking: TrackingError | None = None,
     ) -> None:
         wind = np.asarray(wind_m_s, dtype=float)
         if wind.shape != (2,) or not np.all(np.isfinite(wind)):
@@ -65,18 +111,24 @@ class KinematicBackend:
             raise ValueError(f"gust_std_m_s must be finite and non-negative, got {gust_std_m_s!r}")
         if not (math.isfinite(substep_s) and substep_s > 0):
             raise ValueError(f"substep_s must be finite and positive, got {substep_s!r}")
+        if tracking is not None and not isinstance(tracking, TrackingError):
+            raise ValueError(f"tracking must be a TrackingError or None, got {tracking!r}")
         self._wind = wind
         self._gust_std = float(gust_std_m_s)
         self._seed = seed
         self._substep = float(substep_s)
         self.limits = limits if limits is not None else AutopilotLimits()
+        self.tracking = tracking
         self._rng = np.random.default_rng(seed)
+        self._tracking_rng = self._new_tracking_rng()
         self._gust = np.zeros(2)
         self._x = np.zeros(kinematic.STATE_DIM)
         self._phi = 0.0
         self._time = 0.0
         self._setpoint: Setpoint | None = None
         self._target_course = 0.0
+        self._target_alt_m = 0.0
+        self._target_airspeed_m_s = 0.0
         self._state: AircraftState | None = None
 
     # -- protocol -------------------------------------------------------------------------------------------
@@ -102,13 +154,15 @@ class KinematicBackend:
         self._phi = min(max(initial.roll_rad, -bank_limit), bank_limit)
         self._time = 0.0
         self._rng = np.random.default_rng(self._seed)
+        self._tracking_rng = self._new_tracking_rng()
         self._gust = np.zeros(2)
         self._set_targets(setpoint)
         self._state = self._make_state()
         return self._state
 
     def command(self, setpoint: Setpoint) -> None:
-        """Replace the targets; they take effect at the next ``step``."""
+        """Replace the targets (drawing new tracking biases when the tracking error is on); they take effect at
+        the next ``step``."""
         self._require_reset()
         self._set_targets(setpoint)
 
@@ -134,7 +188,7 @@ class KinematicBackend:
 
     @property
     def setpoint(self) -> Setpoint:
-        """The targets being flown."""
+        """The targets being flown, as commanded (without the tracking biases)."""
         self._require_reset()
         assert self._setpoint is not None
         return self._setpoint
@@ -145,9 +199,21 @@ class KinematicBackend:
         if self._state is None:
             raise SimulationError("the kinematic backend has not been reset yet")
 
+    def _new_tracking_rng(self) -> np.random.Generator:
+        seed = self._seed
+        return np.random.default_rng(None if seed is None else [seed, _TRACKING_STREAM])
+
     def _set_targets(self, setpoint: Setpoint) -> None:
         self._setpoint = setpoint
-        self._target_course = float(bearing_deg_to_course(setpoint.heading_deg))
+        heading_deg, alt_m, airspeed_m_s = setpoint.heading_deg, setpoint.alt_m_msl, setpoint.airspeed_m_s
+        if self.tracking is not None:
+            bias = self._tracking_rng.standard_normal(3) * self.tracking.std
+            heading_deg = heading_deg + float(bias[0])
+            alt_m = alt_m + float(bias[1])
+            airspeed_m_s = max(airspeed_m_s + float(bias[2]), _MIN_AIRSPEED_TARGET_FRACTION * airspeed_m_s)
+        self._target_course = float(bearing_deg_to_course(heading_deg))
+        self._target_alt_m = alt_m
+        self._target_airspeed_m_s = airspeed_m_s
 
     def _control(self, h: float) -> np.ndarray:
         """The (v, vs, phi) held over the next sub-step of ``h`` seconds, after the rate limits."""
@@ -155,8 +221,8 @@ class KinematicBackend:
         assert sp is not None
         lim = self.limits
         v_now, vs_now = float(self._x[kinematic.V]), float(self._x[kinematic.VS])
-        v = rate_limit(v_now, sp.airspeed_m_s, lim.airspeed_accel_m_s2, h)
-        vs_target = vs_command(sp.alt_m_msl - float(self._x[kinematic.Z]), sp.climb_rate_m_s, lim)
+        v = rate_limit(v_now, self._target_airspeed_m_s, lim.airspeed_accel_m_s2, h)
+        vs_target = vs_command(self._target_alt_m - float(self._x[kinematic.Z]), sp.climb_rate_m_s, lim)
         vs = rate_limit(vs_now, vs_target, lim.vs_accel_m_s2, h)
         # Keep the flight path physical (|vs| < v) even for absurd climb-rate setpoints.
         vs = min(max(vs, -0.5 * v), 0.5 * v)

@@ -1,20 +1,23 @@
-"""The JSBSim c172x backend's autopilot: speed, vertical speed and heading held like a pilot would accept."""
+"""The JSBSim c172x backend's autopilot: speed, vertical speed and heading held like a pilot would accept, also in
+JSBSim's turbulence (seeded, repeatable, and safe at the gusts the product's winds give)."""
 
 from __future__ import annotations
 
 import logging
 import math
 
+import numpy as np
 import pytest
 
 from core.airfield import PATTERN_ALTITUDE_M_MSL, bearing_deg_to_course, course_to_bearing_deg, start_state
 from core.angles import wrap_pi
 from core.errors import SimulationError
 from core.state import AircraftState, Setpoint
-from core.units import FPM_TO_M_S, KT_TO_M_S
-from planner.primitives import primitive_setpoint
+from core.units import FPM_TO_M_S, FT_TO_M, KT_TO_M_S
+from core.wind import GUST_FRACTION, Wind, WindSpec
+from planner.primitives import paper_library, primitive_setpoint
 from sim import jsbsim_properties
-from sim.jsbsim_backend import JSBSimBackend
+from sim.jsbsim_backend import JSBSimBackend, milspec_sigma_m_s, milspec_turbulence
 
 V70 = 70.0 * KT_TO_M_S
 V90 = 90.0 * KT_TO_M_S
@@ -185,3 +188,82 @@ def test_jsbsim_messages_go_to_logging(caplog: pytest.LogCaptureFixture) -> None
     with caplog.at_level(logging.DEBUG, logger="sim.jsbsim_backend"), pytest.raises(SimulationError):
         JSBSimBackend().reset(start(15.0), hold(start(15.0)))
     assert any(r.getMessage().startswith("JSBSim: ") for r in caplog.records)
+
+
+# --- turbulence ------------------------------------------------------------------------------------------------
+
+#: The gusts a 10 kt random wind gets (core.wind: 20 % of the mean speed per axis, 2 kt), and "15@250G25".
+WIND_RANDOM_10KT = Wind(10.0 * KT_TO_M_S, 250.0, GUST_FRACTION * 10.0 * KT_TO_M_S)
+WIND_15G25 = WindSpec.parse("15@250G25").draw(0)
+#: A two-minute pattern-like sequence at 70 kt: hold, turns, a descent, a climb, a speed-up.
+SEQUENCE = ("70kt/0fpm/S0", "70kt/0fpm/L90", "70kt/-500fpm/R90", "70kt/+500fpm/S0", "90kt/0fpm/R45", "70kt/0fpm/L45")
+
+
+def _fly_hold(backend: JSBSimBackend, duration_s: float, dt: float = 1.0) -> list[AircraftState]:
+    s0 = backend.reset(start(V70), hold(start(V70)))
+    return [s0] + [backend.step(dt) for _ in range(int(round(duration_s / dt)))]
+
+
+def test_turbulence_is_off_by_default_and_then_ignores_the_seed() -> None:
+    calm = _fly_hold(JSBSimBackend(), 30.0)
+    assert _fly_hold(JSBSimBackend(seed=5), 30.0) == calm
+    backend = JSBSimBackend()
+    _fly_hold(backend, 1.0)
+    assert backend.turbulence is None and backend.turbulence_ned_m_s == (0.0, 0.0, 0.0)
+
+
+def test_turbulence_changes_the_trajectory_and_repeats_for_a_seed() -> None:
+    calm = _fly_hold(JSBSimBackend(wind_m_s=(3.0, -2.0)), 60.0)
+    gusty = _fly_hold(JSBSimBackend(wind_m_s=(3.0, -2.0), gust_std_m_s=1.0, seed=3), 60.0)
+    moved = max(math.hypot(a.x_m - b.x_m, a.y_m - b.y_m) for a, b in zip(calm, gusty, strict=True))
+    assert 5.0 < moved < 500.0
+    assert max(abs(a.airspeed_m_s - b.airspeed_m_s) for a, b in zip(calm, gusty, strict=True)) > 0.5
+    # Bit for bit with the same seed, in a new backend and after a reset of the same one; another seed differs.
+    backend = JSBSimBackend(wind_m_s=(3.0, -2.0), gust_std_m_s=1.0, seed=3)
+    assert _fly_hold(backend, 60.0) == gusty
+    assert _fly_hold(backend, 60.0) == gusty
+    other = _fly_hold(JSBSimBackend(wind_m_s=(3.0, -2.0), gust_std_m_s=1.0, seed=4), 60.0)
+    assert max(math.hypot(a.x_m - b.x_m, a.y_m - b.y_m) for a, b in zip(other, gusty, strict=True)) > 1.0
+
+
+def test_milspec_mapping_picks_the_nearest_severity() -> None:
+    assert milspec_turbulence(0.0) is None
+    with pytest.raises(ValueError):
+        milspec_turbulence(-1.0)
+    sigmas = [milspec_sigma_m_s(k) for k in range(1, 8)]
+    assert sigmas == sorted(sigmas) and 0.5 < sigmas[0] < 0.7
+    for sigma in np.linspace(sigmas[0], sigmas[-1], 40):
+        t = milspec_turbulence(float(sigma))
+        assert t is not None and 1 <= t.severity <= 7
+        # Nearest on a log scale: within half the largest step between rows (a factor of 2) of what was asked.
+        assert 1 / math.sqrt(2.0) - 1e-9 <= t.sigma_m_s / sigma <= math.sqrt(2.0) + 1e-9
+        assert t.windspeed_at_20ft_fps * FT_TO_M == pytest.approx(10.0 * sigma)
+
+
+def test_turbulence_has_the_intensity_of_its_severity() -> None:
+    backend = JSBSimBackend(gust_std_m_s=1.0, seed=11)
+    assert backend.turbulence is not None and backend.turbulence.severity == 2
+    backend.reset(start(V70), hold(start(V70)))
+    samples = []
+    for _ in range(240):
+        backend.step(1.0)
+        samples.append(backend.turbulence_ned_m_s)
+    std = np.std(np.array(samples), axis=0)
+    sigma = backend.turbulence.sigma_m_s
+    # About 15 correlation times of the vertical component in 240 s: its spread estimates sigma within ~20 %.
+    assert 0.6 * sigma < std[2] < 1.5 * sigma
+    assert 0.3 * sigma < min(std[0], std[1]) and max(std[0], std[1]) < 2.0 * sigma
+
+
+@pytest.mark.parametrize("wind", [WIND_RANDOM_10KT, WIND_15G25], ids=["random-10kt", "15G25"])
+@pytest.mark.parametrize("seed", [1, 2])
+def test_turbulence_keeps_the_aircraft_safe(wind: Wind, seed: int) -> None:
+    lib = paper_library()
+    backend = JSBSimBackend(wind_m_s=tuple(float(w) for w in wind.vector_m_s), gust_std_m_s=wind.gust_std_m_s,
+                            seed=seed)
+    s = backend.reset(start(V70), hold(start(V70)))
+    rec = Recorder(backend)
+    for name in SEQUENCE:
+        backend.command(lib.setpoint(lib.index(name), s))
+        s = rec.run(20.0)[-1]
+    rec.assert_safe()
