@@ -41,12 +41,15 @@ from core import airfield, units
 from core.errors import RulesError
 from core.kinematic import CHI, VS, V, X, Y, Z
 from planner.stl import CompiledFormula, Summary, compile_formula
+from planner.stl.stages import stage_prefixes
 
 Array = NDArray[np.float64]
 
 #: State signals at 1 Hz: x, y (m, runway frame), alt (m MSL), agl (m above the field), heading (deg true),
-#: speed (m/s airspeed), vs (m/s, climb positive).
-STATE_SIGNALS = ("x", "y", "alt", "agl", "heading", "speed", "vs")
+#: speed (m/s airspeed), vs (m/s, climb positive), ux, uy (the direction of flight as a unit vector in the runway
+#: frame: ux = cos(course), along +x toward the 26 threshold; uy = sin(course), along +y; no wrap-around, unlike
+#: heading).
+STATE_SIGNALS = ("x", "y", "alt", "agl", "heading", "speed", "vs", "ux", "uy")
 
 #: Region bound keys -> (signal, metres per unit, offset added after scaling)
 _BOUND_KEYS: dict[str, tuple[str, float, float]] = {
@@ -59,9 +62,12 @@ _BOUND_KEYS: dict[str, tuple[str, float, float]] = {
 }
 #: Regions bound x, y and altitude MSL (height above the field is altitude less the field elevation).
 _REGION_AXES = ("x", "y", "alt")
-_PLACEHOLDERS = ("runway", "goal", "start", "runway_heading_deg")
+_PLACEHOLDERS = ("runway", "goal", "start", "runway_heading_deg", "downwind_sign")
 
 DEFAULT_RULES_NAME = "kbtp_rules.toml"
+#: The rule sets shipped in the package, by the name ``--rules`` also takes: the default (FAA-style pattern) rules
+#: and the paper's.
+SHIPPED_RULES = {"pattern": DEFAULT_RULES_NAME, "paper": "paper_rules.toml"}
 
 
 @dataclass(frozen=True)
@@ -107,11 +113,12 @@ class Rule:
 
 
 def scenario_fields(scenario: airfield.Scenario) -> dict[str, str]:
-    """Placeholder values for ``scenario``."""
+    """Placeholder values for ``scenario``: ``downwind_sign`` is the sign of the downwind leg's direction along
+    +x in standard left traffic (+1 for runway 26, whose downwind is flown toward +x; -1 for runway 08)."""
     runway = airfield.runway_in_use(scenario)
     heading = airfield.RUNWAY_BEARING_DEG if runway == "08" else (airfield.RUNWAY_BEARING_DEG + 180.0) % 360.0
     return {"runway": runway, "goal": scenario.goal, "start": scenario.start,
-            "runway_heading_deg": f"{heading:.1f}"}
+            "runway_heading_deg": f"{heading:.1f}", "downwind_sign": "1" if runway == "26" else "-1"}
 
 
 @dataclass(frozen=True)
@@ -213,7 +220,8 @@ class RuleSet:
             lo = np.array([self.regions[n].lower for n in names])
             hi = np.array([self.regions[n].upper for n in names])
             bounded = np.isfinite(lo)
-            centre = np.where(bounded, 0.5 * (lo + hi), 0.0)
+            lo, hi = np.where(bounded, lo, 0.0), np.where(bounded, hi, 0.0)  # an unbounded axis never binds
+            centre = 0.5 * (lo + hi)
             half = np.where(bounded, 0.5 * (hi - lo), np.inf)
             got = cache[names] = (np.ascontiguousarray(centre.T), np.ascontiguousarray(half.T))
         return got
@@ -238,6 +246,10 @@ def state_signals(samples: Array, names: Iterable[str] = STATE_SIGNALS) -> dict[
             out[n] = s[..., V]
         elif n == "vs":
             out[n] = s[..., VS]
+        elif n == "ux":
+            out[n] = np.cos(s[..., CHI])
+        elif n == "uy":
+            out[n] = np.sin(s[..., CHI])
         else:
             raise RulesError(f"unknown state signal '{n}' (known: {', '.join(STATE_SIGNALS)})")
     return out
@@ -252,6 +264,16 @@ class CompiledRule:
     compiled: CompiledFormula
     ruleset: RuleSet
     robustness_scale: float | None = None
+
+    @cached_property
+    def stages(self) -> tuple[CompiledRule, ...]:
+        """The rule's stage prefixes (``planner.stl.stages``), compiled: prefix k holds once the first k stages of
+        its sequenced eventualities are flown in order; the last is the rule itself (one entry for a rule without
+        stages). The search's shaping gives credit for each (``planner.shaping``)."""
+        prefixes = stage_prefixes(self.compiled.formula)
+        out = [CompiledRule(f"{self.name}[stage {k + 1}]", str(f), CompiledFormula(f, str(f)), self.ruleset,
+                            self.robustness_scale) for k, f in enumerate(prefixes[:-1])]
+        return (*out, self)
 
     @cached_property
     def _region_atoms(self) -> tuple[str, ...] | None:
@@ -391,10 +413,13 @@ def parse_rules(text: str, source: str) -> RuleSet:
 
 
 def load_rules(path: str | Path | None = None) -> RuleSet:
-    """Read a rules file, or the default KBTP rules shipped in the package when ``path`` is None."""
-    if path is None:
-        text = resources.files("planner.data").joinpath(DEFAULT_RULES_NAME).read_text(encoding="utf-8")
-        return parse_rules(text, DEFAULT_RULES_NAME)
+    """Read a rules file, or a rule set shipped in the package: the default pattern rules when ``path`` is None
+    (or "pattern"), the paper's for "paper" (``SHIPPED_RULES``; a file of that name in the working directory is
+    not looked for)."""
+    if path is None or (isinstance(path, str) and path in SHIPPED_RULES):
+        name = SHIPPED_RULES[path] if isinstance(path, str) else DEFAULT_RULES_NAME
+        text = resources.files("planner.data").joinpath(name).read_text(encoding="utf-8")
+        return parse_rules(text, name)
     p = Path(path)
     try:
         text = p.read_text(encoding="utf-8")

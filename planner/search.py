@@ -5,13 +5,15 @@ Selection maximises
     U(s, a) = Q(s, a) + c1 * P(s, a) * sqrt(N(s)) / (1 + N(s, a)) + c2 * H(s, a)
 
 where P is the policy's prior, Q the running mean of the values backed up through (s, a) (an unvisited edge
-counts as its node's own value), and H the running mean of the normalised robustness of the traces through
-(s, a): H = the mean over the scenario's rules of tanh(rho_r / scale_r), rho_r being rule r's robustness
-(metres for region terms) of the flown history + the path to s + the child's samples, and scale_r the rule's
-``robustness_scale`` from the rules file (default ``robustness_scale_m``, 200 m). tanh keeps H
-in (-1, 1) whatever the trace, so c2 weighs the rules against values in [fail_value, goal_value] the same way
-at every step; the mean (rather than the robustness of the conjunction) keeps every rule visible when one of
-them is far from satisfied.
+counts as its node's own value), and H the running mean of the shaped robustness of the traces through (s, a):
+the flown history + the path to s + the child's samples, scored by ``planner.shaping`` (stage credit for the
+rules' sequenced eventualities, a normalisation that does not saturate far from the regions, the mean over the
+scenario's rules), in (-1, 1] whatever the trace, so that c2 weighs the rules against values in
+[fail_value, goal_value] the same way at every step. A child that meets an event (the wanted goal, another goal,
+the ground, the boundary) is scored on its samples up to the event; in STL mode (c2 > 0) reaching the wanted
+goal with a rule violated backs up ``violated_goal_value``, not the goal value, unless the flown history has
+already violated that rule whatever follows (``CompiledFormula.best_case``): then no path can mend it and the
+goal is worth its full value again, so a planner that broke a rule still lands instead of wandering.
 
 The tree is preallocated arrays (mctx-style), per node (N,) and per edge (N, A); node 0 is the root and nodes are
 numbered in the order they are created (a batch's new nodes get consecutive numbers), so with ``batch=1`` node i
@@ -35,6 +37,7 @@ from core.kinematic import STATE_DIM, X, Y, Z
 from planner.policy import Policy, ValueFunction
 from planner.primitives import PrimitiveLibrary
 from planner.rules import CompiledRule
+from planner.shaping import Shaping
 from planner.stl import Summary
 
 Array = NDArray[np.float64]
@@ -52,23 +55,26 @@ class SearchConfig:
 
     simulations: number of simulations (None: only the wall-clock budget bounds it); budget_s: wall-clock
     deadline in seconds (anytime: the visit counts at the deadline are the answer); c1: exploration weight;
-    c2: weight of the STL term (0 = "without STL"); robustness_scale_m: rho at which H = tanh(1) ~ 0.76;
+    c2: weight of the STL term (0 = "without STL"); robustness_scale_m: the shaping's scale for rules whose file
+    gives none (``planner.shaping``: a prefix violated by this much gets half its credit);
     value_scale: multiplies the value function's [0, 1]; goal_value / fail_value: backed up for the wanted goal
-    and for any other goal, leaving the area or the ground; temperature: 1 samples the action in proportion to
-    the root visit counts (the paper), 0 takes the most visited; batch: simulations selected one after another
-    with a virtual loss and then expanded together in one vectorised call (1 = strictly one at a time, the
-    paper's Algorithm 2; larger batches trade a little search quality for a lot of speed).
+    and for any other goal, leaving the area or the ground; violated_goal_value: backed up in STL mode for the
+    wanted goal reached with a rule violated (not a win); temperature: 0 takes the most visited primitive (ties:
+    the higher Q), 1 samples in proportion to the root visit counts (the paper); batch: simulations selected one
+    after another with a virtual loss and then expanded together in one vectorised call (1 = strictly one at a
+    time, the paper's Algorithm 2; larger batches trade a little search quality for a lot of speed).
     """
 
     simulations: int | None = 200
     budget_s: float | None = None
     c1: float = 0.5
-    c2: float = 1.0
-    robustness_scale_m: float = 200.0
+    c2: float = 0.3
+    robustness_scale_m: float = 1000.0
     value_scale: float = 1.0
     goal_value: float = 1.0
     fail_value: float = -1.0
-    temperature: float = 1.0
+    violated_goal_value: float = -1.0
+    temperature: float = 0.0
     batch: int = 8
     max_nodes: int = DEFAULT_MAX_NODES
 
@@ -87,6 +93,8 @@ class SearchConfig:
             raise ConfigError(f"robustness_scale_m must be > 0, got {self.robustness_scale_m!r}")
         if not self.fail_value < self.goal_value:
             raise ConfigError("fail_value must be below goal_value")
+        if not self.fail_value <= self.violated_goal_value <= self.goal_value:
+            raise ConfigError("violated_goal_value must lie between fail_value and goal_value")
         if self.temperature not in (0.0, 1.0):
             raise ConfigError(f"temperature must be 0 (most visited) or 1 (proportional), got {self.temperature}")
         if not isinstance(self.batch, int) or self.batch < 1:
@@ -110,6 +118,8 @@ class RuleTrack:
     def __init__(self, rule: CompiledRule, history: Array, n_nodes: int) -> None:
         self.rule = rule
         root = rule.summarize(history)
+        #: the highest robustness any continuation of the history can reach (<= 0: decided violated)
+        self.best_case = float(rule.compiled.best_case(root))
         self.arrays = root.coef is not None
         self.objects: list[Summary | None] = []
         if root.coef is not None:
@@ -156,7 +166,8 @@ class Tree:
     state (N, 6): node states (end of the primitive that led there); parent, action, depth (N,): links
     (NO_PARENT / -1 at the root); node_value (N,): value estimate of the node; node_visits (N,);
     visits (N, A), value_sum (N, A), prior (N, A), h_init (N, A) (normalised robustness of each child's trace),
-    h_sum (N, A), rho (N, A) (raw robustness of each child's trace, metres), child (N, A) (node index or
+    h_sum (N, A), rho (N, A) (raw robustness of each child's trace, metres), rules_kept (N, A) (every rule the
+    flown history has not already decided violated holds on the child's trace), child (N, A) (node index or
     UNEXPANDED), child_event (N, A) (event code of the child's samples, airfield.EVENT_NONE when none),
     child_state (N, A, 6); tiebreak (N, A): tiny seeded noise that breaks ties in U; fvisits (N, A): visits as
     floats and base (N, A) = Q + c2 * H + tiebreak, both kept up to date by the backup so that selection is a
@@ -175,6 +186,7 @@ class Tree:
     h_init: Array
     h_sum: Array
     rho: Array
+    rules_kept: NDArray[np.bool_]
     child: NDArray[np.int64]
     child_event: NDArray[np.int64]
     child_state: Array
@@ -200,6 +212,7 @@ class Tree:
             h_init=np.zeros(na),
             h_sum=np.zeros(na),
             rho=np.zeros(na),
+            rules_kept=np.zeros(na, dtype=bool),
             child=np.full(na, UNEXPANDED, dtype=np.int64),
             child_event=np.full(na, airfield.EVENT_NONE, dtype=np.int64),
             child_state=np.zeros(na + (STATE_DIM,)),
@@ -290,6 +303,19 @@ class SearchResult:
         )
 
 
+def _up_to_event(kids: Array, at: NDArray[np.int64]) -> Array:
+    """Children's samples (B, A, T, 6) scored up to their first event: each sample after index ``at`` (B, A) (-1
+    for no event) repeats the event sample. For formulas whose intervals all start at 0 this gives exactly the
+    robustness of the trace cut at the event (``planner.stl.stages.exact_when_padded``); the shipped rules are
+    such formulas."""
+    if not np.any(at >= 0):
+        return kids
+    t = np.arange(kids.shape[2])
+    last = np.where(at >= 0, at, kids.shape[2] - 1)
+    src = np.minimum(t[None, None, :], last[..., None])  # (B, A, T)
+    return np.take_along_axis(kids, src[..., None], axis=2)
+
+
 def selection_scores(tree: Tree, node: int, config: SearchConfig) -> Array:
     """U(s, a) for every action of ``node``, exactly as selection maximises it: (A,).
 
@@ -317,29 +343,40 @@ class Search:
         self.config = config
         self.clock = clock
         self.goal_code = scenario.goal_index
+        self.shaping = Shaping.of(self.rules, config.robustness_scale_m)
+        #: (R,) rules still open at the root of the current search (not decided violated by the history).
+        self._open = np.ones(len(self.rules), dtype=bool)
 
     # -- the steps ------------------------------------------------------------------------------------------
-    def _leaf_value(self, event: int) -> float:
-        return self.config.goal_value if event == self.goal_code else self.config.fail_value
+    def _leaf_value(self, event: int, rules_kept: bool, use_stl: bool) -> float:
+        """The value a terminal child backs up: the goal value for the wanted goal (in STL mode only when its trace
+        keeps every rule still open, ``rules_kept``; else ``violated_goal_value``), the fail value for any other
+        event."""
+        cfg = self.config
+        if event != self.goal_code:
+            return cfg.fail_value
+        return cfg.violated_goal_value if use_stl and cfg.c2 > 0 and not rules_kept else cfg.goal_value
 
     def _expand(self, tree: Tree, idx: NDArray[np.int64], states: Array, histories: Array,
                 rng: np.random.Generator, use_stl: bool) -> Array | None:
         """Fill the nodes ``idx`` (B,) at ``states`` (B, 6): their children's samples and events, the children's
-        robustness (from the nodes' prefix summaries in ``tree.tracks``), the prior from ``histories``
-        (B, T, 6) and the value. Returns the (R, B, A) robustness per rule when ``use_stl``."""
+        robustness (from the nodes' prefix summaries in ``tree.tracks``, one per shaping term), the prior from
+        ``histories`` (B, T, 6) and the value. Returns the (R, B, A) robustness per rule when ``use_stl``."""
         cfg = self.config
         kids = self.library.rollout(states)  # (B, A, T, 6)
-        events, _ = airfield.first_event(kids)
+        events, at = airfield.first_event(kids)
         tree.state[idx] = states
         tree.child_event[idx] = events
         ends = kids[:, :, -1, :]
         tree.child_state[idx] = ends
         by_rule = None
         if use_stl and tree.tracks:
-            by_rule = np.stack([track.children(idx, kids) for track in tree.tracks])
+            scored = _up_to_event(kids, at)
+            by_term = np.stack([track.children(idx, scored) for track in tree.tracks])  # (T, B, A)
+            by_rule = by_term[self.shaping.full]
             tree.rho[idx] = by_rule.min(axis=0)
-            scales = np.array([r.robustness_scale or cfg.robustness_scale_m for r in self.rules])
-            tree.h_init[idx] = np.tanh(by_rule / scales[:, None, None]).mean(axis=0)
+            tree.rules_kept[idx] = np.all((by_rule > 0) | ~self._open[:, None, None], axis=0)
+            tree.h_init[idx] = self.shaping.h(by_term)
         else:
             tree.rho[idx] = np.nan
         tree.prior[idx] = self.policy.prior(histories, self.scenario, ends=ends)
@@ -424,7 +461,8 @@ class Search:
         limit = min(limit, cfg.n_nodes - 1)
         tree = Tree.allocate(cfg.n_nodes, self.library.n_actions)
         use_stl_inside = cfg.c2 > 0 and bool(self.rules)
-        tree.tracks = [RuleTrack(rule, history, cfg.n_nodes) for rule in self.rules]
+        tree.tracks = [RuleTrack(term, history, cfg.n_nodes) for term in self.shaping.terms]
+        self._open = np.array([tree.tracks[i].best_case > 0 for i in self.shaping.full], dtype=bool)
         # The root's children are always scored, so that a run without the STL term still reports robustness.
         root_rho = self._expand(tree, np.array([ROOT_INDEX]), history[-1][None], history[None, -20:], rng,
                                 bool(self.rules))
@@ -480,7 +518,7 @@ class Search:
             event = int(tree.child_event[node, a])
             h_leaf = float(tree.h_init[node, a]) if use_stl else 0.0
             if event != airfield.EVENT_NONE:
-                value = self._leaf_value(event)
+                value = self._leaf_value(event, bool(tree.rules_kept[node, a]), use_stl)
             else:
                 value = float(tree.node_value[tree.child[node, a]])
             self._backup(tree, path, value, h_leaf)

@@ -117,15 +117,26 @@ def test_state_signals_units() -> None:
     assert trace[0, Z] == sig["alt"][0]
 
 
-def _pattern_trace(runway: str, legs: list[str]) -> np.ndarray:
-    """A trace visiting the centres of the named regions of the default rules, 5 samples each."""
-    rs = load_rules()
+#: Course (rad, runway frame) flown on each leg of runway 26's left traffic; runway 08's is turned by 180 degrees.
+LEG_COURSE_26 = {"downwind": 0.0, "base": np.pi / 2, "final": np.pi}
+#: Samples per leg in the test traces (the downwind must be held for 20 s).
+LEG_SAMPLES = {"downwind": 25, "base": 5, "final": 8}
+
+
+def _pattern_trace(runway: str, legs: list[str], rules: str | None = None, course: dict[str, float] | None = None
+                   ) -> np.ndarray:
+    """A trace visiting the centres of the named regions of a rule set, flying each leg's direction of flight in
+    standard left traffic for ``runway`` (or ``course``), level."""
+    rs = load_rules(rules)
     pts = []
     for leg in legs:
         r = rs.regions[f"{leg}_{runway}"]
         c = [(lo + hi) / 2 for lo, hi in zip(r.lower, r.upper, strict=True)]
-        pts += [tuple(c)] * 5
-    return _trace(pts)  # type: ignore[arg-type]
+        chi = (course or LEG_COURSE_26)[leg] + (0.0 if runway == "26" else np.pi)
+        pts += [(c[0], c[1], c[2], chi)] * LEG_SAMPLES[leg]
+    out = _trace([p[:3] for p in pts])
+    out[:, 3] = [p[3] for p in pts]
+    return out
 
 
 @pytest.mark.parametrize("runway", ["08", "26"])
@@ -140,12 +151,49 @@ def test_landing_rule_accepts_the_pattern_and_refuses_shortcuts(runway: str) -> 
     # The other runway's pattern (the mirror image, i.e. right-hand traffic for this runway) fails.
     other = "26" if runway == "08" else "08"
     assert float(rule.robustness(_pattern_trace(other, ["downwind", "base", "final"]))) < 0
+    # The boxes flown in the wrong direction fail: downwind toward the landing direction, final the other way.
+    wrong = {"downwind": np.pi, "base": np.pi / 2, "final": np.pi}
+    assert float(rule.robustness(_pattern_trace(runway, ["downwind", "base", "final"], course=wrong))) < 0
+    wrong = {"downwind": 0.0, "base": np.pi / 2, "final": 0.0}
+    assert float(rule.robustness(_pattern_trace(runway, ["downwind", "base", "final"], course=wrong))) < 0
+    # Too short a downwind (10 s) fails.
+    short = _pattern_trace(runway, ["downwind", "base", "final"])[15:]
+    assert float(rule.robustness(short)) < 0
+
+
+@pytest.mark.parametrize("runway", ["08", "26"])
+def test_a_360_on_downwind_breaks_the_landing_rule(runway: str) -> None:
+    """A full turn flown on downwind (either way) between the downwind and the base breaks the rule, although the
+    boxes are visited in order; the same loop flown before the downwind (outside the pattern's time) does not."""
+    rs = load_rules()
+    rule = rs.compile_scenario(airfield.Scenario("S", f"R{runway}")).combined
+    assert rule is not None
+    good = _pattern_trace(runway, ["downwind", "base", "final"])
+    n_dw = LEG_SAMPLES["downwind"]
+    for direction in (1.0, -1.0):
+        loop = np.repeat(good[n_dw - 1 : n_dw], 12, axis=0).copy()
+        loop[:, 3] = good[n_dw - 1, 3] + direction * np.linspace(0.0, 2 * np.pi, 12)
+        looped = np.concatenate([good[:n_dw], loop, good[n_dw:]])
+        assert float(rule.robustness(looped)) < 0, direction
+        before = np.concatenate([loop, good])
+        assert float(rule.robustness(before)) > 0, direction
+
+
+@pytest.mark.parametrize("runway", ["08", "26"])
+def test_the_papers_landing_rule_needs_only_the_boxes_in_order(runway: str) -> None:
+    rs = load_rules("paper")
+    rule = rs.compile_scenario(airfield.Scenario("S", f"R{runway}")).combined
+    assert rule is not None
+    any_way = {"downwind": np.pi, "base": 0.0, "final": 0.0}
+    assert float(rule.robustness(_pattern_trace(runway, ["downwind", "base", "final"], "paper", any_way))) > 0
+    assert float(rule.robustness(_pattern_trace(runway, ["final"], "paper"))) < 0
+    assert set(rs.rules) == {"landing", "departure"}
 
 
 def test_runway_08_boxes_mirror_runway_26() -> None:
     rs = load_rules()
     length = airfield.RUNWAY_LENGTH_M
-    for leg in ("downwind", "base", "final"):
+    for leg in ("downwind", "base", "final", "turn", "pattern"):
         a, b = rs.regions[f"{leg}_26"], rs.regions[f"{leg}_08"]
         assert b.lower[0] == pytest.approx(length - a.upper[0], abs=1.0)
         assert b.upper[0] == pytest.approx(length - a.lower[0], abs=1.0)

@@ -16,6 +16,7 @@ from planner.policy import HeuristicPolicy, ProgressValue, UniformPolicy
 from planner.primitives import build_library
 from planner.rules import load_rules, parse_rules
 from planner.search import ROOT_INDEX, UNEXPANDED, Search, SearchConfig, selection_scores
+from planner.shaping import credit
 
 LIB = build_library()
 GOLDEN = Path(__file__).with_name("data") / "golden_tree.json"
@@ -77,9 +78,10 @@ def test_config_validation() -> None:
 
 
 def test_wanted_goal_is_terminal_with_the_top_value() -> None:
-    # 700 m before the 26 threshold on final, descending: some primitives reach the landing box.
+    # 700 m before the 26 threshold on final, descending: some primitives reach the landing box. Without the STL
+    # term (with it, a landing that breaks the pattern rule is not a win: tests/test_shaping.py).
     state = _state(airfield.RUNWAY_LENGTH_M + 900, 0.0, airfield.FIELD_ELEVATION_M + 60, 180.0)
-    s = _landing_search(SearchConfig(simulations=300, temperature=0.0))
+    s = _landing_search(SearchConfig(simulations=300, temperature=0.0, c2=0.0))
     res = s.run(state[None, :], seed=0)
     goal_edges = res.tree.child_event[ROOT_INDEX] == airfield.GOAL_R26
     assert goal_edges.any()
@@ -126,7 +128,10 @@ def test_selection_scores_follow_the_formula() -> None:
     h = np.where(n > 0, t.h_sum[ROOT_INDEX] / np.maximum(n, 1), t.h_init[ROOT_INDEX])
     expected = q + 1.3 * t.prior[ROOT_INDEX] * math.sqrt(n.sum()) / (1 + n) + 0.7 * h + t.tiebreak[ROOT_INDEX]
     np.testing.assert_allclose(selection_scores(t, ROOT_INDEX, cfg), expected, rtol=0, atol=1e-12)
-    np.testing.assert_allclose(t.h_init[ROOT_INDEX], np.tanh(t.rho[ROOT_INDEX] / cfg.robustness_scale_m))
+    search = _landing_search(cfg)
+    stages = np.stack([[float(term.robustness(np.concatenate([airfield.start_state("SW")[None, :], kid])))
+                        for kid in LIB.rollout(airfield.start_state("SW"))] for term in search.shaping.terms])
+    np.testing.assert_allclose(t.h_init[ROOT_INDEX], search.shaping.h(stages))
 
 
 def test_the_logged_scores_are_the_ones_selection_maximises() -> None:
@@ -184,7 +189,8 @@ if __name__ == "__main__":
 
 
 def test_h_is_the_mean_of_each_rules_normalised_robustness() -> None:
-    """Two rules with their own scales: H of a child = mean of tanh(rho_r / scale_r), not the conjunction."""
+    """Two rules with their own scales: H of a child = the mean over the rules of 2 credit(rho_r, scale_r) - 1
+    (planner.shaping; one stage each), not a term of their conjunction."""
     text = """
 [rules.north]
 applies_to = "all"
@@ -201,5 +207,7 @@ formula = "always(alt < 5000)"
     cfg = SearchConfig(simulations=10, robustness_scale_m=300.0)
     res = Search(sc, UniformPolicy(LIB), ConstantValue(), LIB, rules, cfg).run(state[None, :], seed=0)
     north, low = res.rho_by_rule["north"], res.rho_by_rule["low"]
-    np.testing.assert_allclose(res.tree.h_init[ROOT_INDEX], (np.tanh(north / 50) + np.tanh(low / 300)) / 2)
+    expected = ((2 * credit(north, 50.0) - 1) + (2 * credit(low, 300.0) - 1)) / 2
+    np.testing.assert_allclose(res.tree.h_init[ROOT_INDEX], expected)
+    assert np.any(north < 0) and np.all(low > 0)  # both cases of the credit are exercised
     np.testing.assert_allclose(res.rho, np.minimum(north, low))

@@ -125,6 +125,33 @@ def test_prefix_summary_and_children_agree_with_rtamt(
     assert compiled.children(grown, children) == pytest.approx(expected, abs=1e-9)
 
 
+@SETTINGS
+@given(text=formulas(), sig=traces(3, 60), data=st.data())
+def test_best_case_bounds_every_continuation(text: str, sig: dict[str, np.ndarray], data: st.DataObject) -> None:
+    """No continuation of a prefix scores above the prefix's best case (rtamt's values of the whole traces), and
+    a prefix whose best case is <= 0 is violated by every continuation tried."""
+    _assume_rtamt_can(text, len(sig["a"]))
+    compiled = compile_formula(text, SIGNALS)
+    split = data.draw(st.integers(1, len(sig["a"]) - 1), label="split")
+    best = float(compiled.best_case(compiled.summarize(compiled.leaf_values(sig)[:, :split])))
+    rng = np.random.default_rng(data.draw(st.integers(0, 2**32 - 1), label="seed"))
+    for _ in range(3):
+        other = {k: v.copy() for k, v in sig.items()}
+        for k in SIGNALS:
+            other[k][split:] = rng.uniform(-5, 5, size=len(sig["a"]) - split)
+        assert rtamt_robustness(text, other) <= best + 1e-9, (text, best)
+    assert rtamt_robustness(text, sig) <= best + 1e-9
+
+
+def test_best_case_tells_a_decided_violation_from_an_open_one() -> None:
+    always = compile_formula("always(a > 0)", SIGNALS)
+    violated = always.leaf_values({"a": np.array([1.0, -2.0, 3.0])})
+    assert float(always.best_case(always.summarize(violated))) == pytest.approx(-2.0)
+    eventually = compile_formula("eventually(a > 5)", SIGNALS)
+    still_open = eventually.leaf_values({"a": np.array([1.0, -2.0, 3.0])})
+    assert float(eventually.best_case(eventually.summarize(still_open))) == np.inf
+
+
 @settings(max_examples=15, deadline=None, suppress_health_check=list(HealthCheck))
 @given(text=formulas(depth=3), length=st.integers(2, 2000), seed=st.integers(0, 2**32 - 1))
 def test_long_traces_agree_with_rtamt(text: str, length: int, seed: int) -> None:

@@ -338,6 +338,15 @@ class CompiledFormula:
             return np.broadcast_to(summary.coef[..., None, 0], child_leaves.shape[1:-1]).copy()
         return self._lat.evaluate(summary.coef, self._start_values(window))
 
+    def best_case(self, summary: Summary) -> Array:
+        """The highest robustness any continuation of the summarised prefixes can reach, (...,): the polynomial
+        with every variable at +inf (it is monotone in them), so a value <= 0 means the prefix has already decided
+        the formula violated whatever follows. +inf when the summary does not bound it (a prefix shorter than the
+        window, or a formula outside the fast fragment)."""
+        if summary.coef is None:
+            return np.full(summary.leaves.shape[1:-1], INF)
+        return summary.coef.max(axis=-1)
+
     def _symbolic(self, node: _Node, nodes: Mapping[int, Array], length: int,
                   record: dict[int, Array] | None = None) -> Array:
         """Value of ``node`` over the first ``length`` samples of the window as a polynomial in the variables

@@ -1,0 +1,205 @@
+"""The search's shaping of the rules' robustness (planner.shaping, planner.stl.stages): stage prefixes are exact
+STL (rtamt agrees), the credit does not saturate and is continuous, completing a stage raises H, a child that
+meets an event is scored on its samples up to the event, and a violated landing is not a win."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from core import airfield
+from planner.demos import store
+from planner.demos.tracks import read_tracks
+from planner.policy import HeuristicPolicy, ProgressValue
+from planner.primitives import build_library
+from planner.rules import load_rules, parse_rules
+from planner.search import Search, SearchConfig, _up_to_event
+from planner.shaping import Shaping, credit
+from planner.stl import compile_formula, parse_formula, rtamt_robustness
+from planner.stl.stages import exact_when_padded, n_stages, stage_prefixes
+
+SIGNALS = ("a", "b", "c", "d")
+LIB = build_library()
+
+
+def test_stage_prefixes_of_a_sequenced_eventuality() -> None:
+    f = parse_formula("eventually(a and always(d) and eventually(b and eventually(always(c))))", SIGNALS)
+    assert n_stages(f) == 3
+    texts = [str(p) for p in stage_prefixes(f)]
+    assert texts[0] == "eventually(((a >= 0.0) and always((d >= 0.0))))"
+    assert texts[1] == "eventually((((a >= 0.0) and always((d >= 0.0))) and eventually((b >= 0.0))))"
+    assert texts[2] == str(f)
+    for text in ("always(a and eventually(b))", "eventually(a) or eventually(b)", "(a -> eventually(b))", "a"):
+        one = parse_formula(text, SIGNALS)
+        assert n_stages(one) == 1 and [str(p) for p in stage_prefixes(one)] == [str(one)]
+    assert exact_when_padded(f) and exact_when_padded(parse_formula("eventually(always[0,5](a))", SIGNALS))
+    assert not exact_when_padded(parse_formula("eventually(eventually[2,5](a))", SIGNALS))
+
+
+@st.composite
+def chains(draw: st.DrawFn) -> str:
+    """Random sequenced eventualities: eventually(atom [and always(atom)] [and eventually(...)]), 1-4 deep."""
+    def atom() -> str:
+        sig = draw(st.sampled_from(SIGNALS))
+        return draw(st.sampled_from([sig, f"({sig} >= 0.5)", f"({sig} <= -1)", f"(abs({sig}) <= 2)"]))
+
+    depth = draw(st.integers(1, 4))
+    inner = draw(st.sampled_from([atom(), f"always({atom()})", f"always[0,{draw(st.integers(0, 3))}]({atom()})"]))
+    text = f"eventually({inner})"
+    for _ in range(depth - 1):
+        guard = f" and always({atom()})" if draw(st.booleans()) else ""
+        text = f"eventually({atom()}{guard} and {text})"
+    return text
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(chains(), st.integers(8, 40), st.integers(0, 2**31 - 1))
+def test_every_stage_prefix_agrees_with_rtamt(text: str, length: int, seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    signals = {k: rng.uniform(-3, 3, length) for k in SIGNALS}
+    for prefix in stage_prefixes(parse_formula(text, SIGNALS)):
+        compiled = compile_formula(str(prefix), SIGNALS)
+        ours = float(compiled.robustness({k: signals[k] for k in compiled.signal_names}))
+        ref = rtamt_robustness(str(prefix), {k: signals[k] for k in compiled.signal_names})
+        assert ours == pytest.approx(ref, abs=1e-9), str(prefix)
+
+
+def test_credit_keeps_a_gradient_far_away_and_is_continuous() -> None:
+    km = np.array([-10000.0, -9000.0, -1000.0, -1.0, 0.0, 5.0])
+    c = credit(km, 300.0)
+    assert c[1] - c[0] > 0.003  # a kilometre still counts at 10 km (tanh(rho / 200 m) reads -1.0 for both)
+    assert np.tanh(km[0] / 200.0) == np.tanh(km[1] / 200.0) == -1.0
+    assert np.all(np.diff(c) > 0) or np.all(np.diff(c[:-1]) > 0)
+    assert c[-1] == c[-2] == 1.0 and c[-3] == pytest.approx(1.0, abs=0.004)  # no jump at 0
+    rho = np.linspace(-5000, 1000, 6001)
+    assert np.max(np.abs(np.diff(credit(rho, 300.0)))) <= 1.0 / 300.0 + 1e-12  # Lipschitz: continuous
+
+
+@pytest.fixture(scope="module")
+def demo_tracks(tmp_path_factory: pytest.TempPathFactory) -> list[tuple[store.FlightInfo, np.ndarray]]:
+    root = tmp_path_factory.mktemp("demos")
+    demo = store.generate_demos(root, days=4, seed=5)
+    by_key = {(t.source, t.aircraft): t for t in read_tracks(root / "processed_data")}
+    out = []
+    for f in demo.flights:
+        if f.kind == "arrival":
+            track = next(t for (src, a), t in by_key.items() if src.endswith(f.file) and a == f.aircraft)
+            out.append((f, track.states()))
+    return out
+
+
+def test_completing_a_stage_raises_h_and_a_flown_pattern_ends_at_one(
+        demo_tracks: list[tuple[store.FlightInfo, np.ndarray]]) -> None:
+    """Along compliant landings of the pilot model: H of the trace so far jumps up (by about 2 / K) when the
+    trace first satisfies each stage prefix, and is 1 once the whole rule holds; a rule-breaker never gets 1."""
+    rules = load_rules()
+    checked = 0
+    for info, states in demo_tracks:
+        landing = rules.compile_scenario(info.scenario).rules[0]
+        shaping = Shaping.of([landing], 1000.0)
+        k = len(landing.stages)
+        ends = list(range(2, len(states) + 1, 5)) + [len(states)]
+        by_term = np.array([[float(t.robustness(states[:n])) for t in landing.stages] for n in ends])  # (E, K)
+        h = shaping.h(by_term.T)
+        if info.intent != "compliant":
+            assert h[-1] < 1.0
+            continue
+        assert h[-1] == pytest.approx(1.0)
+        for stage in range(k):
+            first = int(np.argmax(by_term[:, stage] > 0))
+            assert by_term[first, stage] > 0 and first > 0
+            assert h[first] > h[first - 1], (info, stage)
+        checked += 1
+    assert checked >= 10
+
+
+def test_up_to_event_repeats_the_event_sample() -> None:
+    kids = LIB.rollout(airfield.start_state("SW")[None, :])  # (1, A, 20, 6)
+    at = np.full((1, LIB.n_actions), -1)
+    at[0, 3] = 7
+    out = _up_to_event(kids, at)
+    np.testing.assert_array_equal(out[0, 3, :8], kids[0, 3, :8])
+    assert np.all(out[0, 3, 8:] == kids[0, 3, 7])
+    np.testing.assert_array_equal(np.delete(out, 3, axis=1), np.delete(kids, 3, axis=1))
+
+
+def _landing_search(text: str, config: SearchConfig) -> tuple[Search, np.ndarray]:
+    """A landing 300 m short of the runway 26 box, aligned and low: some children reach R26 within 20 s."""
+    ruleset = parse_rules(text, "test.toml")
+    sc = airfield.Scenario("E", "R26")
+    rules = ruleset.compile_scenario(sc).rules
+    start = np.array([airfield.RUNWAY_LENGTH_M + 1200.0, 0.0, airfield.FIELD_ELEVATION_M + 100.0, -math.pi,
+                      36.0, 0.0])
+    return Search(sc, HeuristicPolicy(LIB), ProgressValue(), LIB, rules, config), start
+
+
+RULES_NEAR = """
+[regions.near]
+x_m = [2000, 3000]
+y_m = [-300, 300]
+agl_m = [0, 400]
+[rules.stay]
+applies_to = "landing"
+formula = "always(near)"
+"""
+
+
+def test_an_event_child_is_scored_on_its_samples_up_to_the_event() -> None:
+    search, start = _landing_search(RULES_NEAR, SearchConfig(simulations=30))
+    res = search.run(start[None, :], seed=0)
+    kids = LIB.rollout(start)
+    events, at = airfield.first_event(kids)
+    hit = np.flatnonzero(events == airfield.GOAL_R26)
+    assert hit.size, "some primitives must reach the runway box"
+    rule = search.rules[0]
+    for a in hit:
+        cut = np.concatenate([start[None, :], kids[a, : at[a] + 1]])
+        assert res.rho_by_rule["stay"][a] == pytest.approx(float(rule.robustness(cut)), abs=1e-9)
+        # after the event the primitive leaves the region (it flies on past the threshold): scoring all 20 samples
+        # would see that, the samples up to the event do not
+        whole = np.concatenate([start[None, :], kids[a]])
+        assert float(rule.robustness(whole)) < res.rho_by_rule["stay"][a]
+
+
+RULES_NEVER = """
+[regions.far]
+x_m = [20000, 21000]
+y_m = [0, 1]
+[rules.impossible]
+applies_to = "landing"
+formula = "eventually(far)"
+"""
+
+
+def test_reaching_the_goal_with_a_rule_violated_is_not_a_win_in_stl_mode() -> None:
+    for c2, expected in ((1.0, -1.0), (0.0, 1.0)):
+        search, start = _landing_search(RULES_NEVER, SearchConfig(simulations=60, c2=c2))
+        res = search.run(start[None, :], seed=1)
+        goal = np.flatnonzero(res.tree.child_event[0] == airfield.GOAL_R26)
+        visited = goal[res.visits[goal] > 0]
+        assert visited.size
+        np.testing.assert_allclose(res.q[visited], expected)
+
+
+RULES_BROKEN = """
+[rules.never_low]
+applies_to = "landing"
+formula = "always(alt > 5000)"
+"""
+
+
+def test_a_rule_the_history_already_broke_does_not_keep_the_planner_from_the_goal() -> None:
+    """'always(alt > 5000)' is violated by the first flown sample whatever follows (its best case is below 0), so
+    no path can mend it: reaching the runway is a win again, where an open rule ('eventually(far)' above) makes it
+    a loss."""
+    search, start = _landing_search(RULES_BROKEN, SearchConfig(simulations=60, c2=1.0))
+    assert float(search.rules[0].compiled.best_case(search.rules[0].summarize(start[None, :]))) < 0
+    res = search.run(start[None, :], seed=1)
+    goal = np.flatnonzero(res.tree.child_event[0] == airfield.GOAL_R26)
+    visited = goal[res.visits[goal] > 0]
+    assert visited.size and np.all(res.rho[visited] < 0)
+    np.testing.assert_allclose(res.q[visited], 1.0)
