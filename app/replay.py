@@ -2,9 +2,10 @@
 
 The pieces are functions over a read ``logs.FlightLog`` so that other front ends (re-streaming to a ground
 station, notebooks) reuse them: ``summarize`` (scenario, result, decisions, flight time, final robustness per
-rule, recovery), ``timeline`` (one row per decision), ``format_summary`` / ``format_timeline`` (text),
-``summary_json`` (the ``--json`` object documented in the README) and ``plot`` (a PNG: the flown path in the runway
-frame over the rule regions and the runway with one decision's search tree, and robustness over time).
+rule, recovery, the quality measures of the flown path: ``flown_trace``, ``quality_of``), ``timeline`` (one row
+per decision), ``format_summary`` / ``format_timeline`` (text), ``summary_json`` (the ``--json`` object
+documented in the README) and ``plot`` (a PNG: the flown path in the runway frame over the rule regions and the
+runway with one decision's search tree, and robustness over time).
 
 Decisions are numbered from 1 here (K), as ``fly`` prints them; the file's ``step`` field counts from 0.
 """
@@ -28,6 +29,7 @@ from logs import foxglove as fg
 from logs import topics as t
 from logs.reader import FlightLog, read_flight
 from planner.flight import EVENT_END, EVENT_START
+from planner.quality import FlightQuality, flight_quality
 
 #: Region bounds (lower, upper: x m, y m, alt m MSL, +-inf when unbounded) and whether the flight's rules name it.
 Box = tuple[tuple[float, float, float], tuple[float, float, float], bool]
@@ -61,7 +63,8 @@ class FlightSummary:
     the end; robustness: rule -> final robustness (m) of the flown trace (from the end event; from the last
     decision when the end is missing, ``robustness_source`` says which); flight_time_s: first to last
     telemetry sample (s of simulation); recovered / recovery_note: from ``logs.reader``; topics: message
-    count per topic as read.
+    count per topic as read; quality: ``planner.quality.flight_quality`` of the flown path resampled to 1 Hz
+    (``flown_trace``), None without a known scenario or with fewer than 2 samples.
     """
 
     source: str
@@ -77,6 +80,7 @@ class FlightSummary:
     recovery_note: str | None
     topics: dict[str, int]
     last_sim_time_s: float | None
+    quality: FlightQuality | None = None
 
     @property
     def combined_robustness(self) -> float | None:
@@ -133,7 +137,53 @@ def summarize(log: FlightLog) -> FlightSummary:
     return FlightSummary(source=log.source, scenario=scenario, result=result, complete=end is not None,
                          decisions=len(decisions), flight_time_s=flight_time, states=len(states),
                          robustness=robustness, robustness_source=source, recovered=log.recovered,
-                         recovery_note=log.recovery_note, topics=log.counts, last_sim_time_s=last)
+                         recovery_note=log.recovery_note, topics=log.counts, last_sim_time_s=last,
+                         quality=quality_of(log, scenario))
+
+
+#: Slack (s) when telemetry times are compared with the 1 Hz sample times (as in ``FlownHistory.add``).
+_SAMPLE_SLACK_S = 1e-9
+
+
+def flown_trace(log: FlightLog) -> np.ndarray:
+    """The flown path as a 1 Hz trace (T, 6) in the ``core.kinematic`` layout, from /vehicle/state, sampled as
+    ``planner.flight.FlownHistory`` samples the flown history that ``fly`` judges: sample k is the first
+    telemetry sample at or after t0 + k s (t0: the first sample's ``sim_time_s``; 1e-9 s of slack for rounding),
+    for every whole second k that telemetry reaches (a gap repeats that sample). x_m, y_m, alt_m_msl and the
+    course (course_deg as a course angle; heading_deg when the course is missing) must be finite, or the sample
+    is skipped; airspeed and vertical speed missing count as 0."""
+    rows: list[tuple[float, list[float]]] = []
+    for s in log.payloads(t.VEHICLE_STATE.name):
+        if not isinstance(s, Mapping):
+            continue
+        course = _number(s.get("course_deg"))
+        course = course if course is not None else _number(s.get("heading_deg"))
+        when, x, y, z = (_number(s.get(k)) for k in ("sim_time_s", "x_m", "y_m", "alt_m_msl"))
+        if when is None or x is None or y is None or z is None or course is None:
+            continue
+        chi = float(airfield.bearing_deg_to_course(course))
+        rows.append((when, [x, y, z, chi, _number(s.get("airspeed_m_s")) or 0.0, _number(s.get("vs_m_s")) or 0.0]))
+    if not rows:
+        return np.zeros((0, 6))
+    rows.sort(key=lambda r: r[0])  # stable: samples of one time stay in file order
+    times = np.array([r[0] for r in rows])
+    n = int(math.floor(times[-1] - times[0] + _SAMPLE_SLACK_S)) + 1
+    due = times[0] + np.arange(n, dtype=float) - _SAMPLE_SLACK_S
+    picks = np.searchsorted(times, due, side="left")  # the first sample at or after each due time
+    return np.array([rows[i][1] for i in picks], dtype=float).reshape(-1, 6)
+
+
+def quality_of(log: FlightLog, scenario: str | None) -> FlightQuality | None:
+    """The quality measures of the flown path (``flown_trace``) for ``scenario`` ("W->R26"); None when the
+    scenario is unknown or unreadable, or the path has fewer than 2 samples."""
+    if not scenario:
+        return None
+    try:
+        parsed = airfield.Scenario.parse(scenario)
+    except ConfigError:
+        return None
+    trace = flown_trace(log)
+    return flight_quality(trace, parsed) if trace.shape[0] >= 2 else None
 
 
 def timeline(log: FlightLog) -> list[DecisionRow]:
@@ -165,7 +215,8 @@ def _metres(v: float | None) -> str:
 
 
 def format_summary(s: FlightSummary) -> str:
-    """A few readable lines: scenario and result, decisions and flight time, robustness per rule, recovery."""
+    """A few readable lines: scenario and result, decisions and flight time, robustness per rule, the quality of
+    the flown path (when known), recovery."""
     what = s.result.replace("_", " ") if s.result else "not recorded (the recording stops before the end)"
     lines = [f"{s.source}",
              f"  scenario     {s.scenario or 'unknown'}",
@@ -179,6 +230,8 @@ def format_summary(s: FlightSummary) -> str:
             lines.append(f"    {name:<12} {_metres(v)}{verdict}")
     else:
         lines.append("  robustness   none recorded")
+    if s.quality is not None:
+        lines.append(f"  quality      {format_quality(s.quality)}")
     if s.recovered:
         end = f" up to t={s.last_sim_time_s:.1f} s" if s.last_sim_time_s is not None else ""
         lines.append(f"  recovered    yes: {s.recovery_note}; read {s.decisions} decisions and "
@@ -186,6 +239,17 @@ def format_summary(s: FlightSummary) -> str:
     else:
         lines.append("  recovered    no (the file is complete)")
     return "\n".join(lines)
+
+
+def _plural(n: int, word: str) -> str:
+    return f"{n} {word}" if n == 1 else f"{n} {word}s"
+
+
+def format_quality(q: FlightQuality) -> str:
+    """One line: full turns, reversals, straight final (km), time to the goal (s), path length (km)."""
+    goal = "goal not reached" if q.time_to_goal_s is None else f"{q.time_to_goal_s:.0f} s to the goal"
+    return (f"{_plural(q.full_turns, 'full turn')}, {_plural(q.turn_reversals, 'reversal')}, "
+            f"straight final {q.straight_final_m * _KM:.1f} km, {goal}, path {q.path_length_m * _KM:.1f} km")
 
 
 def _min_rho(values: Mapping[str, float | None]) -> float | None:
@@ -209,12 +273,14 @@ def format_timeline(rows: Sequence[DecisionRow]) -> str:
 def summary_json(s: FlightSummary, rows: Sequence[DecisionRow] | None = None,
                  plot_path: str | None = None) -> dict[str, Any]:
     """The ``--json`` object: topics, decisions, result, robustness (minimum over rules, m), recovered, and
-    more (robustness_by_rule, flight time, the timeline when ``rows`` is given, the plot's path)."""
+    more (robustness_by_rule, flight time, quality (``FlightQuality.to_dict()`` or None), the timeline when
+    ``rows`` is given, the plot's path)."""
     out: dict[str, Any] = {
         "file": s.source, "scenario": s.scenario, "result": s.result, "complete": s.complete,
         "decisions": s.decisions, "flight_time_s": s.flight_time_s, "robustness": s.combined_robustness,
         "robustness_by_rule": s.robustness, "robustness_source": s.robustness_source, "satisfied": s.satisfied,
         "recovered": s.recovered, "recovery_note": s.recovery_note, "topics": s.topics, "plot": plot_path,
+        "quality": None if s.quality is None else s.quality.to_dict(),
     }
     if rows is not None:
         out["timeline"] = [{"decision": r.decision, "step": r.step, "time_s": r.time_s, "primitive": r.primitive,
@@ -234,13 +300,14 @@ def regions_of(log: FlightLog) -> dict[str, Box]:
             return fg.region_boxes(fg.decode(t.SCENE_REGIONS.name, recorded[-1]))
         except ValueError as e:
             raise DataError(f"{log.source}: the recorded regions cannot be read ({e})") from e
-    from planner.rules import DEFAULT_RULES_NAME, load_rules
+    from planner.rules import SHIPPED_RULES, load_rules
 
     name = log.config.get("rules")
     if not name:
         return {}
-    if name == DEFAULT_RULES_NAME:
-        ruleset = load_rules()
+    shipped = {file: key for key, file in SHIPPED_RULES.items()}
+    if name in shipped:
+        ruleset = load_rules(shipped[name])
     elif Path(name).is_file():
         ruleset = load_rules(name)
     else:

@@ -274,3 +274,128 @@ def test_flight_killed_mid_air_is_recovered_but_for_at_most_one_decision(tmp_pat
     assert out["decisions"] >= seen - 1
     assert "recovered    yes" in done.stderr and "no summary" in done.stderr
     assert out["robustness_source"].startswith("decision")
+
+
+# --- flight quality ---------------------------------------------------------------------------------------
+
+
+def _quality_of_file(path: Path) -> tuple[Any, np.ndarray]:
+    """``planner.quality.flight_quality`` of the file's /vehicle/state messages, resampled here to 1 Hz (the first
+    sample at or after each whole second since the first sample, as ``fly``'s flown history) with the scenario of
+    the start event; and that trace (T, 6)."""
+    import math
+
+    from core import airfield
+    from planner.quality import flight_quality
+
+    log = read_flight(path)
+    keys = ("sim_time_s", "x_m", "y_m", "alt_m_msl", "course_deg")
+    states = [s for s in log.payloads("/vehicle/state") if all(isinstance(s.get(k), int | float) for k in keys)]
+    (start,) = [e for e in log.payloads("/flight/event") if e["kind"] == "start"]
+    scenario = airfield.Scenario.parse(start["detail"]["scenario"])
+    rows = []
+    t0 = states[0]["sim_time_s"]
+    for s in states:
+        while s["sim_time_s"] >= t0 + len(rows) - 1e-9:
+            rows.append([s["x_m"], s["y_m"], s["alt_m_msl"], float(airfield.bearing_deg_to_course(s["course_deg"])),
+                         s["airspeed_m_s"], s["vs_m_s"]])
+    assert len(rows) == math.floor(states[-1]["sim_time_s"] - t0 + 1e-9) + 1
+    return flight_quality(np.array(rows), scenario), np.array(rows)
+
+
+def test_replay_quality_line_and_json_match_flight_quality_of_the_flown_states(
+        replay_flight: tuple[Path, dict[str, Any]], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    path, flown = replay_flight
+    want, trace = _quality_of_file(path)
+    assert main(["replay", str(path), "--json"]) == 0
+    captured = capsys.readouterr()
+    out = _last_json(captured.out)
+    assert set(out["quality"]) == {"full_turns", "turn_reversals", "straight_final_m", "time_to_goal_s",
+                                   "path_length_m"}
+    assert out["quality"] == pytest.approx(want.to_dict())
+    # three decisions from 8.5 km out: a minute of flight, no circle, no runway yet
+    assert out["quality"]["time_to_goal_s"] is None and out["quality"]["full_turns"] == 0
+    # the 1 Hz path is no longer than the path through every telemetry sample, nor shorter than its own chord
+    xy = np.array([[s["x_m"], s["y_m"]] for s in read_flight(path).payloads("/vehicle/state")])
+    fine_m = float(np.sum(np.hypot(*np.diff(xy, axis=0).T)))
+    chord_m = float(np.hypot(*(trace[-1, :2] - trace[0, :2])))
+    assert chord_m - 1e-6 <= out["quality"]["path_length_m"] <= fine_m + 1e-6
+    (line,) = [ln for ln in captured.err.splitlines() if ln.startswith("  quality")]
+    turns = "full turn" if want.full_turns == 1 else "full turns"
+    reversals = "reversal" if want.turn_reversals == 1 else "reversals"
+    assert line == (f"  quality      {want.full_turns} {turns}, {want.turn_reversals} {reversals}, "
+                    f"straight final {want.straight_final_m / 1000:.1f} km, goal not reached, "
+                    f"path {want.path_length_m / 1000:.1f} km")
+    # a recording cut short is judged on what it holds
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(path.read_bytes()[: int(path.stat().st_size * 0.8)])
+    assert main(["replay", str(cut), "--json"]) == 0
+    out = _last_json(capsys.readouterr().out)
+    assert out["quality"] == pytest.approx(_quality_of_file(cut)[0].to_dict())
+    assert out["quality"]["path_length_m"] <= want.path_length_m
+
+
+def test_replay_quality_is_null_without_a_scenario_or_with_fewer_than_2_samples(
+        replay_flight: tuple[Path, dict[str, Any]]) -> None:
+    import dataclasses
+
+    from app.replay import format_summary, summarize, summary_json
+    from logs.reader import FlightLog, LoggedMessage
+
+    path, _ = replay_flight
+    log = read_flight(path)
+
+    def keep(which: Any) -> FlightLog:
+        timeline = tuple(m for m in log.timeline if which(m))
+        messages = {topic: tuple(m for m in timeline if m.topic == topic) for topic in log.messages}
+        return dataclasses.replace(log, timeline=timeline, messages=messages)
+
+    def is_start(m: LoggedMessage) -> bool:
+        return m.topic == "/flight/event" and m.data.get("kind") == "start"
+
+    first_state = next(m for m in log.timeline if m.topic == "/vehicle/state")
+    full = summarize(log)
+    assert full.quality is not None and summary_json(full)["quality"] == full.quality.to_dict()
+    no_scenario = dataclasses.replace(keep(lambda m: not is_start(m)), metadata={})
+    one_sample = keep(lambda m: m.topic != "/vehicle/state" or m is first_state)
+    for flight in (no_scenario, one_sample):
+        s = summarize(flight)
+        assert s.quality is None
+        assert summary_json(s)["quality"] is None
+        assert "quality" not in format_summary(s)
+        assert set(summary_json(s)) == set(summary_json(full))
+
+
+def test_the_flown_trace_is_sampled_each_second_after_the_first_sample_so_the_goal_sample_is_kept() -> None:
+    """Telemetry at 10 Hz from t = 0.6 s ends, as ``fly`` ends it, on the 1 Hz sample that meets the R26 box
+    (entered at t = 40.3 s): the trace is sampled at 0.6 + k s (not at whole seconds of the clock, where the
+    sample at 40.0 s would still be outside), so the goal is reached at 40 s."""
+    from app.replay import flown_trace, format_summary, summarize
+    from core import airfield
+    from logs.reader import FlightLog, LoggedMessage
+
+    t0, k_goal, v = 0.6, 40, 46.3
+    x0 = airfield.R26_BOX_X_MAX_M + v * (k_goal + 0.3 - t0)
+    states = [{"sim_time_s": t0 + i / 10, "x_m": x0 - v * i / 10, "y_m": 20.0,
+               "alt_m_msl": airfield.FIELD_ELEVATION_M + 100.0, "course_deg": 251.9 + 1.0, "heading_deg": 251.9,
+               "airspeed_m_s": v, "vs_m_s": 0.0} for i in range(10 * k_goal + 1)]
+    start = {"sim_time_s": t0, "kind": "start", "detail": {"scenario": "E->R26"}, "message": "flying E->R26"}
+
+    def message(topic: str, data: dict[str, Any], seq: int) -> LoggedMessage:
+        ns = round(data["sim_time_s"] * 1e9)
+        return LoggedMessage(topic, ns, ns, seq, data)
+
+    timeline = (message("/flight/event", start, 0),
+                *(message("/vehicle/state", s, i + 1) for i, s in enumerate(states)))
+    log = FlightLog(source="synthetic", timeline=timeline, metadata={}, recovered=False,
+                    messages={"/vehicle/state": timeline[1:], "/flight/event": timeline[:1]})
+    trace = flown_trace(log)
+    assert trace.shape == (k_goal + 1, 6)
+    np.testing.assert_allclose(trace[:, 0], [x0 - v * k for k in range(k_goal + 1)])
+    code, index = airfield.first_event(trace)
+    assert (int(code), int(index)) == (airfield.GOAL_R26, k_goal)
+    quality = summarize(log).quality
+    assert quality is not None
+    assert quality.time_to_goal_s == k_goal
+    assert quality.straight_final_m == pytest.approx(v * k_goal) == quality.path_length_m
+    assert "40 s to the goal" in format_summary(summarize(log))

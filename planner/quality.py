@@ -1,0 +1,200 @@
+"""Flight-quality measures of a flown pattern, as an instructor would judge it: ``flight_quality(trace, scenario)``.
+
+The input is a flown 1 Hz trace (T, 6) in the ``core.kinematic`` layout (x m, y m, z m MSL, chi rad, v m/s,
+vs m/s; sample k at k seconds after sample 0) and its ``core.airfield.Scenario``. The whole trace is judged (not
+only the part inside the terminal area): a loop flown anywhere is a loop flown. The measures, exactly:
+
+Turn runs. The course change from sample k to k + 1 is ``wrap(chi[k+1] - chi[k])`` in [-pi, pi) (so a 1 Hz
+trace must turn less than 180 degrees per second, which any aircraft does); their running sum A (A[0] = 0) is
+the accumulated, unwrapped course (counter-clockwise positive). A is split into alternating *runs* at its
+turning points with hysteresis ``TURN_HYSTERESIS_DEG``: a turning point is confirmed once A has come back from
+its extreme by at least that much, so straight flight (A constant) and wiggles smaller than the hysteresis
+neither split nor end a run. A run's turn is A at its closing extreme minus A at its opening extreme (signed,
+rad). A wiggle before the first run is established and the final swing back of less than the hysteresis belong
+to no run. So every run turns by at least the hysteresis, and consecutive runs turn opposite ways.
+
+- ``full_turns``: the sum over runs of floor(|turn| / 360 degrees) (with 1e-9 rad of slack for rounding). A
+  normal pattern entry and landing (at most ~270-300 degrees one way) counts 0; two circles on final count 2
+  (the pattern's turns join the circles' run when they turn the same way: 270 + 720 degrees still counts 2).
+- ``turn_reversals``: how many pairs of consecutive runs both turn by at least ``REVERSAL_MIN_TURN_DEG``. While
+  that threshold is at most the hysteresis (the defaults: 15 and 15) this is the number of runs minus one.
+- ``time_to_goal_s``: the time (s, = index at 1 Hz) of the first sample with an event
+  (``core.airfield.first_event``: ground, out of bounds, a runway box, a sector) when that event is the wanted
+  goal, as ``fly`` judges success; None when the first event is another one or none was met.
+- ``straight_final_m``: for a landing only (``Scenario.is_landing``; 0 otherwise). The end sample is the goal
+  sample when ``time_to_goal_s`` is set, else the last sample. Walking back from it, a sample is on the final
+  while its course is within ``FINAL_MAX_COURSE_ERROR_DEG`` of the landing course (``R08_LANDING_COURSE_RAD``
+  toward +x, ``R26_LANDING_COURSE_RAD`` toward -x) and ``|y| <= FINAL_MAX_LATERAL_M`` (the goal box's half
+  width); the measure is the horizontal path length from the first sample of that unbroken stretch to the end
+  sample (m), 0 when the end sample itself is not on the final.
+- ``path_length_m``: the horizontal path length of the whole trace, sum of hypot(dx, dy) between samples (m).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from typing import Any, Final
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from core import airfield
+from core.angles import wrap_course_rad
+from core.kinematic import CHI, STATE_DIM, X, Y
+
+FloatArray = NDArray[np.float64]
+
+#: Time between trace samples (s): the flown history is 1 Hz.
+SAMPLE_DT_S: Final = 1.0
+#: A run of turning ends only once the course has come back from the run's extreme by at least this (deg).
+TURN_HYSTERESIS_DEG: Final = 15.0
+#: A change of turning direction is a reversal when the runs on both sides turn at least this much (deg).
+REVERSAL_MIN_TURN_DEG: Final = 15.0
+#: One full turn (deg).
+FULL_TURN_DEG: Final = 360.0
+#: Largest course error from the landing course on the straight final (deg, inclusive).
+FINAL_MAX_COURSE_ERROR_DEG: Final = 10.0
+#: Largest cross-track offset |y| from the runway centre line on the straight final (m, inclusive).
+FINAL_MAX_LATERAL_M: Final = airfield.RUNWAY_GOAL_HALF_WIDTH_M
+#: Slack for rounding when counting full turns (rad): 360 degrees less this still counts one.
+_FULL_TURN_SLACK_RAD: Final = 1e-9
+
+
+@dataclass(frozen=True)
+class FlightQuality:
+    """The quality measures of one flown trace (see the module docstring for the exact definitions).
+
+    full_turns: 360-degree turns flown; turn_reversals: changes of turning direction between turns of at least
+    REVERSAL_MIN_TURN_DEG; straight_final_m: length of the straight aligned final flown at the end (m, 0 for a
+    departure or a misaligned end); time_to_goal_s: seconds from the start to the first sample in the wanted goal
+    (None when it was not reached); path_length_m: horizontal path length (m).
+    """
+
+    full_turns: int
+    turn_reversals: int
+    straight_final_m: float
+    time_to_goal_s: float | None
+    path_length_m: float
+
+    def to_dict(self) -> dict[str, Any]:
+        """The fields as a JSON-ready dict (ints, floats and None), keys as the field names."""
+        return asdict(self)
+
+
+def _check(trace: ArrayLike) -> FloatArray:
+    s = np.asarray(trace, dtype=float)
+    if s.ndim != 2 or s.shape[1] != STATE_DIM or s.shape[0] < 1:
+        raise ValueError(f"trace must have shape (T, {STATE_DIM}) with T >= 1, got {s.shape}")
+    if not np.all(np.isfinite(s[:, [X, Y, CHI]])):
+        raise ValueError("trace positions and courses must be finite")
+    return s
+
+
+def accumulated_course_rad(chi_rad: ArrayLike) -> FloatArray:
+    """The accumulated, unwrapped course change A (T,) (rad, CCW positive, A[0] = 0) of courses (T,) (rad):
+    the running sum of the sample-to-sample changes, each wrapped to [-pi, pi)."""
+    chi = np.asarray(chi_rad, dtype=float).reshape(-1)
+    if chi.size == 0:
+        return np.zeros(0)
+    return np.concatenate([[0.0], np.cumsum(wrap_course_rad(np.diff(chi)))])
+
+
+def turn_runs_rad(chi_rad: ArrayLike, hysteresis_deg: float = TURN_HYSTERESIS_DEG) -> FloatArray:
+    """Signed turn (rad, CCW positive) of each run of turning one way, in order: courses (T,) rad -> (R,).
+
+    Runs are split at the turning points of the accumulated course (``accumulated_course_rad``), each confirmed
+    once the course has come back at least ``hysteresis_deg`` from its extreme; every run turns at least that
+    much and consecutive runs alternate in sign (see the module docstring).
+    """
+    a = accumulated_course_rad(chi_rad)
+    h = math.radians(hysteresis_deg)
+    runs: list[float] = []
+    if a.size == 0:
+        return np.zeros(0)
+    # Before the first run: the lowest and highest course so far; the first run starts at one of them.
+    lo = hi = float(a[0])
+    direction = 0
+    start = extreme = 0.0
+    for v in map(float, a[1:]):
+        if direction == 0:
+            if v - lo >= h:
+                direction, start, extreme = 1, lo, v
+            elif hi - v >= h:
+                direction, start, extreme = -1, hi, v
+            else:
+                lo, hi = min(lo, v), max(hi, v)
+            continue
+        if (v - extreme) * direction >= 0:  # still turning the run's way (or straight): the run goes on
+            extreme = v
+        elif (extreme - v) * direction >= h:  # came back by the hysteresis: the run ends at its extreme
+            runs.append(extreme - start)
+            direction, start, extreme = -direction, extreme, v
+    if direction != 0:
+        runs.append(extreme - start)
+    return np.array(runs, dtype=float)
+
+
+def count_full_turns(runs_rad: ArrayLike) -> int:
+    """Full turns in runs (R,) (rad): the sum of floor(|turn| / 360 degrees) over the runs."""
+    r = np.abs(np.asarray(runs_rad, dtype=float))
+    return int(np.sum(np.floor((r + _FULL_TURN_SLACK_RAD) / math.radians(FULL_TURN_DEG))))
+
+
+def count_reversals(runs_rad: ArrayLike, min_turn_deg: float = REVERSAL_MIN_TURN_DEG) -> int:
+    """Pairs of consecutive runs (R,) (rad, alternating in sign) that both turn at least ``min_turn_deg``."""
+    big = np.abs(np.asarray(runs_rad, dtype=float)) >= math.radians(min_turn_deg)
+    return int(np.sum(big[1:] & big[:-1]))
+
+
+def path_length_m(trace: ArrayLike) -> float:
+    """Horizontal path length (m) of a trace (T, 6): the sum of the distances between consecutive samples."""
+    s = _check(trace)
+    return float(np.sum(np.hypot(np.diff(s[:, X]), np.diff(s[:, Y]))))
+
+
+def goal_sample(trace: ArrayLike, scenario: airfield.Scenario) -> int | None:
+    """Index of the first sample of a trace (T, 6) with an event (``core.airfield.first_event``) when that event
+    is the scenario's goal; None otherwise (another event first, or none)."""
+    code, index = airfield.first_event(_check(trace))
+    return int(index) if int(code) == scenario.goal_index else None
+
+
+def time_to_goal_s(trace: ArrayLike, scenario: airfield.Scenario) -> float | None:
+    """Seconds from sample 0 to ``goal_sample`` of a 1 Hz trace (T, 6); None when the goal was not reached."""
+    k = goal_sample(trace, scenario)
+    return None if k is None else k * SAMPLE_DT_S
+
+
+def straight_final_m(trace: ArrayLike, scenario: airfield.Scenario, end: int | None = None) -> float:
+    """Length (m, horizontal path) of the straight aligned final ending at sample ``end`` (default the last) of a
+    trace (T, 6): the unbroken stretch back from ``end`` with the course within FINAL_MAX_COURSE_ERROR_DEG of
+    the landing course and |y| <= FINAL_MAX_LATERAL_M. 0 for a departure or when sample ``end`` is off it."""
+    s = _check(trace)
+    if not scenario.is_landing:
+        return 0.0
+    last = s.shape[0] - 1 if end is None else int(end)
+    if not 0 <= last < s.shape[0]:
+        raise ValueError(f"end must index the trace (0..{s.shape[0] - 1}), got {end}")
+    course = airfield.R08_LANDING_COURSE_RAD if scenario.goal == "R08" else airfield.R26_LANDING_COURSE_RAD
+    error = np.abs(wrap_course_rad(s[: last + 1, CHI] - course))
+    on_final = (error <= math.radians(FINAL_MAX_COURSE_ERROR_DEG)) & (np.abs(s[: last + 1, Y]) <= FINAL_MAX_LATERAL_M)
+    if not on_final[last]:
+        return 0.0
+    off = np.flatnonzero(~on_final)
+    first = int(off[-1]) + 1 if off.size else 0
+    return path_length_m(s[first : last + 1])
+
+
+def flight_quality(trace: ArrayLike, scenario: airfield.Scenario) -> FlightQuality:
+    """The quality measures of a flown 1 Hz trace (T, 6), T >= 1, flying ``scenario`` (module docstring).
+
+    ValueError when the trace is not (T, 6) or its x, y or course is not finite.
+    """
+    s = _check(trace)
+    runs = turn_runs_rad(s[:, CHI])
+    goal = goal_sample(s, scenario)
+    return FlightQuality(full_turns=count_full_turns(runs), turn_reversals=count_reversals(runs),
+                         straight_final_m=straight_final_m(s, scenario, goal),
+                         time_to_goal_s=None if goal is None else goal * SAMPLE_DT_S,
+                         path_length_m=path_length_m(s))
