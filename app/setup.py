@@ -10,13 +10,13 @@ from pathlib import Path
 from core import airfield
 from core.errors import ConfigError
 from planner.decision import Planner
-from planner.policy import BlendedValue, Policy, ProgressValue, ValueFunction, make_policy
+from planner.policy import BlendedValue, GoalValue, Policy, ProgressValue, ValueFunction, make_policy
 from planner.primitives import PrimitiveLibrary, build_library
 from planner.rules import RuleSet, ScenarioRules, load_rules
 from planner.search import SearchConfig
 
 POLICY_NAMES = ("bc", "goalgail", "heuristic", "uniform")
-DEFAULT_POLICY = "heuristic"
+DEFAULT_POLICY = "goalgail"
 DEFAULT_SIMULATIONS = 500
 
 
@@ -56,12 +56,14 @@ def load_policy(spec: str, library: PrimitiveLibrary) -> Policy:
     raise ConfigError(f"unknown policy {spec!r}; choose one of {', '.join(POLICY_NAMES)} or a checkpoint path")
 
 
-VALUE_NAMES = ("progress", "costmap", "costmap+progress")
-#: The leaf value: "progress" (the geometric guide's goal progress), "costmap" (visit frequency of the embedded
-#: demonstrations, ``planner.costmap``; built on first use into the cache directory) or "costmap+progress", their
-#: mean, the default: the cost map says where aircraft fly, progress which way is toward this goal (in-process,
-#: 24 episodes over 6 cells with the BC prior: success 1.0 against 0.83 with progress alone).
-DEFAULT_VALUE = "costmap+progress"
+VALUE_NAMES = ("costmap+goal", "costmap", "goal", "progress", "costmap+progress")
+#: The leaf value. "costmap" is the visit frequency of the embedded demonstrations (the paper's v(s),
+#: ``planner.costmap``; built on first use into the cache directory): where aircraft fly. "goal" knows only the goal
+#: (``planner.policy.GoalValue``: the path to the final approach fix, or toward the sector). "costmap+goal", their
+#: mean, is the default: neither knows the pattern's legs or the climb-out rule, so "without the STL term" is an
+#: honest ablation. "progress" is the geometric guide's goal progress, which does know the pattern
+#: (``planner.guide``): kept for comparison, with "costmap+progress".
+DEFAULT_VALUE = "costmap+goal"
 
 
 def cache_dir() -> Path:
@@ -73,15 +75,16 @@ def cache_dir() -> Path:
 
 def load_value(name: str) -> ValueFunction:
     """The leaf value function by name (VALUE_NAMES)."""
-    if name == "progress":
-        return ProgressValue()
-    if name in ("costmap", "costmap+progress"):
+    simple: dict[str, ValueFunction] = {"goal": GoalValue(), "progress": ProgressValue()}
+    if name in simple:
+        return simple[name]
+    if name in ("costmap", "costmap+goal", "costmap+progress"):
         from planner.costmap import default_costmap
 
         costmap = default_costmap(cache_dir())
         if name == "costmap":
             return costmap
-        return BlendedValue([(costmap, 0.5), (ProgressValue(), 0.5)])
+        return BlendedValue([(costmap, 0.5), (simple[name.split("+")[1]], 0.5)])
     raise ConfigError(f"unknown value function {name!r}; choose one of {', '.join(VALUE_NAMES)}")
 
 
@@ -93,7 +96,7 @@ def scenario_from(start: str | None, goal: str | None) -> airfield.Scenario:
 
 def build_setup(scenario: airfield.Scenario, policy: str = DEFAULT_POLICY, rules_path: str | None = None,
                 stl: bool = True, simulations: int | None = DEFAULT_SIMULATIONS, budget_s: float | None = None,
-                temperature: float = 1.0, c1: float = 0.5, c2: float = 1.0,
+                temperature: float = 0.0, c1: float = SearchConfig.c1, c2: float = SearchConfig.c2,
                 value: str = DEFAULT_VALUE) -> PlannerSetup:
     library = build_library()
     ruleset = load_rules(rules_path)

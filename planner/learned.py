@@ -261,19 +261,23 @@ def _mlp(sizes: list[int]) -> nn.Sequential:
 
 @dataclass(frozen=True)
 class ModelArgs:
-    """Constructor arguments of TrajectoryModel (stored in checkpoints)."""
+    """Constructor arguments of TrajectoryModel (stored in checkpoints). ``goal_input`` False makes the paper's
+    behaviour cloning baseline: no goal vector, the goal is ignored (GoalGAIL's generator takes it)."""
 
     channels: int = 32
     levels: int = 3
     kernel: int = 3
     goal_dim: int = 32
     hidden: int = 256
+    goal_input: bool = True
 
     def __post_init__(self) -> None:
         for name in ("channels", "levels", "kernel", "goal_dim", "hidden"):
             v = getattr(self, name)
-            if not isinstance(v, int) or v < 1:
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ConfigError(f"model argument {name} must be a positive integer, got {v!r}")
+        if not isinstance(self.goal_input, bool):
+            raise ConfigError(f"model argument goal_input must be true or false, got {self.goal_input!r}")
         if 1 + (self.kernel - 1) * (2**self.levels - 1) * 2 < HISTORY_SAMPLES:
             raise ConfigError(f"TCN receptive field shorter than {HISTORY_SAMPLES} samples: raise levels or kernel")
 
@@ -288,8 +292,9 @@ class TrajectoryModel(nn.Module):
         self.args = args or ModelArgs()
         a = self.args
         self.encoder = TCN(HISTORY_CHANNELS, a.channels, a.levels, a.kernel)
-        self.goal_mlp = _mlp([N_GOALS, a.goal_dim, a.goal_dim])
-        self.decoder = _mlp([a.channels + a.goal_dim + CONTEXT_DIM, a.hidden, a.hidden, FUTURE_SAMPLES * 3])
+        goal_dim = a.goal_dim if a.goal_input else 0
+        self.goal_mlp = _mlp([N_GOALS, a.goal_dim, a.goal_dim]) if a.goal_input else None
+        self.decoder = _mlp([a.channels + goal_dim + CONTEXT_DIM, a.hidden, a.hidden, FUTURE_SAMPLES * 3])
         # Start as the constant-velocity extrapolation: the last layer's output is a correction.
         last = self.decoder[-1]
         assert isinstance(last, nn.Linear)
@@ -297,7 +302,9 @@ class TrajectoryModel(nn.Module):
         nn.init.zeros_(last.bias)
 
     def goal_features(self, goal: Tensor) -> Tensor:
-        """goal (B,) int64 -> (B, goal_dim) through the goal MLP of the one-hot."""
+        """goal (B,) int64 -> (B, goal_dim) through the goal MLP of the one-hot; (B, 0) without a goal input."""
+        if self.goal_mlp is None:
+            return torch.zeros((goal.shape[0], 0), dtype=torch.float32)
         onehot = nn.functional.one_hot(goal, N_GOALS).to(torch.float32)
         out: Tensor = self.goal_mlp(onehot)
         return out

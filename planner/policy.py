@@ -7,6 +7,7 @@ implement the same protocols.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import Protocol, runtime_checkable
 
@@ -15,7 +16,7 @@ from numpy.typing import NDArray
 
 from core import airfield
 from core.errors import ConfigError
-from core.kinematic import X, Y, Z
+from core.kinematic import CHI, X, Y, Z
 from planner import guide
 from planner.primitives import PrimitiveLibrary, build_library
 
@@ -90,8 +91,78 @@ class HeuristicPolicy:
         return (1.0 - self.epsilon) * p + self.epsilon / p.shape[1]
 
 
+#: Goal value of a landing: the final approach fix lies this far out on the extended centre line (m), at this height
+#: above the field (m, a 3-degree path to the threshold); the value falls to 0 over GOAL_VALUE_RANGE_M of path.
+FAF_DISTANCE_M = 2500.0
+FAF_HEIGHT_M = 150.0
+GOAL_VALUE_RANGE_M = 16000.0
+#: "On final" for the goal value: within this distance of the centre line (m), between the threshold and the fix,
+#: flying within 30 degrees of the landing direction.
+FINAL_HALF_WIDTH_M = 500.0
+FINAL_COS = math.cos(math.radians(30.0))
+#: Altitude error counts this many times as much as horizontal distance.
+ALTITUDE_WEIGHT = 3.0
+#: A heading error toward the next point of the path costs the arc flown to correct it: this radius (m, a 90-degree
+#: primitive at 70 kt turns on about 460 m) times the error (rad).
+TURN_RADIUS_M = 460.0
+
+
+class GoalValue:
+    """A value that knows only the goal, never the rules (the honest ablation's value, with the cost map):
+    in [0, 1], falling with the path left to the goal.
+
+    A landing's path is to the final approach fix (FAF_DISTANCE_M out on the extended centre line, counting the
+    turn toward it: ``_path_to``) and then down the centre line to the threshold; once on final (near the centre
+    line between the threshold and the fix, flying roughly the landing direction) it is the distance to the
+    threshold plus ALTITUDE_WEIGHT times the error from a path descending from FAF_HEIGHT_M above the field at
+    the fix to the threshold (off the final the altitude does not count). Nothing of downwind or base: without
+    the STL term a planner guided by this value flies straight-in approaches, as the rules forbid. A departure's
+    path is to the middle of its goal (with the turn toward it), the terminal circle on the goal sector's
+    bearing, and the value falls to 0 over a terminal diameter, so that it has a slope everywhere in the area;
+    nothing of the straight climb-out either.
+    """
+
+    name = "goal"
+
+    def value(self, states: Array, scenario: airfield.Scenario) -> Array:
+        s = np.asarray(states, dtype=float)
+        if not scenario.is_landing:
+            return self._departure(s, scenario)
+        threshold_x = airfield.RUNWAY_LENGTH_M if scenario.goal == "R26" else 0.0
+        out_dir = 1.0 if scenario.goal == "R26" else -1.0  # from the threshold along the approach, +x for 26
+        landing_course = airfield.R26_LANDING_COURSE_RAD if scenario.goal == "R26" else airfield.R08_LANDING_COURSE_RAD
+        along = (s[..., X] - threshold_x) * out_dir  # metres out on the approach side
+        glide_z = airfield.FIELD_ELEVATION_M + FAF_HEIGHT_M * np.clip(along, 0.0, FAF_DISTANCE_M) / FAF_DISTANCE_M
+        on_final = ((np.abs(s[..., Y]) <= FINAL_HALF_WIDTH_M) & (along >= -100.0) & (along <= FAF_DISTANCE_M)
+                    & (np.cos(s[..., CHI] - landing_course) >= FINAL_COS))
+        to_threshold = np.hypot(along, s[..., Y]) + ALTITUDE_WEIGHT * np.abs(s[..., Z] - glide_z)
+        # Off the final the altitude does not count: how to get down to the fix is not the goal's business.
+        faf_x = threshold_x + out_dir * FAF_DISTANCE_M
+        to_faf = _path_to(s, faf_x, 0.0) + FAF_DISTANCE_M
+        d = np.where(on_final, to_threshold, to_faf)
+        return np.clip(1.0 - d / GOAL_VALUE_RANGE_M, 0.0, 1.0)
+
+    @staticmethod
+    def _departure(s: Array, scenario: airfield.Scenario) -> Array:
+        aim = airfield.bearing_deg_to_course(airfield.SECTOR_WIDTH_DEG * airfield.GOAL_INDEX[scenario.goal])
+        r = airfield.TERMINAL_RADIUS_M
+        cx, cy = airfield.FIELD_CENTER_XY_M
+        d = _path_to(s, cx + r * math.cos(aim), cy + r * math.sin(aim))
+        return np.clip(1.0 - d / (2.0 * r), 0.0, 1.0)
+
+
+def _path_to(s: Array, x: float, y: float) -> Array:
+    """Length (m) of a path from states (..., 6) to the point (x, y): the distance plus TURN_RADIUS_M times the
+    heading error toward it."""
+    dx, dy = x - s[..., X], y - s[..., Y]
+    error = np.abs(np.angle(np.exp(1j * (np.arctan2(dy, dx) - s[..., CHI]))))
+    return np.hypot(dx, dy) + TURN_RADIUS_M * error
+
+
 class ProgressValue:
-    """Goal progress from the geometric guide (``planner.guide.progress``), in [0, 1]."""
+    """Goal progress from the geometric guide (``planner.guide.progress``), in [0, 1]. The guide knows the
+    pattern's legs and the straight climb-out, so a planner valued by it already follows the rules: not for an
+    ablation of the STL term (see ``GoalValue``)."""
 
     name = "progress"
 

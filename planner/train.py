@@ -181,10 +181,14 @@ class TrainConfig:
     weight_decay: float = 1e-4
     seed: int = 0
     val_fraction: float = 0.15
-    adv_weight: float = 0.02
+    adv_weight: float = 0.1
+    #: The discriminator's learning rate (None: ``lr``); a third of the generator's keeps it from collapsing to
+    #: chance early (measured: 4 epochs of 120 steps, validation accuracy 0.56 against 0.50 at 3e-3).
+    disc_lr: float | None = 1e-3
     short_fraction: float = 0.05
     max_steps_per_epoch: int | None = None
-    model: ModelArgs = field(default_factory=ModelArgs)
+    #: The generator's arguments; None: the algorithm's (BC without the goal input, as the paper's baseline).
+    model: ModelArgs | None = None
     discriminator: DiscriminatorArgs = field(default_factory=DiscriminatorArgs)
 
     def __post_init__(self) -> None:
@@ -199,8 +203,13 @@ class TrainConfig:
         if self.max_steps_per_epoch is not None and self.max_steps_per_epoch < 1:
             raise ConfigError("max_steps_per_epoch must be at least 1")
 
+    @property
+    def model_args(self) -> ModelArgs:
+        """The generator's arguments: ``model``, or the algorithm's default (BC: no goal input; GoalGAIL: with)."""
+        return self.model if self.model is not None else ModelArgs(goal_input=self.algo != "bc")
+
     def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        return {**asdict(self), "model": asdict(self.model_args)}
 
 
 @dataclass
@@ -277,7 +286,7 @@ def train(train_set: Windows, val_set: Windows, config: TrainConfig,
     rng = np.random.default_rng(config.seed)
     data = prepare(train_set, config.short_fraction, config.seed)
     val = prepare(val_set)
-    model = TrajectoryModel(config.model)
+    model = TrajectoryModel(config.model_args)
     disc = Discriminator(config.discriminator) if config.algo == "goalgail" else None
     steps_per_epoch = math.ceil(len(data) / config.batch_size)
     if config.max_steps_per_epoch is not None:
@@ -287,8 +296,9 @@ def train(train_set: Windows, val_set: Windows, config: TrainConfig,
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=total_steps, eta_min=config.lr * 0.01)
     d_opt = d_sched = None
     if disc is not None:
-        d_opt = torch.optim.AdamW(disc.parameters(), lr=config.lr, weight_decay=config.weight_decay)
-        d_sched = torch.optim.lr_scheduler.CosineAnnealingLR(d_opt, T_max=total_steps, eta_min=config.lr * 0.01)
+        d_lr = config.lr if config.disc_lr is None else config.disc_lr
+        d_opt = torch.optim.AdamW(disc.parameters(), lr=d_lr, weight_decay=config.weight_decay)
+        d_sched = torch.optim.lr_scheduler.CosineAnnealingLR(d_opt, T_max=total_steps, eta_min=d_lr * 0.01)
     cv = constant_velocity_predictions(val_set.history)
     baselines: dict[str, float] = {}
     for key, cv_pred in cv.items():

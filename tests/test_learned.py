@@ -161,7 +161,7 @@ def test_the_goal_reaches_the_decoder_and_changes_prediction_and_prior() -> None
     data = _goal_windows(256, seed=0)
     val = _goal_windows(32, seed=1)
     res = train(data, val, TrainConfig(algo="bc", epochs=15, batch_size=32, seed=0, short_fraction=0.0,
-                                       model=ModelArgs(channels=8, goal_dim=16, hidden=64)))
+                                       model=ModelArgs(channels=8, goal_dim=16, hidden=64, goal_input=True)))
     assert res.epochs[-1]["val_ade_m"] < 0.5 * res.baselines["cv_chord_ade_m"]
     policy = LearnedPolicy(res.model, "test", LIB)
     h = _flown(_state(x=-1500.0, y=2500.0, chi=2.5), "70kt/0fpm/S0", 10)
@@ -176,7 +176,23 @@ def test_the_goal_reaches_the_decoder_and_changes_prediction_and_prior() -> None
     assert LIB.names[int(np.argmax(ps))] == "70kt/0fpm/R90"
 
 
-@pytest.mark.parametrize("algo", ["bc", "goalgail"])
+def test_bc_has_no_goal_input_and_goalgail_has_one() -> None:
+    """The paper's BC baseline ignores the goal (no goal vector); GoalGAIL's generator takes it."""
+    assert TrainConfig(algo="bc").model_args.goal_input is False
+    assert TrainConfig(algo="goalgail").model_args.goal_input is True
+    model = TrajectoryModel(ModelArgs(channels=8, goal_dim=8, hidden=32, goal_input=False))
+    assert model.goal_mlp is None and sum(p.numel() for p in model.parameters()) < sum(
+        p.numel() for p in TrajectoryModel(ModelArgs(channels=8, goal_dim=8, hidden=32)).parameters())
+    torch.nn.init.normal_(model.decoder[-1].weight)  # so that the decoder is not the constant-velocity start
+    policy = LearnedPolicy(model, "bc-test", LIB)
+    h = _flown(_state(x=-1500.0, y=2500.0, chi=2.5), "70kt/0fpm/S0", 10)
+    np.testing.assert_array_equal(policy.predict(h, "N"), policy.predict(h, "S"))
+    bc = load_policy("bc", LIB)
+    assert bc.model.args.goal_input is False
+    np.testing.assert_array_equal(bc.predict(h, "N"), bc.predict(h, "R26"))
+
+
+@pytest.mark.parametrize("algo", ["goalgail"])
 def test_shipped_weights_condition_on_the_goal(algo: str) -> None:
     policy = load_policy(algo, LIB)
     # Climbing out of runway 26 at 1200 ft above the field, past its departure end, heading west-south-west.
@@ -231,7 +247,8 @@ def test_goalgail_trains_its_discriminator_and_logs_it_every_epoch(learned_demo:
     for m in logged:
         assert 0.0 <= m["disc_acc"] <= 1.0 and 0.0 <= m["val_disc_acc"] <= 1.0
         assert m["disc_loss"] > 0 and m["train_adv"] > 0
-        assert m["train_loss"] == pytest.approx(m["train_mse"] + 0.02 * m["train_adv"], rel=1e-5)
+        weight = TrainConfig().adv_weight
+        assert m["train_loss"] == pytest.approx(m["train_mse"] + weight * m["train_adv"], rel=1e-5)
     torch.manual_seed(0)  # the initial weights train() started from
     TrajectoryModel(TINY)
     init = Discriminator(TINY_D)
