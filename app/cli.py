@@ -17,6 +17,11 @@ from app.setup import DEFAULT_POLICY, DEFAULT_SIMULATIONS, DEFAULT_VALUE, VALUE_
 from core.errors import ProjectError
 from planner.flight import DEFAULT_MAX_STEPS
 
+#: The paper's table (and evaluate's defaults): its policies, and simulations per decision.
+TABLE_POLICIES = ("bc", "goalgail")
+SIMULATORS = ("kinematic", "jsbsim")
+EVALUATE_SIMULATIONS = 200
+
 log = logging.getLogger("app")
 
 
@@ -81,27 +86,42 @@ def build_parser() -> argparse.ArgumentParser:
     budget.add_argument("--budget", type=_positive_float, metavar="SECONDS",
                         help="wall-clock planning budget per decision instead of a simulation count")
     fly.add_argument("--speedup", type=_positive_float, default=1.0, help="simulation speed-up (default 1)")
+    fly.add_argument("--wind", default="random", metavar="calm|random|KT@DEG[Ggust]",
+                     help="the started simulator's wind, drawn from --seed (default random: up to 10 kt, gusts)")
+    fly.add_argument("--temperature", type=float, choices=(0.0, 1.0), default=0.0,
+                     help="0: fly the most visited primitive (default); 1: sample by visits (the paper)")
     fly.add_argument("--max-steps", type=_positive_int, default=DEFAULT_MAX_STEPS,
                      help=f"decisions before timeout (default {DEFAULT_MAX_STEPS})")
     fly.add_argument("--log", metavar="PATH", help="MCAP file to record to (default runs/<time>_<scenario>.mcap)")
     fly.add_argument("--gcs", metavar="URL", help="forward to a ground station, e.g. udpout:127.0.0.1:14550")
     fly.add_argument("--json", action="store_true", help="print one JSON object as the last line")
 
-    ev = sub.add_parser("evaluate", help="episodes per scenario cell with and without the STL term")
-    ev.add_argument("--episodes", type=_positive_int, default=10, help="episodes per cell and mode (default 10)")
-    ev.add_argument("--cells", help="comma-separated scenarios (W->R26,R08->N) or landing, takeoff, all")
-    ev.add_argument("--workers", type=_positive_int, default=2, help="parallel processes (default 2)")
-    ev.add_argument("--simulations", type=_positive_int, default=DEFAULT_SIMULATIONS,
-                    help=f"simulations per decision (default {DEFAULT_SIMULATIONS})")
-    ev.add_argument("--max-steps", type=_positive_int, default=DEFAULT_MAX_STEPS,
-                    help=f"decisions per episode (default {DEFAULT_MAX_STEPS})")
+    ev = sub.add_parser("evaluate", help="the paper's Table I: episodes per cell, planner and mode, in wind")
+    ev.add_argument("--episodes", type=_positive_int, default=10,
+                    help="episodes per cell, planner and mode (default 10)")
+    ev.add_argument("--cells", help="comma-separated scenarios (W->R26,R08->N) or landing, takeoff, all (default)")
+    ev.add_argument("--policy", default=",".join(TABLE_POLICIES),
+                    help=f"policies, comma-separated (default {','.join(TABLE_POLICIES)}: the table's)")
     ev.add_argument("--stl", choices=("both", "on", "off"), default="both",
                     help="run with the STL term, without it, or both (default)")
-    ev.add_argument("--policy", default=DEFAULT_POLICY, help=f"policy (default {DEFAULT_POLICY})")
+    ev.add_argument("--simulations", type=_positive_int, default=EVALUATE_SIMULATIONS,
+                    help=f"simulations per decision (default {EVALUATE_SIMULATIONS})")
+    ev.add_argument("--max-steps", type=_positive_int, default=DEFAULT_MAX_STEPS,
+                    help=f"decisions per episode (default {DEFAULT_MAX_STEPS})")
     ev.add_argument("--value", choices=VALUE_NAMES, default=DEFAULT_VALUE,
                     help=f"leaf value function (default {DEFAULT_VALUE})")
-    ev.add_argument("--rules", metavar="FILE", help="rules file (TOML)")
+    ev.add_argument("--rules", metavar="FILE", help="rules file (TOML), or pattern (the default) or paper")
+    ev.add_argument("--temperature", type=float, choices=(0.0, 1.0), default=0.0,
+                    help="0: fly the most visited primitive (default); 1: sample by visits (the paper)")
+    ev.add_argument("--sim", choices=SIMULATORS, default="kinematic",
+                    help="the in-process aircraft: the kinematic model or JSBSim's Cessna 172 (default kinematic)")
+    ev.add_argument("--wind", default="random", metavar="calm|random|KT@DEG[Ggust]",
+                    help="wind per episode, drawn from its seed (default random: up to 10 kt, with gusts)")
     ev.add_argument("--seed", type=_nonneg_int, default=0, help="first seed (episode k uses seed + k)")
+    ev.add_argument("--workers", type=_positive_int, default=2, help="parallel processes (default 2)")
+    ev.add_argument("--ray", nargs="?", const="local", metavar="ADDRESS",
+                    help="run the episodes as Ray tasks: on ADDRESS, or a local cluster (pip install -e '.[ray]')")
+    ev.add_argument("--report", metavar="DIR", help="write the Markdown report (tables, CIs, plots) to DIR")
     ev.add_argument("--json", action="store_true", help="print one JSON object as the last line")
 
     bench = sub.add_parser("bench", help="search and STL speed on this machine")
@@ -167,16 +187,19 @@ def cmd_fly(args: argparse.Namespace) -> int:
     return fly(FlyOptions(sim=args.sim, connect=args.connect, start=args.start, goal=args.goal, policy=args.policy,
                           rules=args.rules, value=args.value, stl=not args.no_stl, simulations=args.simulations,
                           budget=args.budget, speedup=args.speedup, max_steps=args.max_steps, seed=args.seed,
-                          log=args.log, gcs=args.gcs, json=args.json))
+                          log=args.log, gcs=args.gcs, json=args.json, wind=args.wind,
+                          temperature=args.temperature))
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
-    from app.evaluate import EvaluateOptions, run_evaluate
+    from app.evaluate import EvaluateOptions
+    from app.evaluate_cmd import run_evaluate
 
-    return run_evaluate(EvaluateOptions(episodes=args.episodes, cells=args.cells, policy=args.policy,
-                                        value=args.value, rules=args.rules, stl=args.stl, workers=args.workers,
-                                        simulations=args.simulations, max_steps=args.max_steps, seed=args.seed,
-                                        json=args.json))
+    return run_evaluate(EvaluateOptions(
+        episodes=args.episodes, cells=args.cells, policies=args.policy, value=args.value, rules=args.rules,
+        stl=args.stl, simulations=args.simulations, max_steps=args.max_steps, temperature=args.temperature,
+        sim=args.sim, wind=args.wind, seed=args.seed, workers=args.workers, ray=args.ray, report=args.report,
+        json=args.json))
 
 
 def cmd_bench(args: argparse.Namespace) -> int:

@@ -1,56 +1,95 @@
-"""The evaluation of the paper's Table I: episodes per scenario cell, with and without the STL term."""
+"""The evaluation of the paper's Table I: episodes per scenario cell, planner and mode, in the stochastic domain.
+
+Every episode is in-process (no MAVLink): the planner (``planner.decision``) decides each primitive and an
+in-process aircraft (``sim.inprocess``: the kinematic model or JSBSim with their autopilots) flies its GUIDED
+setpoint in the episode's wind, drawn from the episode's seed (``core.wind``). Episode k of every cell uses seed
+``seed + k`` for every planner and mode, so the planners meet the same winds. Jobs run in a local process pool
+(``--workers``) or as Ray tasks (``--ray``, ``app.ray_runner``); both give the same outcomes for the same seeds.
+"""
 
 from __future__ import annotations
 
-import dataclasses
 import math
-import sys
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass
-from typing import Final
+from dataclasses import dataclass, field
+from typing import Any, Final
 
-from app.output import EXIT_OK, print_json
+import numpy as np
+
 from app.setup import DEFAULT_VALUE, build_setup
 from core import airfield
 from core.errors import ConfigError
+from core.wind import WindSpec
 from planner.episode import fly_episode
-from planner.flight import RESULT_GOAL
+from planner.flight import DEFAULT_MAX_STEPS, RESULT_GOAL
+from planner.quality import flight_quality
 
 #: z for a two-sided 95% interval.
-Z95 = 1.959963984540054
+Z95: Final = 1.959963984540054
+#: The simulators an evaluation flies its episodes on (``sim.inprocess.make_aircraft``).
+SIMULATORS: Final = ("kinematic", "jsbsim")
+#: The policies of the paper's table.
+TABLE_POLICIES: Final = ("bc", "goalgail")
+#: The STL modes of ``--stl``: which planners (without, with the term) a run compares.
+STL_MODES: Final = {"both": (False, True), "on": (True,), "off": (False,)}
+#: Flown paths are kept every this many seconds (for the report's plots).
+PATH_STEP_S: Final = 5
 
 
 @dataclass(frozen=True)
 class EpisodeJob:
+    """One episode: a scenario ("W->R26"), a planner (policy, with the STL term or not, the value, the rules file
+    or shipped rule set, simulations per decision, acting temperature), the seed, and the domain (the simulator
+    and the wind specification, drawn from the seed)."""
+
     scenario: str
     policy: str
     stl: bool
     seed: int
-    simulations: int
-    max_steps: int
-    rules_path: str | None
+    simulations: int = 200
+    max_steps: int = DEFAULT_MAX_STEPS
+    rules: str | None = None
     value: str = DEFAULT_VALUE
+    sim: str = "kinematic"
+    wind: str = "random"
+    temperature: float = 0.0
 
 
 @dataclass(frozen=True)
 class EpisodeOutcome:
-    scenario: str
-    policy: str
-    stl: bool
-    seed: int
+    """What one episode did: its job, the result, the robustness of the flown trace (minimum over the rules, m)
+    and per rule, whether every rule holds, the decisions made, the wind flown in, the flight-quality measures
+    (``planner.quality``) and the flown path (x, y in m, every PATH_STEP_S seconds, for plots)."""
+
+    job: EpisodeJob
     result: str
     robustness: float
+    robustness_by_rule: dict[str, float]
     satisfied: bool
     steps: int
+    wind: str
+    quality: dict[str, Any]
+    path: list[list[float]] = field(repr=False)
+
+    @property
+    def success(self) -> bool:
+        return self.result == RESULT_GOAL
 
 
 def run_job(job: EpisodeJob) -> EpisodeOutcome:
-    setup = build_setup(airfield.Scenario.parse(job.scenario), job.policy, job.rules_path, job.stl,
-                        simulations=job.simulations, value=job.value)
-    ep = fly_episode(setup.planner(job.seed), max_steps=job.max_steps)
-    return EpisodeOutcome(job.scenario, job.policy, job.stl, job.seed, ep.result, ep.combined_robustness,
-                          ep.satisfied, ep.steps)
+    """Fly one episode (see the module docstring); deterministic for the job."""
+    from sim.inprocess import make_aircraft
+
+    scenario = airfield.Scenario.parse(job.scenario)
+    setup = build_setup(scenario, job.policy, job.rules, job.stl, simulations=job.simulations, value=job.value,
+                        temperature=job.temperature)
+    wind = WindSpec.parse(job.wind).draw(job.seed)
+    ep = fly_episode(setup.planner(job.seed), max_steps=job.max_steps,
+                     aircraft=make_aircraft(job.sim, wind, job.seed))
+    return EpisodeOutcome(job, ep.result, ep.combined_robustness, ep.robustness, ep.satisfied, ep.steps, str(wind),
+                          flight_quality(ep.trace, scenario).to_dict(),
+                          np.round(ep.trace[::PATH_STEP_S, :2], 1).tolist())
 
 
 def wilson_interval(successes: int, n: int) -> tuple[float, float]:
@@ -95,9 +134,15 @@ def parse_cells(text: str | None) -> list[airfield.Scenario]:
     return out
 
 
+def planner_name(policy: str, stl: bool) -> str:
+    """The table's name of a planner: "goalgail+MCTS+STL"."""
+    return f"{policy}+MCTS" + ("+STL" if stl else "")
+
+
 @dataclass(frozen=True)
 class CellResult:
-    """One row of the table: a planner (policy, with or without STL) on one scenario."""
+    """One row of the table: a planner (policy, with or without STL) on one scenario, or in total
+    (``scenario`` "total")."""
 
     planner: str
     policy: str
@@ -113,105 +158,110 @@ class CellResult:
     results: dict[str, int]
 
 
-def summarise(outcomes: Sequence[EpisodeOutcome], cells: Sequence[airfield.Scenario], policy: str,
-              stl_modes: Sequence[bool]) -> list[CellResult]:
+def cell_result(outcomes: Sequence[EpisodeOutcome], policy: str, stl: bool, scenario: str) -> CellResult:
+    n = len(outcomes)
+    succ = sum(o.success for o in outcomes)
+    sat = sum(o.satisfied for o in outcomes)
+    mean, lo, hi = mean_interval([o.robustness for o in outcomes])
+    return CellResult(
+        planner=planner_name(policy, stl), policy=policy, stl=stl, scenario=scenario, episodes=n,
+        success_rate=succ / n if n else math.nan, success_ci95=wilson_interval(succ, n),
+        stl_score=sat / n if n else math.nan, stl_score_ci95=wilson_interval(sat, n),
+        mean_robustness=mean, mean_robustness_ci95=(lo, hi),
+        results={r: sum(o.result == r for o in outcomes) for r in sorted({o.result for o in outcomes})})
+
+
+def summarise(outcomes: Sequence[EpisodeOutcome]) -> list[CellResult]:
+    """Per planner (in the order met), its rows per cell and then its total."""
     rows: list[CellResult] = []
-    for stl in stl_modes:
-        for sc in cells:
-            mine = [o for o in outcomes if o.scenario == str(sc) and o.stl == stl]
-            n = len(mine)
-            succ = sum(o.result == RESULT_GOAL for o in mine)
-            sat = sum(o.satisfied for o in mine)
-            mean, lo, hi = mean_interval([o.robustness for o in mine])
-            rows.append(CellResult(
-                planner=f"{policy}+MCTS" + ("+STL" if stl else ""), policy=policy, stl=stl, scenario=str(sc),
-                episodes=n, success_rate=succ / n if n else math.nan, success_ci95=wilson_interval(succ, n),
-                stl_score=sat / n if n else math.nan, stl_score_ci95=wilson_interval(sat, n),
-                mean_robustness=mean, mean_robustness_ci95=(lo, hi),
-                results={r: sum(o.result == r for o in mine) for r in sorted({o.result for o in mine})},
-            ))
+    planners = list(dict.fromkeys((o.job.policy, o.job.stl) for o in outcomes))
+    for policy, stl in planners:
+        mine = [o for o in outcomes if (o.job.policy, o.job.stl) == (policy, stl)]
+        for sc in dict.fromkeys(o.job.scenario for o in mine):
+            rows.append(cell_result([o for o in mine if o.job.scenario == sc], policy, stl, sc))
+        rows.append(cell_result(mine, policy, stl, "total"))
     return rows
 
 
-def evaluate(cells: Sequence[airfield.Scenario], policy: str, episodes: int, seed: int, workers: int,
-             simulations: int, max_steps: int, rules_path: str | None, stl_modes: Sequence[bool] = (False, True),
-             progress: Callable[[int, int], None] | None = None, value: str = DEFAULT_VALUE) -> list[CellResult]:
-    """Run every cell ``episodes`` times per STL mode; the same seeds are used with and without STL."""
-    if episodes < 1:
-        raise ConfigError(f"--episodes must be at least 1, got {episodes}")
-    if workers < 1:
-        raise ConfigError(f"--workers must be at least 1, got {workers}")
-    jobs = [EpisodeJob(str(sc), policy, stl, seed + k, simulations, max_steps, rules_path, value)
-            for stl in stl_modes for sc in cells for k in range(episodes)]
-    # Fail fast on a bad policy, rules file or scenario before starting processes.
-    build_setup(cells[0], policy, rules_path, True, simulations=simulations, value=value)
+@dataclass(frozen=True)
+class EvaluateOptions:
+    """What ``evaluate`` was asked: ``episodes`` per cell, planner and mode; ``cells`` (``parse_cells``); the
+    planners: ``policies`` (comma-separated), ``value``, ``rules`` (a file, or "pattern" / "paper"), ``stl`` "both",
+    "on" or "off", ``simulations`` per decision, ``max_steps`` per episode, ``temperature`` of acting; the domain:
+    ``sim`` and ``wind``; the first ``seed`` (episode k uses seed + k); ``workers`` processes, or ``ray`` a Ray
+    cluster address ("local" starts one on this machine); ``report`` a directory for the Markdown report; ``json``."""
+
+    episodes: int = 10
+    cells: str | None = None
+    policies: str = ",".join(TABLE_POLICIES)
+    value: str = DEFAULT_VALUE
+    rules: str | None = None
+    stl: str = "both"
+    simulations: int = 200
+    max_steps: int = DEFAULT_MAX_STEPS
+    temperature: float = 0.0
+    sim: str = "kinematic"
+    wind: str = "random"
+    seed: int = 0
+    workers: int = 2
+    ray: str | None = None
+    report: str | None = None
+    json: bool = False
+
+    def __post_init__(self) -> None:
+        if self.stl not in STL_MODES:
+            raise ConfigError(f"--stl must be one of {', '.join(STL_MODES)}, got {self.stl!r}")
+        if self.sim not in SIMULATORS:
+            raise ConfigError(f"--sim must be one of {', '.join(SIMULATORS)}, got {self.sim!r}")
+        if self.episodes < 1:
+            raise ConfigError(f"--episodes must be at least 1, got {self.episodes}")
+        if self.workers < 1:
+            raise ConfigError(f"--workers must be at least 1, got {self.workers}")
+        if self.temperature not in (0.0, 1.0):
+            raise ConfigError(f"--temperature must be 0 (most visited) or 1 (proportional), got {self.temperature}")
+        if not self.policy_list:
+            raise ConfigError("--policy names no policy")
+        WindSpec.parse(self.wind)  # a bad --wind is found before any work
+
+    @property
+    def policy_list(self) -> list[str]:
+        return [p.strip() for p in self.policies.split(",") if p.strip()]
+
+    def jobs(self) -> list[EpisodeJob]:
+        """Every episode, planner by planner (without the STL term first), cell by cell, seed by seed."""
+        return [EpisodeJob(str(sc), policy, stl, self.seed + k, self.simulations, self.max_steps, self.rules,
+                           self.value, self.sim, self.wind, self.temperature)
+                for policy in self.policy_list for stl in STL_MODES[self.stl] for sc in parse_cells(self.cells)
+                for k in range(self.episodes)]
+
+
+def run_jobs(jobs: Sequence[EpisodeJob], workers: int, ray: str | None = None,
+             progress: Callable[[int, int], None] | None = None) -> list[EpisodeOutcome]:
+    """Run ``jobs`` in this process (one worker), a local process pool, or on Ray; outcomes in the jobs' order."""
+    if ray is not None:
+        from app.ray_runner import run_on_ray
+
+        return run_on_ray(run_job, list(jobs), None if ray == "local" else ray, progress)
     outcomes: list[EpisodeOutcome] = []
     if workers == 1:
         for job in jobs:
             outcomes.append(run_job(job))
             if progress:
                 progress(len(outcomes), len(jobs))
-    else:
-        with ProcessPoolExecutor(max_workers=workers) as pool:
-            for out in pool.map(run_job, jobs, chunksize=1):
-                outcomes.append(out)
-                if progress:
-                    progress(len(outcomes), len(jobs))
-    return summarise(outcomes, cells, policy, stl_modes)
+        return outcomes
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        for out in pool.map(run_job, jobs, chunksize=1):
+            outcomes.append(out)
+            if progress:
+                progress(len(outcomes), len(jobs))
+    return outcomes
 
 
-@dataclass(frozen=True)
-class EvaluateOptions:
-    """What ``evaluate`` was asked: ``episodes`` per cell and mode, ``cells`` (``parse_cells``), the planner
-    (``policy``, ``value``, ``rules``), ``stl`` "both", "on" or "off", ``workers`` processes, ``simulations`` per
-    decision, ``max_steps`` per episode, the first ``seed`` (episode k uses seed + k), ``json``."""
-
-    episodes: int = 10
-    cells: str | None = None
-    policy: str = "heuristic"
-    value: str = DEFAULT_VALUE
-    rules: str | None = None
-    stl: str = "both"
-    workers: int = 2
-    simulations: int = 500
-    max_steps: int = 30
-    seed: int = 0
-    json: bool = False
-
-    def __post_init__(self) -> None:
-        if self.stl not in STL_MODES:
-            raise ConfigError(f"--stl must be one of {', '.join(STL_MODES)}, got {self.stl!r}")
-
-
-#: The STL modes of ``--stl``: which planners (without, with the term) a run compares.
-STL_MODES: Final = {"both": (False, True), "on": (True,), "off": (False,)}
-
-
-def run_evaluate(options: EvaluateOptions) -> int:
-    """The ``evaluate`` command: the table per cell and mode, totals, and the ``--json`` object."""
-    from tqdm import tqdm
-
-    cells = parse_cells(options.cells)
-    modes = STL_MODES[options.stl]
-    bar = tqdm(total=len(cells) * len(modes) * options.episodes, desc="episodes", unit="ep", file=sys.stderr,
-               disable=None)
-
-    def progress(done: int, total: int) -> None:
-        bar.update(done - bar.n)
-
-    rows = evaluate(cells, options.policy, options.episodes, options.seed, options.workers, options.simulations,
-                    options.max_steps, options.rules, modes, progress, value=options.value)
-    bar.close()
-    print(f"{'planner':<22} {'scenario':<9} {'n':>4} {'success':>8} {'STL score':>10} {'mean rho (m)':>13}")
-    for r in rows:
-        print(f"{r.planner:<22} {r.scenario:<9} {r.episodes:>4} {r.success_rate:>8.2f} {r.stl_score:>10.2f} "
-              f"{r.mean_robustness:>13.1f}")
-    for stl in modes:
-        mine = [r for r in rows if r.stl == stl]
-        n = sum(r.episodes for r in mine)
-        succ = sum(r.success_rate * r.episodes for r in mine) / n
-        sat = sum(r.stl_score * r.episodes for r in mine) / n
-        print(f"{'total ' + ('with STL' if stl else 'without STL'):<32} {n:>4} {succ:>8.2f} {sat:>10.2f}")
-    if options.json:
-        print_json({"cells": [dataclasses.asdict(r) for r in rows]})
-    return EXIT_OK
+def evaluate(options: EvaluateOptions, progress: Callable[[int, int], None] | None = None) -> list[EpisodeOutcome]:
+    """Every episode of ``options``; the same seeds for every planner and mode."""
+    jobs = options.jobs()
+    # Fail fast on a bad policy, rules file or scenario before starting processes.
+    for policy in options.policy_list:
+        build_setup(airfield.Scenario.parse(jobs[0].scenario), policy, options.rules, True,
+                    simulations=options.simulations, value=options.value)
+    return run_jobs(jobs, options.workers, options.ray, progress)

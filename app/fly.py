@@ -17,6 +17,7 @@ from app.output import EXIT_LINK, EXIT_NOT_REACHED, EXIT_OK, print_json
 from app.setup import DEFAULT_POLICY, DEFAULT_SIMULATIONS, DEFAULT_VALUE, build_setup, ensure_writable, scenario_from
 from app.simproc import SimulatorProcess
 from core.errors import ConfigError, LinkError
+from core.wind import WindSpec
 from logs.recorder import Recorder, default_log_path
 from logs.sink import RecorderSink
 from mav.link import Link
@@ -43,7 +44,9 @@ class FlyOptions:
     start, goal: the scenario (None: the default's); policy, rules, value, stl: the planner; simulations per
     decision, or budget (wall seconds per decision) instead; speedup of the started simulator; max_steps:
     decisions before a timeout; seed; log: the MCAP path (None: runs/<time>_<scenario>.mcap); gcs: a ground
-    station URL; json: print one JSON object as the last line.
+    station URL; json: print one JSON object as the last line; wind: the started simulator's wind
+    (``core.wind.WindSpec``, drawn from the seed; a vehicle named by ``connect`` has its own); temperature: 0 flies
+    the most visited primitive, 1 samples in proportion to the visits (the paper's).
     """
 
     sim: str = "kinematic"
@@ -62,8 +65,13 @@ class FlyOptions:
     log: str | None = None
     gcs: str | None = None
     json: bool = False
+    wind: str = "random"
+    temperature: float = 0.0
 
     def __post_init__(self) -> None:
+        WindSpec.parse(self.wind)  # a bad --wind is a usage error, found before anything starts
+        if self.temperature not in (0.0, 1.0):
+            raise ConfigError(f"--temperature must be 0 (most visited) or 1 (proportional), got {self.temperature}")
         if self.sim not in SIMULATORS:
             raise ConfigError(f"unknown simulator {self.sim!r}; choose {' or '.join(SIMULATORS)}")
         if self.simulations is not None and self.budget is not None:
@@ -115,7 +123,7 @@ def fly(options: FlyOptions) -> int:
     scenario = scenario_from(options.start, options.goal)
     simulations = None if options.budget else (options.simulations or DEFAULT_SIMULATIONS)
     setup = build_setup(scenario, options.policy, options.rules, options.stl, simulations=simulations,
-                        budget_s=options.budget, value=options.value)
+                        budget_s=options.budget, value=options.value, temperature=options.temperature)
     out_stream = sys.stderr if options.json else sys.stdout
 
     def say(message: str) -> None:
@@ -129,7 +137,8 @@ def fly(options: FlyOptions) -> int:
             url = options.connect
             say(f"connecting to {url}")
         else:
-            sim = SimulatorProcess(options.sim, scenario.start, speedup=options.speedup, seed=options.seed)
+            sim = SimulatorProcess(options.sim, scenario.start, speedup=options.speedup, seed=options.seed,
+                                   wind=options.wind)
             say(f"starting the {options.sim} simulator (speed-up {options.speedup:g})")
             url = sim.start()
             say(f"simulator pid {sim.pid} serving {url}")
@@ -147,6 +156,7 @@ def fly(options: FlyOptions) -> int:
                 "policy": setup.policy.name, "value": setup.value.name, "rules": setup.ruleset.source,
                 "rule_formulas": {r.name: r.text for r in setup.rules.rules}, "seed": options.seed,
                 "speedup": options.speedup, "max_steps": options.max_steps,
+                "wind": "vehicle's own" if options.connect else options.wind,
                 "search": dataclasses.asdict(setup.config), "primitives": setup.library.variant,
             })
             rec.enable_foxglove(setup.ruleset.regions, [r.text for r in setup.rules.rules])

@@ -1,20 +1,24 @@
 """In-process flights: decide (``planner.decision``), fly the primitive, judge the goal on what was flown.
 
 This is the loop evaluation runs in parallel; the MAVLink loop (``app.loop``) makes the same decisions against a
-simulator in another process. Flying is injected (``Flyer``): by default the aircraft flies exactly the predicted
-kinematic primitive.
+simulator in another process. The aircraft is injected (``Aircraft``): ``sim.inprocess`` flies each primitive's
+GUIDED setpoint on the kinematic model or JSBSim with their autopilots, in wind and gusts (the stochastic domain);
+without one, the aircraft flies exactly the kinematic primitive the planner predicted (a deterministic domain,
+for tests).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
+from typing import Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 
 from core import airfield
 from core.errors import ConfigError
-from planner.decision import Decision, Planner
+from core.state import AircraftState, Setpoint
+from planner.decision import Planner
 from planner.flight import (
     DEFAULT_MAX_STEPS,
     EVENT_END,
@@ -26,14 +30,30 @@ from planner.flight import (
     FlownHistory,
     episode_of,
 )
+from planner.primitives import DURATION_S
 
 Array = NDArray[np.float64]
 
-#: Flies one primitive in-process: ``fly(start (6,), decision) -> (T, 6)`` the samples at t = 1 .. T s.
-Flyer = Callable[[Array, Decision], Array]
+
+class Aircraft(Protocol):
+    """An aircraft flown in-process, primitive by primitive (``sim.inprocess.InProcessAircraft``)."""
+
+    def reset(self, start: AircraftState) -> AircraftState:
+        """Start at ``start``; returns the state at time 0."""
+        ...
+
+    @property
+    def state(self) -> AircraftState:
+        """The latest state."""
+        ...
+
+    def fly(self, setpoint: Setpoint, duration_s: int) -> Array:
+        """Fly ``setpoint`` for ``duration_s`` seconds: (duration_s, 6) states at t = 1 .. duration_s s, in the
+        ``core.kinematic`` layout with the course over ground as chi."""
+        ...
 
 
-def fly_episode(planner: Planner, max_steps: int = DEFAULT_MAX_STEPS, fly: Flyer | None = None,
+def fly_episode(planner: Planner, max_steps: int = DEFAULT_MAX_STEPS, aircraft: Aircraft | None = None,
                 sinks: Sequence[FlightSink] = (), keep_decisions: bool = False) -> Episode:
     """Fly ``planner.scenario`` in-process from its start state. Success is judged on the flown samples only;
     with ``config.c2 == 0`` the search ignores the rules but the flown trace is still judged by them. The sinks
@@ -41,16 +61,22 @@ def fly_episode(planner: Planner, max_steps: int = DEFAULT_MAX_STEPS, fly: Flyer
     if max_steps < 1:
         raise ConfigError(f"max_steps must be at least 1, got {max_steps}")
     scenario = planner.scenario
-    history = FlownHistory(airfield.start_state(scenario.start))
+    start = airfield.start_state(scenario.start)
+    if aircraft is not None:
+        start = aircraft.reset(AircraftState.from_vector(start)).vector()
+    history = FlownHistory(start)
     for sink in sinks:
         sink.on_event(EventRecord(0.0, EVENT_START, f"flying {scenario}", {"scenario": str(scenario)}))
     decisions: list[DecisionRecord] = []
     steps = 0
     for _ in range(max_steps):
         decision = planner.decide(history.samples)
-        start = history.samples[-1]
-        record = planner.record(decision, history.duration_s, start, history.samples)
-        flown = fly(start, decision) if fly is not None else planner.library.rollout_one(start, decision.action)
+        here = history.samples[-1]
+        record = planner.record(decision, history.duration_s, here, history.samples)
+        if aircraft is None:
+            flown = planner.library.rollout_one(here, decision.action)
+        else:
+            flown = aircraft.fly(planner.setpoint(decision, aircraft.state), DURATION_S)
         steps += 1
         if keep_decisions:
             decisions.append(record)

@@ -37,7 +37,8 @@ RESULT_LINK_LOST: Final = "link_lost"
 RESULT_TAKEN_OVER: Final = "taken_over"
 RESULTS: Final = (RESULT_GOAL, RESULT_WRONG_GOAL, RESULT_TIMEOUT, RESULT_OUT_OF_BOUNDS, RESULT_GROUND,
                   RESULT_LINK_LOST, RESULT_TAKEN_OVER)
-DEFAULT_MAX_STEPS: Final = 30
+#: Decisions before an episode times out: 15 minutes of flight, a pattern from an outer start and one go-around.
+DEFAULT_MAX_STEPS: Final = 45
 
 #: Flight event kinds (``EventRecord.kind``, the /flight/event topic).
 EVENT_START: Final = "start"

@@ -126,15 +126,21 @@ def test_fly_json_last_line_and_exit_code(tmp_path: Path) -> None:
 
 
 def test_evaluate_json_shape(capsys: pytest.CaptureFixture[str]) -> None:
-    assert main(["evaluate", "--cells", "SW->R26", "--episodes", "2", "--workers", "1", "--simulations", "30",
-                 "--max-steps", "3", "--json"]) == 0
+    assert main(["evaluate", "--cells", "SW->R26,R08->N", "--episodes", "2", "--workers", "1", "--simulations",
+                 "30", "--max-steps", "3", "--policy", "heuristic", "--json"]) == 0
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     cells = out["cells"]
-    assert [(c["scenario"], c["stl"]) for c in cells] == [("SW->R26", False), ("SW->R26", True)]
+    assert [(c["scenario"], c["stl"]) for c in cells] == [("SW->R26", False), ("R08->N", False), ("SW->R26", True),
+                                                          ("R08->N", True)]
     for c in cells:
         assert c["episodes"] == 2 and 0 <= c["success_rate"] <= 1 and 0 <= c["stl_score"] <= 1
         assert c["planner"] in ("heuristic+MCTS", "heuristic+MCTS+STL") and c["policy"] == "heuristic"
         assert "mean_robustness" in c
+    totals = out["totals"]
+    assert [(t["planner"], t["episodes"]) for t in totals] == [("heuristic+MCTS", 4), ("heuristic+MCTS+STL", 4)]
+    for t in totals:
+        mine = [c for c in cells if c["stl"] == t["stl"]]
+        assert t["success_rate"] == pytest.approx(sum(c["success_rate"] for c in mine) / len(mine))
 
 
 @pytest.mark.slow

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from core import airfield
+from core.state import AircraftState, Setpoint
 from planner.decision import Planner
 from planner.episode import fly_episode
 from planner.flight import RESULT_GOAL, RESULT_TIMEOUT, RESULT_WRONG_GOAL, FlownHistory, result_of_event
@@ -16,18 +17,38 @@ from planner.search import SearchConfig
 LIB = build_library()
 
 
-def _run(scenario: str, fly=None, max_steps: int = 30, sims: int = 60):  # type: ignore[no-untyped-def]
+class _Straight:
+    """An aircraft that ignores its setpoints and flies the 90 kt straight primitive."""
+
+    def __init__(self) -> None:
+        self._state: AircraftState | None = None
+
+    def reset(self, start: AircraftState) -> AircraftState:
+        self._state = start
+        return start
+
+    @property
+    def state(self) -> AircraftState:
+        assert self._state is not None
+        return self._state
+
+    def fly(self, setpoint: Setpoint, duration_s: int) -> np.ndarray:
+        flown = LIB.rollout_one(self.state.vector(), LIB.index("90kt/0fpm/S0"))[:duration_s]
+        self._state = AircraftState.from_vector(flown[-1], self.state.time_s + duration_s)
+        return flown
+
+
+def _run(scenario: str, aircraft=None, max_steps: int = 30, sims: int = 60):  # type: ignore[no-untyped-def]
     sc = airfield.Scenario.parse(scenario)
     rules = load_rules().compile_scenario(sc)
     planner = Planner(sc, HeuristicPolicy(LIB), ProgressValue(), LIB, rules, SearchConfig(simulations=sims), seed=0)
-    return fly_episode(planner, max_steps=max_steps, fly=fly, keep_decisions=True)
+    return fly_episode(planner, max_steps=max_steps, aircraft=aircraft, keep_decisions=True)
 
 
 def test_success_is_judged_on_the_flown_trajectory_not_on_the_plan() -> None:
     """The aircraft ignores the planner and flies straight ahead: a landing from the west cannot succeed, and
     the result is what the straight flight met (leaving the area on the far side)."""
-    straight = LIB.index("90kt/0fpm/S0")
-    ep = _run("W->R26", fly=lambda state, decision: LIB.rollout_one(state, straight))
+    ep = _run("W->R26", aircraft=_Straight())
     assert ep.result == RESULT_WRONG_GOAL and ep.event == "E"
     code, idx = airfield.first_event(ep.trace)
     assert int(idx) == ep.trace.shape[0] - 1  # trimmed at the first event sample

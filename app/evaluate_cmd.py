@@ -1,0 +1,41 @@
+"""``python -m app evaluate``: run the table's episodes (``app.evaluate``), print the table, write the report
+(``app.report``) and the ``--json`` object."""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+import time
+
+from app.evaluate import EvaluateOptions, evaluate, summarise
+from app.output import EXIT_OK, print_json
+from app.report import write_report
+
+
+def run_evaluate(options: EvaluateOptions) -> int:
+    """The ``evaluate`` command: the table per cell and planner, totals, the ``--json`` object and the report."""
+    from tqdm import tqdm
+
+    jobs = options.jobs()
+    bar = tqdm(total=len(jobs), desc="episodes", unit="ep", file=sys.stderr, disable=None)
+
+    def progress(done: int, total: int) -> None:
+        bar.update(done - bar.n)
+
+    t0 = time.monotonic()
+    outcomes = evaluate(options, progress)
+    wall_s = time.monotonic() - t0
+    bar.close()
+    rows = summarise(outcomes)
+    print(f"{'planner':<22} {'scenario':<9} {'n':>4} {'success':>8} {'STL score':>10} {'mean rho (m)':>13}")
+    for r in rows:
+        print(f"{r.planner:<22} {r.scenario:<9} {r.episodes:>4} {r.success_rate:>8.2f} {r.stl_score:>10.2f} "
+              f"{r.mean_robustness:>13.1f}")
+    print(f"{len(outcomes)} episodes in {wall_s:.0f} s ({options.sim}, wind {options.wind})", file=sys.stderr)
+    if options.report:
+        path = write_report(options.report, options, outcomes, wall_s)
+        print(f"report written to {path}", file=sys.stderr)
+    if options.json:
+        print_json({"cells": [dataclasses.asdict(r) for r in rows if r.scenario != "total"],
+                    "totals": [dataclasses.asdict(r) for r in rows if r.scenario == "total"], "wall_s": wall_s})
+    return EXIT_OK
