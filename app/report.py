@@ -30,6 +30,8 @@ PAPER_TOTALS: Final = {
     ("bc", False): (0.1, 0.2), ("goalgail", False): (0.1, 0.4),
     ("bc", True): (0.5, 0.6), ("goalgail", True): (0.7, 0.8),
 }
+#: Every constant of the method (c2, scales, region bounds, the value) was tuned on seeds from this one up.
+TUNING_SEEDS_FROM: Final = 1000
 #: Paths drawn per cell and planner in the path plots.
 PATHS_PER_CELL: Final = 3
 #: A satisfied landing "flies a pattern" when it flew no 360 and a straight aligned final of at least this (m).
@@ -155,6 +157,9 @@ def write_report(directory: str | os.PathLike[str], options: EvaluateOptions, ou
     lines += [
         f"- Episodes: {options.episodes} per cell, planner and mode; seeds {seeds[0]}..{seeds[-1]}, the same for every "
         "planner and mode (so they meet the same winds).",
+        f"- Tuning: the search's constants, the rules' bounds and scales and the value were tuned on seeds "
+        f"{TUNING_SEEDS_FROM} and up, " + ("never on the seeds reported here." if seeds[-1] < TUNING_SEEDS_FROM else
+                                           "**which this report's seeds overlap**."),
         f"- Search: {options.simulations} simulations per decision, at most {options.max_steps} decisions, value "
         f"`{options.value}`, acting {'most visited' if options.temperature == 0 else 'in proportion to the visits'}.",
         f"- Domain: in-process {options.sim} aircraft with its autopilot flying each primitive's GUIDED setpoint, "
