@@ -39,6 +39,7 @@ from planner.primitives import PrimitiveLibrary
 from planner.rules import CompiledRule
 from planner.shaping import Shaping
 from planner.stl import Summary
+from planner.stl.stages import exact_when_padded
 
 Array = NDArray[np.float64]
 
@@ -307,7 +308,7 @@ def _up_to_event(kids: Array, at: NDArray[np.int64]) -> Array:
     """Children's samples (B, A, T, 6) scored up to their first event: each sample after index ``at`` (B, A) (-1
     for no event) repeats the event sample. For formulas whose intervals all start at 0 this gives exactly the
     robustness of the trace cut at the event (``planner.stl.stages.exact_when_padded``); the shipped rules are
-    such formulas."""
+    such formulas, and ``Search`` does not cut when a rule is not."""
     if not np.any(at >= 0):
         return kids
     t = np.arange(kids.shape[2])
@@ -344,6 +345,9 @@ class Search:
         self.clock = clock
         self.goal_code = scenario.goal_index
         self.shaping = Shaping.of(self.rules, config.robustness_scale_m)
+        #: Children meeting an event are scored up to it only where that is exact (see ``_up_to_event``); a rule
+        #: with a delayed interval ("eventually[5,10]") is scored on all the child's samples instead.
+        self._cut_at_events = all(exact_when_padded(r.compiled.formula) for r in self.rules)
         #: (R,) rules still open at the root of the current search (not decided violated by the history).
         self._open = np.ones(len(self.rules), dtype=bool)
 
@@ -371,7 +375,7 @@ class Search:
         tree.child_state[idx] = ends
         by_rule = None
         if use_stl and tree.tracks:
-            scored = _up_to_event(kids, at)
+            scored = _up_to_event(kids, at) if self._cut_at_events else kids
             by_term = np.stack([track.children(idx, scored) for track in tree.tracks])  # (T, B, A)
             by_rule = by_term[self.shaping.full]
             tree.rho[idx] = by_rule.min(axis=0)

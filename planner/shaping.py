@@ -33,7 +33,7 @@ from planner.rules import CompiledRule
 Array = NDArray[np.float64]
 
 
-def credit(rho: Array, scale: float) -> Array:
+def credit(rho: Array, scale: float | Array) -> Array:
     """Credit in (0, 1] of robustness ``rho`` (any shape): 1 where rho >= 0, 1 / (1 + |rho| / scale) below."""
     return 1.0 / (1.0 + np.maximum(-np.asarray(rho, dtype=float), 0.0) / scale)
 
@@ -72,5 +72,5 @@ class Shaping:
     def h(self, by_term: Array) -> Array:
         """H (...) in (-1, 1] from the robustness of every term, ``by_term`` (T, ...)."""
         shape = (-1,) + (1,) * (np.ndim(by_term) - 1)
-        c = 1.0 / (1.0 + np.maximum(-by_term, 0.0) / self.scales.reshape(shape))  # credit() per term's scale
+        c = credit(by_term, self.scales.reshape(shape))
         return 2.0 * np.tensordot(self.weights, c, axes=1) - 1.0

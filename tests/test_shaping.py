@@ -68,15 +68,47 @@ def test_every_stage_prefix_agrees_with_rtamt(text: str, length: int, seed: int)
         assert ours == pytest.approx(ref, abs=1e-9), str(prefix)
 
 
+def _credit1(rho: float, scale: float) -> float:
+    """``credit`` of one robustness value."""
+    return float(credit(np.array(rho), scale))
+
+
 def test_credit_keeps_a_gradient_far_away_and_is_continuous() -> None:
-    km = np.array([-10000.0, -9000.0, -1000.0, -1.0, 0.0, 5.0])
-    c = credit(km, 300.0)
-    assert c[1] - c[0] > 0.003  # a kilometre still counts at 10 km (tanh(rho / 200 m) reads -1.0 for both)
-    assert np.tanh(km[0] / 200.0) == np.tanh(km[1] / 200.0) == -1.0
-    assert np.all(np.diff(c) > 0) or np.all(np.diff(c[:-1]) > 0)
-    assert c[-1] == c[-2] == 1.0 and c[-3] == pytest.approx(1.0, abs=0.004)  # no jump at 0
+    scale = 300.0
+    # Far away, where tanh(rho / 200 m) would read -1.0 for both, a kilometre still counts: credit decays like
+    # scale / |rho| and its slope like scale / rho^2, never flattening to zero.
+    far = credit(np.array([-10000.0, -9000.0]), scale)
+    assert far[1] - far[0] > 0.003
+    for r in (-1e4, -1e5, -1e6):
+        assert _credit1(r, scale) * abs(r) / scale == pytest.approx(1.0, rel=2 * scale / abs(r))
+        slope = (_credit1(r + 1.0, scale) - _credit1(r - 1.0, scale)) / 2.0
+        assert slope > 0.0 and slope * r**2 / scale == pytest.approx(1.0, rel=3 * scale / abs(r))
+    # 1 once the prefix holds, 1/2 at rho = -scale, in (0, 1] everywhere.
+    np.testing.assert_array_equal(credit(np.array([0.0, 1e-12, 5.0, 1e9]), scale), 1.0)
+    assert _credit1(-scale, scale) == pytest.approx(0.5)
+    assert 0.0 < _credit1(-1e300, scale) < 1e-290
+    # Continuous at 0: no jump between just below and at 0.
+    for eps in (1e-9, 1e-3, 1.0):
+        assert 1.0 - _credit1(-eps, scale) == pytest.approx(eps / scale, rel=max(2 * eps / scale, 1e-4))
+    # Strictly increasing below 0, flat at 1 above; Lipschitz with constant 1 / scale (the slope at 0-).
     rho = np.linspace(-5000, 1000, 6001)
-    assert np.max(np.abs(np.diff(credit(rho, 300.0)))) <= 1.0 / 300.0 + 1e-12  # Lipschitz: continuous
+    d = np.diff(credit(rho, scale))
+    assert np.all(d[rho[1:] <= 0.0] > 0.0) and np.all(d[rho[:-1] >= 0.0] == 0.0)
+    assert np.max(np.abs(d)) <= 1.0 / scale + 1e-12
+    # The scale broadcasts elementwise: a larger scale gives more credit for the same miss.
+    np.testing.assert_allclose(credit(np.array([-300.0, -300.0]), np.array([300.0, 900.0])), [0.5, 0.75])
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.floats(-1e7, 1e7), st.floats(-1e7, 1e7), st.floats(1.0, 1e4))
+def test_credit_is_monotone_in_rho(a: float, b: float, scale: float) -> None:
+    lo, hi = sorted((a, b))
+    c_lo, c_hi = _credit1(lo, scale), _credit1(hi, scale)
+    assert 0.0 < c_lo <= c_hi <= 1.0
+    if hi <= 0.0 and lo < hi:
+        assert c_lo < c_hi or hi - lo < 1e-9 * max(1.0, abs(lo))  # strictly, up to rounding
+    if lo >= 0.0:
+        assert c_lo == c_hi == 1.0
 
 
 @pytest.fixture(scope="module")
@@ -163,6 +195,22 @@ def test_an_event_child_is_scored_on_its_samples_up_to_the_event() -> None:
         # would see that, the samples up to the event do not
         whole = np.concatenate([start[None, :], kids[a]])
         assert float(rule.robustness(whole)) < res.rho_by_rule["stay"][a]
+
+
+def test_a_rule_with_a_delayed_interval_scores_event_children_on_all_their_samples() -> None:
+    # Repeating the event sample is not exact for "always[1, 100]" (``exact_when_padded``), so the search
+    # scores such a child as flown on: all its 20 samples.
+    search, start = _landing_search(RULES_NEAR.replace('"always(near)"', '"always[1, 100](near)"'),
+                                    SearchConfig(simulations=30))
+    res = search.run(start[None, :], seed=0)
+    kids = LIB.rollout(start)
+    events, _ = airfield.first_event(kids)
+    hit = np.flatnonzero(events == airfield.GOAL_R26)
+    assert hit.size
+    rule = search.rules[0]
+    for a in hit:
+        whole = np.concatenate([start[None, :], kids[a]])
+        assert res.rho_by_rule["stay"][a] == pytest.approx(float(rule.robustness(whole)), abs=1e-9)
 
 
 RULES_NEVER = """
