@@ -101,7 +101,10 @@ class WindSpec:
         if m is None:
             raise ConfigError(f"--wind must be calm, random or SPEED_KT@DIR_DEG[Ggust] (e.g. 12@250G18), got {text!r}")
         gust = float(m.group(3)) if m.group(3) is not None else None
-        return cls("fixed", float(m.group(1)), float(m.group(2)) % 360.0, gust)
+        from_deg = float(m.group(2))
+        if from_deg > 360.0:  # a typo, not a direction: 400 must not be flown as 040
+            raise ConfigError(f"wind direction must be 0..360 degrees, got {from_deg:g} in {text!r}")
+        return cls("fixed", float(m.group(1)), from_deg % 360.0, gust)  # METAR's 360 (north) is 0
 
     def __str__(self) -> str:
         if self.mode != "fixed":

@@ -8,9 +8,11 @@ from __future__ import annotations
 
 import math
 import os
+import selectors
 import signal
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -67,19 +69,20 @@ def some_setpoints(n: int, seed: int = 0) -> list[Setpoint]:
 # --- the tracking error ----------------------------------------------------------------------------------------
 
 
-def test_tracking_error_is_validated_and_the_default_is_an_autopilot_s() -> None:
+def test_tracking_error_is_validated() -> None:
     for bad in ((-1.0, 0.0, 0.0), (0.0, math.nan, 0.0), (0.0, 0.0, math.inf)):
         with pytest.raises(ValueError):
             TrackingError(*bad)
     with pytest.raises(ValueError):
         KinematicBackend(tracking=(3.0, 3.0, 0.5))  # type: ignore[arg-type]
-    assert DEFAULT_TRACKING_ERROR == TrackingError(heading_deg=3.0, altitude_m=3.0, airspeed_m_s=0.5)
 
 
 def test_tracking_error_biases_the_flown_targets_by_its_standard_deviations() -> None:
     """Over many commands, what the autopilot settles on differs from the command by the tracking error: zero
-    mean, the configured spread (each command flown 25 s, long enough to capture every biased target)."""
-    tracking = TrackingError(heading_deg=3.0, altitude_m=3.0, airspeed_m_s=0.5)
+    mean, the configured spread (each command flown 25 s, long enough to capture every biased target). The
+    product's default (``make_aircraft`` flies it) is what a real autopilot holds: a few degrees of heading, a few
+    metres of altitude, about a knot of airspeed."""
+    tracking = DEFAULT_TRACKING_ERROR
     backend = KinematicBackend(tracking=tracking, seed=42)
     init = level_start()
     backend.reset(init, hold(init))
@@ -99,6 +102,9 @@ def test_tracking_error_biases_the_flown_targets_by_its_standard_deviations() ->
     # Sample spread within ~4 standard errors (1/sqrt(2n) = 5.6 %) of the configured one; mean within ~4 / sqrt(n).
     assert np.all(np.abs(e.std(axis=0) / std - 1.0) < 0.25), e.std(axis=0)
     assert np.all(np.abs(e.mean(axis=0)) < 4.0 * std / math.sqrt(n)), e.mean(axis=0)
+    rms = np.sqrt(np.mean(e**2, axis=0))
+    # Autopilot-sized, and on: 0.5-5 deg of heading, 0.5-10 m of altitude, 0.1-1 m/s (up to 2 kt) of airspeed.
+    assert 0.5 < rms[0] < 5.0 and 0.5 < rms[1] < 10.0 and 0.1 < rms[2] < 1.0, rms
     # One bias per command, held until the next: the settled error hardly moves within a command.
     s1 = backend.step(5.0)
     assert abs(s1.alt_m_msl - (e[-1, 1] + backend.setpoint.alt_m_msl)) < 0.05
@@ -288,6 +294,34 @@ def test_sim_cli_rejects_a_bad_wind_in_one_sentence(wind: str) -> None:
     assert result.stdout == ""
 
 
+def _read_line_before(proc: subprocess.Popen[str], deadline_s: float) -> str:
+    """The first line ``proc`` writes on stdout, waiting at most ``deadline_s`` wall seconds for it (``selectors`` on
+    the pipe, never a blocking read); fails the test, with the child's stderr, if the deadline passes or the child
+    closes its stdout first. Reads the pipe's file descriptor directly, so the text wrapper buffers nothing."""
+    assert proc.stdout is not None
+    fd = proc.stdout.fileno()
+    end = time.monotonic() + deadline_s
+    data = b""
+    with selectors.DefaultSelector() as selector:
+        selector.register(fd, selectors.EVENT_READ)
+        while b"\n" not in data:
+            left = end - time.monotonic()
+            if left <= 0 or not selector.select(timeout=left):
+                if time.monotonic() < end:
+                    continue
+                proc.kill()
+                _, err = proc.communicate(timeout=10.0)
+                pytest.fail(f"python -m sim printed no line on stdout within {deadline_s:g} s "
+                            f"(stdout so far {data!r}; stderr {err!r})")
+            chunk = os.read(fd, 4096)
+            if not chunk:
+                _, err = proc.communicate(timeout=10.0)
+                pytest.fail(f"python -m sim closed stdout before a whole line (got {data!r}; exit {proc.returncode}; "
+                            f"stderr {err!r})")
+            data += chunk
+    return data.split(b"\n", 1)[0].decode()
+
+
 @pytest.mark.slow
 def test_sim_cli_prints_the_wind_it_drew() -> None:
     proc = subprocess.Popen(
@@ -297,7 +331,7 @@ def test_sim_cli_prints_the_wind_it_drew() -> None:
     )
     try:
         assert proc.stdout is not None and proc.stderr is not None
-        line = proc.stdout.readline().strip()  # the wind line comes before it
+        line = _read_line_before(proc, 30.0).strip()  # the wind line (on stderr) comes before it
         assert line.startswith("listening tcp:127.0.0.1:"), line
         proc.send_signal(signal.SIGTERM)
         _, err = proc.communicate(timeout=10.0)
