@@ -200,6 +200,8 @@ class TrainConfig:
             raise ConfigError("learning rate must be > 0, weight decay and adversarial weight >= 0")
         if not 0.0 <= self.short_fraction < 1.0:
             raise ConfigError(f"short_fraction must be in [0, 1), got {self.short_fraction!r}")
+        if self.disc_lr is not None and not (self.disc_lr > 0 and math.isfinite(self.disc_lr)):
+            raise ConfigError(f"the discriminator's learning rate must be > 0, got {self.disc_lr!r}")
         if self.max_steps_per_epoch is not None and self.max_steps_per_epoch < 1:
             raise ConfigError("max_steps_per_epoch must be at least 1")
 

@@ -176,6 +176,14 @@ def test_the_goal_reaches_the_decoder_and_changes_prediction_and_prior() -> None
     assert LIB.names[int(np.argmax(ps))] == "70kt/0fpm/R90"
 
 
+@pytest.mark.parametrize("bad", [{"disc_lr": 0.0}, {"disc_lr": float("nan")}, {"lr": -1.0}, {"adv_weight": -0.1},
+                                 {"short_fraction": 1.0}, {"epochs": 0}, {"algo": "ppo"}])
+def test_a_bad_training_config_is_refused(bad: dict[str, object]) -> None:
+    with pytest.raises(ConfigError):
+        TrainConfig(**bad)  # type: ignore[arg-type]
+    TrainConfig(disc_lr=None)  # None: the generator's rate
+
+
 def test_bc_has_no_goal_input_and_goalgail_has_one() -> None:
     """The paper's BC baseline ignores the goal (no goal vector); GoalGAIL's generator takes it."""
     assert TrainConfig(algo="bc").model_args.goal_input is False
