@@ -12,15 +12,12 @@ import math
 import sys
 from collections.abc import Callable, Sequence
 
+from app.evaluate import EVALUATE_SIMULATIONS, SIMULATORS, TABLE_POLICIES
 from app.output import EXIT_INTERRUPTED, exit_code_for
 from app.setup import DEFAULT_POLICY, DEFAULT_SIMULATIONS, DEFAULT_VALUE, VALUE_NAMES
 from core.errors import ProjectError
 from planner.flight import DEFAULT_MAX_STEPS
-
-#: The paper's table (and evaluate's defaults): its policies, and simulations per decision.
-TABLE_POLICIES = ("bc", "goalgail")
-SIMULATORS = ("kinematic", "jsbsim")
-EVALUATE_SIMULATIONS = 200
+from planner.search import SearchConfig
 
 log = logging.getLogger("app")
 
@@ -61,7 +58,7 @@ def _positive_float(text: str) -> float:
 def _add_planner_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--policy", default=DEFAULT_POLICY,
                    help=f"bc, goalgail, heuristic, uniform, or a checkpoint path (default: {DEFAULT_POLICY})")
-    p.add_argument("--rules", metavar="FILE", help="rules file (TOML); default: the KBTP rules shipped")
+    p.add_argument("--rules", metavar="FILE", help="rules file (TOML), or pattern (the default) or paper")
     p.add_argument("--value", choices=VALUE_NAMES, default=DEFAULT_VALUE,
                    help=f"leaf value function (default {DEFAULT_VALUE})")
     p.add_argument("--no-stl", action="store_true", help="search without the STL term (c2 = 0)")
@@ -113,13 +110,18 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--rules", metavar="FILE", help="rules file (TOML), or pattern (the default) or paper")
     ev.add_argument("--temperature", type=float, choices=(0.0, 1.0), default=0.0,
                     help="0: fly the most visited primitive (default); 1: sample by visits (the paper)")
+    ev.add_argument("--c1", type=float, default=SearchConfig.c1,
+                    help=f"weight of the prior in the selection rule (default {SearchConfig.c1:g})")
+    ev.add_argument("--c2", type=float, default=SearchConfig.c2,
+                    help=f"weight of the STL term, with the term (default {SearchConfig.c2:g})")
     ev.add_argument("--sim", choices=SIMULATORS, default="kinematic",
                     help="the in-process aircraft: the kinematic model or JSBSim's Cessna 172 (default kinematic)")
     ev.add_argument("--wind", default="random", metavar="calm|random|KT@DEG[Ggust]",
                     help="wind per episode, drawn from its seed (default random: up to 10 kt, with gusts)")
     ev.add_argument("--seed", type=_nonneg_int, default=0, help="first seed (episode k uses seed + k)")
-    ev.add_argument("--workers", type=_positive_int, default=2, help="parallel processes (default 2)")
-    ev.add_argument("--ray", nargs="?", const="local", metavar="ADDRESS",
+    where = ev.add_mutually_exclusive_group()
+    where.add_argument("--workers", type=_positive_int, default=2, help="parallel processes (default 2)")
+    where.add_argument("--ray", nargs="?", const="local", metavar="ADDRESS",
                     help="run the episodes as Ray tasks: on ADDRESS, or a local cluster (pip install -e '.[ray]')")
     ev.add_argument("--report", metavar="DIR", help="write the Markdown report (tables, CIs, plots) to DIR")
     ev.add_argument("--json", action="store_true", help="print one JSON object as the last line")
@@ -160,7 +162,7 @@ def build_parser() -> argparse.ArgumentParser:
     rules = sub.add_parser("rules", help="check rules files and evaluate rules on traces")
     rsub = rules.add_subparsers(dest="rules_command", required=True, metavar="SUBCOMMAND")
     check = rsub.add_parser("check", help="parse and compile every rule for every scenario")
-    check.add_argument("file", nargs="?", help="rules file (default: the KBTP rules shipped)")
+    check.add_argument("file", nargs="?", help="rules file (TOML), or pattern (the default) or paper")
     check.add_argument("--json", action="store_true")
     rev = rsub.add_parser("eval", help="robustness of a trace under a rule or a formula")
     rev.add_argument("--trace", required=True, metavar="FILE",
@@ -168,7 +170,7 @@ def build_parser() -> argparse.ArgumentParser:
     what = rev.add_mutually_exclusive_group(required=True)
     what.add_argument("--rule", metavar="NAME", help="a rule of the rules file")
     what.add_argument("--formula", metavar="TEXT", help="an rtamt formula over state signals and region names")
-    rev.add_argument("--rules", metavar="FILE", help="rules file (default: the KBTP rules shipped)")
+    rev.add_argument("--rules", metavar="FILE", help="rules file (TOML), or pattern (the default) or paper")
     rev.add_argument("--scenario", default=None,
                      help="scenario that fills the rule's placeholders, e.g. W->R26 (default SW->R26)")
     rev.add_argument("--id", help="aircraft id in a TrajAir scene with several aircraft")
@@ -198,8 +200,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return run_evaluate(EvaluateOptions(
         episodes=args.episodes, cells=args.cells, policies=args.policy, value=args.value, rules=args.rules,
         stl=args.stl, simulations=args.simulations, max_steps=args.max_steps, temperature=args.temperature,
-        sim=args.sim, wind=args.wind, seed=args.seed, workers=args.workers, ray=args.ray, report=args.report,
-        json=args.json))
+        c1=args.c1, c2=args.c2, sim=args.sim, wind=args.wind, seed=args.seed, workers=args.workers, ray=args.ray,
+        report=args.report, json=args.json))
 
 
 def cmd_bench(args: argparse.Namespace) -> int:

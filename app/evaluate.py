@@ -19,16 +19,20 @@ import numpy as np
 
 from app.setup import DEFAULT_VALUE, build_setup
 from core import airfield
-from core.errors import ConfigError
+from core.errors import ConfigError, ProjectError, WorkerError
 from core.wind import WindSpec
 from planner.episode import fly_episode
 from planner.flight import DEFAULT_MAX_STEPS, RESULT_GOAL
 from planner.quality import flight_quality
+from planner.search import SearchConfig
+from sim.inprocess import MODELS, make_aircraft
 
 #: z for a two-sided 95% interval.
 Z95: Final = 1.959963984540054
 #: The simulators an evaluation flies its episodes on (``sim.inprocess.make_aircraft``).
-SIMULATORS: Final = ("kinematic", "jsbsim")
+SIMULATORS: Final = MODELS
+#: Simulations per decision in the table's episodes (fewer than ``fly``'s, for many episodes).
+EVALUATE_SIMULATIONS: Final = 200
 #: The policies of the paper's table.
 TABLE_POLICIES: Final = ("bc", "goalgail")
 #: The STL modes of ``--stl``: which planners (without, with the term) a run compares.
@@ -40,20 +44,22 @@ PATH_STEP_S: Final = 5
 @dataclass(frozen=True)
 class EpisodeJob:
     """One episode: a scenario ("W->R26"), a planner (policy, with the STL term or not, the value, the rules file
-    or shipped rule set, simulations per decision, acting temperature), the seed, and the domain (the simulator
-    and the wind specification, drawn from the seed)."""
+    or shipped rule set, simulations per decision, acting temperature, the selection rule's c1 and c2), the seed,
+    and the domain (the simulator and the wind specification, drawn from the seed)."""
 
     scenario: str
     policy: str
     stl: bool
     seed: int
-    simulations: int = 200
+    simulations: int = EVALUATE_SIMULATIONS
     max_steps: int = DEFAULT_MAX_STEPS
     rules: str | None = None
     value: str = DEFAULT_VALUE
     sim: str = "kinematic"
     wind: str = "random"
     temperature: float = 0.0
+    c1: float = SearchConfig.c1
+    c2: float = SearchConfig.c2
 
 
 @dataclass(frozen=True)
@@ -79,11 +85,10 @@ class EpisodeOutcome:
 
 def run_job(job: EpisodeJob) -> EpisodeOutcome:
     """Fly one episode (see the module docstring); deterministic for the job."""
-    from sim.inprocess import make_aircraft
 
     scenario = airfield.Scenario.parse(job.scenario)
     setup = build_setup(scenario, job.policy, job.rules, job.stl, simulations=job.simulations, value=job.value,
-                        temperature=job.temperature)
+                        temperature=job.temperature, c1=job.c1, c2=job.c2)
     wind = WindSpec.parse(job.wind).draw(job.seed)
     ep = fly_episode(setup.planner(job.seed), max_steps=job.max_steps,
                      aircraft=make_aircraft(job.sim, wind, job.seed))
@@ -187,9 +192,10 @@ def summarise(outcomes: Sequence[EpisodeOutcome]) -> list[CellResult]:
 class EvaluateOptions:
     """What ``evaluate`` was asked: ``episodes`` per cell, planner and mode; ``cells`` (``parse_cells``); the
     planners: ``policies`` (comma-separated), ``value``, ``rules`` (a file, or "pattern" / "paper"), ``stl`` "both",
-    "on" or "off", ``simulations`` per decision, ``max_steps`` per episode, ``temperature`` of acting; the domain:
-    ``sim`` and ``wind``; the first ``seed`` (episode k uses seed + k); ``workers`` processes, or ``ray`` a Ray
-    cluster address ("local" starts one on this machine); ``report`` a directory for the Markdown report; ``json``."""
+    "on" or "off", ``simulations`` per decision, ``max_steps`` per episode, ``temperature`` of acting, ``c1`` and
+    ``c2`` of the selection rule (c2 only with the term); the domain: ``sim`` and ``wind``; the first ``seed``
+    (episode k uses seed + k); ``workers`` processes, or ``ray`` a Ray cluster address ("local" starts one on this
+    machine); ``report`` a directory for the Markdown report; ``json``."""
 
     episodes: int = 10
     cells: str | None = None
@@ -197,9 +203,11 @@ class EvaluateOptions:
     value: str = DEFAULT_VALUE
     rules: str | None = None
     stl: str = "both"
-    simulations: int = 200
+    simulations: int = EVALUATE_SIMULATIONS
     max_steps: int = DEFAULT_MAX_STEPS
     temperature: float = 0.0
+    c1: float = SearchConfig.c1
+    c2: float = SearchConfig.c2
     sim: str = "kinematic"
     wind: str = "random"
     seed: int = 0
@@ -230,7 +238,7 @@ class EvaluateOptions:
     def jobs(self) -> list[EpisodeJob]:
         """Every episode, planner by planner (without the STL term first), cell by cell, seed by seed."""
         return [EpisodeJob(str(sc), policy, stl, self.seed + k, self.simulations, self.max_steps, self.rules,
-                           self.value, self.sim, self.wind, self.temperature)
+                           self.value, self.sim, self.wind, self.temperature, self.c1, self.c2)
                 for policy in self.policy_list for stl in STL_MODES[self.stl] for sc in parse_cells(self.cells)
                 for k in range(self.episodes)]
 
@@ -249,11 +257,27 @@ def run_jobs(jobs: Sequence[EpisodeJob], workers: int, ray: str | None = None,
             if progress:
                 progress(len(outcomes), len(jobs))
         return outcomes
-    with ProcessPoolExecutor(max_workers=workers) as pool:
-        for out in pool.map(run_job, jobs, chunksize=1):
-            outcomes.append(out)
+    pool = ProcessPoolExecutor(max_workers=workers)
+    try:
+        futures = [pool.submit(run_job, job) for job in jobs]
+        for k, (job, future) in enumerate(zip(jobs, futures, strict=True)):
+            try:
+                outcomes.append(future.result())
+            except ProjectError:
+                raise
+            except Exception as exc:  # a crashed worker (BrokenProcessPool) or a bug: name the episode
+                raise WorkerError(f"episode {k + 1} of {len(jobs)} ({job!r}) failed in a worker: "
+                                  f"{type(exc).__name__}: {exc}") from exc
             if progress:
                 progress(len(outcomes), len(jobs))
+    except BaseException:
+        # A failure or Ctrl-C ends the run now: drop the queued episodes and stop the ones in flight.
+        pool.shutdown(wait=False, cancel_futures=True)
+        processes = getattr(pool, "_processes", None) or {}  # the executor has no public way to stop its workers
+        for process in list(processes.values()):
+            process.terminate()
+        raise
+    pool.shutdown()
     return outcomes
 
 
@@ -263,5 +287,5 @@ def evaluate(options: EvaluateOptions, progress: Callable[[int, int], None] | No
     # Fail fast on a bad policy, rules file or scenario before starting processes.
     for policy in options.policy_list:
         build_setup(airfield.Scenario.parse(jobs[0].scenario), policy, options.rules, True,
-                    simulations=options.simulations, value=options.value)
+                    simulations=options.simulations, value=options.value, c1=options.c1, c2=options.c2)
     return run_jobs(jobs, options.workers, options.ray, progress)

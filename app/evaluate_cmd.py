@@ -6,16 +6,20 @@ from __future__ import annotations
 import dataclasses
 import sys
 import time
+from pathlib import Path
 
 from app.evaluate import EvaluateOptions, evaluate, summarise
 from app.output import EXIT_OK, print_json
 from app.report import write_report
+from app.setup import ensure_writable
 
 
 def run_evaluate(options: EvaluateOptions) -> int:
     """The ``evaluate`` command: the table per cell and planner, totals, the ``--json`` object and the report."""
     from tqdm import tqdm
 
+    if options.report:  # fail now rather than after hours of episodes
+        ensure_writable(Path(options.report) / "report.md", "report")
     jobs = options.jobs()
     bar = tqdm(total=len(jobs), desc="episodes", unit="ep", file=sys.stderr, disable=None)
 

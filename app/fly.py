@@ -30,10 +30,11 @@ from planner.flight import (
     RESULT_WRONG_GOAL,
     FlightSink,
 )
+from sim.inprocess import MODELS
 
 RUNS_DIR: Final = "runs"
 CONNECT_TIMEOUT_S: Final = 10.0
-SIMULATORS: Final = ("kinematic", "jsbsim")
+SIMULATORS: Final = MODELS
 
 
 @dataclass(frozen=True)

@@ -2,7 +2,8 @@
 
 Exit codes (documented in the README): 0 success (for ``fly``: the wanted goal was reached), 1 the flight ended
 otherwise, 2 a usage, configuration, rules or data error, 3 the link to the vehicle (or a ground station)
-failed, 4 a simulated aircraft failed. Each error class of ``core.errors`` maps to one of them.
+failed, 4 a simulated aircraft (or a worker flying episodes) failed. Each error class of ``core.errors`` maps to
+one of them.
 """
 
 from __future__ import annotations
@@ -11,7 +12,7 @@ import json
 import math
 from typing import Any, Final
 
-from core.errors import ConfigError, DataError, LinkError, ProjectError, RulesError, SimulationError
+from core.errors import ConfigError, DataError, LinkError, ProjectError, RulesError, SimulationError, WorkerError
 
 EXIT_OK: Final = 0
 EXIT_NOT_REACHED: Final = 1
@@ -24,6 +25,7 @@ EXIT_INTERRUPTED: Final = 130
 ERROR_EXIT_CODES: Final[tuple[tuple[type[BaseException], int], ...]] = (
     (LinkError, EXIT_LINK),
     (SimulationError, EXIT_SIMULATION),
+    (WorkerError, EXIT_SIMULATION),
     (ConfigError, EXIT_USAGE),
     (RulesError, EXIT_USAGE),
     (DataError, EXIT_USAGE),

@@ -41,7 +41,7 @@ import threading
 from collections.abc import Callable, Iterator, Sequence
 from typing import Any, Final, TypeVar
 
-from core.errors import ConfigError, LinkError, ProjectError
+from core.errors import ConfigError, LinkError, ProjectError, WorkerError
 
 J = TypeVar("J")
 R = TypeVar("R")
@@ -62,7 +62,7 @@ FETCH_TIMEOUT_S: Final = 60.0
 TEMP_PREFIX: Final = "ftr-ray-"
 
 
-class RayTaskFailed(RuntimeError):
+class RayTaskFailed(WorkerError):
     """A job's Ray task failed with an error that is not one of the project's (a bug, a crashed worker or a lost
     node); the message names the job and the cause, ``remote_traceback`` has Ray's account of it."""
 

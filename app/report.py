@@ -56,7 +56,8 @@ def _mean(values: Sequence[float | None]) -> str:
 
 def quality_rows(outcomes: Sequence[EpisodeOutcome]) -> list[dict[str, Any]]:
     """Per planner: mean 360s, reversals, straight final (km, landings that reached the goal), time to the goal
-    (s), path length (km), and the share of satisfied landings with no 360 and a straight final >= GOOD_FINAL_M."""
+    (s), path length (km), and the share of the landings that reached the goal with every rule satisfied which flew
+    no 360 and a straight final >= GOOD_FINAL_M."""
     out = []
     for policy, stl in dict.fromkeys((o.job.policy, o.job.stl) for o in outcomes):
         mine = [o for o in outcomes if (o.job.policy, o.job.stl) == (policy, stl)]
@@ -160,7 +161,8 @@ def write_report(directory: str | os.PathLike[str], options: EvaluateOptions, ou
         f"- Tuning: the search's constants, the rules' bounds and scales and the value were tuned on seeds "
         f"{TUNING_SEEDS_FROM} and up, " + ("never on the seeds reported here." if seeds[-1] < TUNING_SEEDS_FROM else
                                            "**which this report's seeds overlap**."),
-        f"- Search: {options.simulations} simulations per decision, at most {options.max_steps} decisions, value "
+        f"- Search: {options.simulations} simulations per decision, c1 {options.c1:g}, c2 {options.c2:g} (with the "
+        f"term), at most {options.max_steps} decisions, value "
         f"`{options.value}`, acting {'most visited' if options.temperature == 0 else 'in proportion to the visits'}.",
         f"- Domain: in-process {options.sim} aircraft with its autopilot flying each primitive's GUIDED setpoint, "
         f"wind `{options.wind}` drawn from each episode's seed; the planner predicts with its calm kinematic model.",
@@ -197,6 +199,10 @@ def write_report(directory: str | os.PathLike[str], options: EvaluateOptions, ou
         lines.append(f"| {q['planner']} | {q['full_turns']} | {q['turn_reversals']} | {q['straight_final_km']} | "
                      f"{q['time_to_goal_s']} | {q['path_km']} | {q['pattern_share']} |")
     lines += ["", "## Flown paths", ""]
+    # The outcomes first: a failed plot must not lose the episodes.
+    (root / "results.json").write_text(json_line({
+        "options": dataclasses.asdict(options), "wall_s": wall_s,
+        "outcomes": [dataclasses.asdict(o) for o in outcomes]}) + "\n", encoding="utf-8")
     _totals_plot(outcomes, root / "totals.png")
     for policy in dict.fromkeys(o.job.policy for o in outcomes):
         name = f"paths_{policy.replace('/', '_').replace(':', '_')}.png"
@@ -204,7 +210,4 @@ def write_report(directory: str | os.PathLike[str], options: EvaluateOptions, ou
         lines += [f"![{policy} paths]({name})", ""]
     report = root / "report.md"
     report.write_text("\n".join(lines) + "\n", encoding="utf-8")
-    (root / "results.json").write_text(json_line({
-        "options": dataclasses.asdict(options), "wall_s": wall_s,
-        "outcomes": [dataclasses.asdict(o) for o in outcomes]}) + "\n", encoding="utf-8")
     return report

@@ -29,3 +29,8 @@ class LinkError(ProjectError):
 
 class SimulationError(ProjectError):
     """A simulated aircraft cannot be started or stepped (JSBSim cannot trim, a backend used before reset)."""
+
+
+class WorkerError(ProjectError):
+    """A worker running one of a batch's jobs (an evaluation episode in a process pool or a Ray task) failed with
+    an error that is not one of the project's: a crashed process, a lost node, a bug. The message names the job."""

@@ -92,7 +92,7 @@ class HeuristicPolicy:
 
 
 #: Goal value of a landing: the final approach fix lies this far out on the extended centre line (m), at this height
-#: above the field (m, a 3-degree path to the threshold); the value falls to 0 over GOAL_VALUE_RANGE_M of path.
+#: above the field (m, a 3.4-degree path to the threshold); the value falls to 0 over GOAL_VALUE_RANGE_M of path.
 FAF_DISTANCE_M = 2500.0
 FAF_HEIGHT_M = 150.0
 GOAL_VALUE_RANGE_M = 16000.0

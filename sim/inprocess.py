@@ -16,6 +16,8 @@ seeded by ``seed`` (None: fresh disturbances at every reset).
 
 from __future__ import annotations
 
+from typing import Final
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -27,7 +29,8 @@ from sim.backend import AircraftBackend
 from sim.kinematic_backend import DEFAULT_TRACKING_ERROR, KinematicBackend
 from sim.vehicle import initial_conditions
 
-MODELS = ("kinematic", "jsbsim")
+#: The in-process aircraft models (and the simulators ``fly`` and ``evaluate`` fly).
+MODELS: Final = ("kinematic", "jsbsim")
 #: The step ``fly`` advances the backend by (s): one sample per step.
 SAMPLE_DT_S = 1.0
 
