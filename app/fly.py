@@ -111,7 +111,7 @@ def outcome_json(out: FlightOutcome, log_path: str | None) -> dict[str, Any]:
         "goal": out.scenario.goal,
         "steps": out.steps,
         "sim_time_s": out.sim_time_s,
-        "robustness": rho if math.isfinite(rho) else None,
+        "robustness": rho,  # NaN (no rule applies) is printed as null, an infinity as "inf" / "-inf"
         "robustness_by_rule": out.robustness,
         "satisfied": out.satisfied,
         "late_boundaries": out.late_boundaries,

@@ -9,9 +9,9 @@ one of them.
 from __future__ import annotations
 
 import json
-import math
 from typing import Any, Final
 
+from core import jsonfloat
 from core.errors import ConfigError, DataError, LinkError, ProjectError, RulesError, SimulationError, WorkerError
 
 EXIT_OK: Final = 0
@@ -49,9 +49,9 @@ def _json_default(o: Any) -> Any:
 
 
 def _clean(o: Any) -> Any:
-    """Replace non-finite floats by None so that the output is strict JSON."""
+    """Make ``o`` strict JSON: infinities as "inf" / "-inf", NaN as None (``core.jsonfloat``)."""
     if isinstance(o, float):
-        return o if math.isfinite(o) else None
+        return jsonfloat.to_json(o)
     if isinstance(o, dict):
         return {k: _clean(v) for k, v in o.items()}
     if isinstance(o, list | tuple):
@@ -62,7 +62,7 @@ def _clean(o: Any) -> Any:
 
 
 def json_line(obj: Any) -> str:
-    """``obj`` as one line of strict JSON (numpy values as numbers, non-finite floats as null)."""
+    """``obj`` as one line of strict JSON (numpy values as numbers, infinities as "inf" / "-inf", NaN as null)."""
     return json.dumps(_clean(obj), default=_json_default)
 
 

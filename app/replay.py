@@ -23,7 +23,7 @@ import numpy as np
 
 from app.gcs import check_url
 from app.output import EXIT_OK, print_json
-from core import airfield
+from core import airfield, jsonfloat
 from core.errors import ConfigError, DataError
 from logs import foxglove as fg
 from logs import topics as t
@@ -84,8 +84,9 @@ class FlightSummary:
 
     @property
     def combined_robustness(self) -> float | None:
-        """The minimum over rules (m), None without any finite value (as ``fly --json`` reports it)."""
-        values = [v for v in self.robustness.values() if v is not None and math.isfinite(v)]
+        """The minimum over rules (m; -inf when a rule's is), None without any value (as ``fly --json`` reports
+        it)."""
+        values = [v for v in self.robustness.values() if v is not None]
         return min(values) if values else None
 
     @property
@@ -109,7 +110,8 @@ def _events(log: FlightLog, kind: str) -> list[Mapping[str, Any]]:
 
 
 def _number(v: Any) -> float | None:
-    return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) else None
+    """A recorded number: a float (the strings "inf" / "-inf" as infinities), None for null, NaN or no number."""
+    return jsonfloat.from_json(v)
 
 
 def summarize(log: FlightLog) -> FlightSummary:
@@ -533,9 +535,12 @@ def plot(log: FlightLog, png: str | Path, decision: int | None = None, dpi: int 
     names = sorted({n for r in rows for n in r.flown_robustness} | set(summary.robustness))
     for i, name in enumerate(names):
         rgb = fg.REGION_PALETTE[i % len(fg.REGION_PALETTE)]
-        judged = [(r.time_s, v) for r in rows if (v := r.flown_robustness.get(name)) is not None]
+        # an infinite robustness (a bounded operator past the end of the trace) has no place on the axis
+        judged = [(r.time_s, v) for r in rows if (v := r.flown_robustness.get(name)) is not None and math.isfinite(v)]
         ts, vs = [a for a, _ in judged], [b for _, b in judged]
         final = summary.robustness.get(name)
+        if final is not None and not math.isfinite(final):
+            final = None
         if final is not None and summary.complete and times.size:
             ts, vs = [*ts, float(times[-1])], [*vs, final]
         if not ts:

@@ -42,7 +42,7 @@ from foxglove_schemas_protobuf.TextPrimitive_pb2 import TextPrimitive
 from foxglove_schemas_protobuf.Vector3_pb2 import Vector3
 from google.protobuf.timestamp_pb2 import Timestamp
 
-from core import airfield, units
+from core import airfield, jsonfloat, units
 from logs import topics as t
 from planner import flight as fl
 
@@ -211,8 +211,8 @@ def drawn_box(lower: Iterable[float], upper: Iterable[float]) -> tuple[np.ndarra
     return lo, hi
 
 
-def _bound_text(v: float) -> float | str:
-    return v if math.isfinite(v) else ("inf" if v > 0 else "-inf")
+def _bound_text(v: float) -> float | str | None:
+    return jsonfloat.to_json(v)  # "inf" / "-inf" where a region does not bound an axis, as in every JSON output
 
 
 def regions_update(regions: Mapping[str, RegionLike] | Iterable[RegionLike], active: Iterable[str] = (),

@@ -23,7 +23,7 @@ from mcap.records import Channel, Message, Metadata
 from mcap.stream_reader import StreamReader
 
 from core.errors import DataError
-from logs.topics import CONFIG_METADATA
+from logs.topics import CONFIG_METADATA, TOPICS_BY_NAME, decode
 
 log = logging.getLogger(__name__)
 
@@ -38,7 +38,8 @@ _DAMAGE: Final = (McapError, ValueError, struct.error, EOFError, RuntimeError, z
 
 @dataclass(frozen=True)
 class LoggedMessage:
-    """One recorded message. ``data``: the decoded JSON for JSON channels, the raw bytes otherwise."""
+    """One recorded message. ``data``: the decoded JSON for JSON channels (on the topics of ``logs.topics``, the
+    strings "inf" / "-inf" read back as floats where the schema allows them), the raw bytes otherwise."""
 
     topic: str
     log_time_ns: int
@@ -229,4 +230,7 @@ def _decode(name: str, channel: Channel, msg: Message) -> LoggedMessage:
         except ValueError as e:
             raise DataError(f"{name}: message {msg.sequence} on {channel.topic} at {msg.log_time / 1e9:.3f} s "
                             f"is not valid JSON ({e})") from e
+        known = TOPICS_BY_NAME.get(channel.topic)
+        if known is not None:  # infinities were written as "inf" / "-inf": floats again where the schema says
+            data = decode(data, known.schema)
     return LoggedMessage(channel.topic, msg.log_time, msg.publish_time, msg.sequence, data)

@@ -70,8 +70,8 @@ def _default(value: Any) -> Any:
 
 
 def encode_json(message: Any) -> bytes:
-    """``message`` (mapping or dataclass, possibly holding numpy values) as compact UTF-8 JSON, non-finite
-    floats as null."""
+    """``message`` (mapping or dataclass, possibly holding numpy values) as compact UTF-8 JSON, infinities as
+    "inf" / "-inf" and NaN as null (``logs.topics.jsonable``)."""
     try:
         text = json.dumps(message, allow_nan=False, separators=(",", ":"), default=_default)
     except ValueError:  # a nan or inf somewhere: take the slow path that replaces them

@@ -4,9 +4,11 @@ Messages are JSON (``message_encoding`` "json"), schemas are JSON Schema (``sche
 Foxglove and any MCAP tool can decode them without project code. Every message carries ``sim_time_s``; the MCAP
 log time is that simulation time in nanoseconds (``sim_time_ns``), the publish time the wall clock.
 
-Numbers that can be missing or not a number (nan, inf) are ``number | null``: the recorder writes every
-non-finite float as null. Lists indexed by primitive have A entries (A = the library's primitive count, 30 for
-the paper's library); the schemas do not fix A so that another library records unchanged.
+Numbers that can be infinite or not a number are ``number | null | "inf" | "-inf"`` (``_FLOAT``): the recorder
+writes an infinity as the string "inf" or "-inf" and NaN as null (``core.jsonfloat``), and the reader turns the
+strings back into floats wherever a topic's schema allows them (``decode``). Lists indexed by primitive have A
+entries (A = the library's primitive count, 30 for the paper's library); the schemas do not fix A so that another
+library records unchanged.
 
 Adding a topic is one more ``Topic`` in ``TOPICS`` and, if wanted, a builder; the recorder and the reader
 handle every topic in that tuple.
@@ -34,6 +36,7 @@ from typing import TYPE_CHECKING, Any, Final, cast
 import numpy as np
 from numpy.typing import ArrayLike
 
+from core import jsonfloat
 from core.kinematic import X, Y, Z
 from planner.flight import EVENT_KINDS
 
@@ -63,7 +66,9 @@ class Topic:
 
 # -- schema fragments ---------------------------------------------------------------------------------------
 _NUM: Final[dict[str, Any]] = {"type": "number"}
-_NUM_OR_NULL: Final[dict[str, Any]] = {"type": ["number", "null"]}
+#: A float that may be infinite ("inf" / "-inf") or NaN (null).
+_FLOAT: Final[dict[str, Any]] = {"anyOf": [{"type": ["number", "null"]},
+                                          {"type": "string", "enum": list(jsonfloat.INFINITY_STRINGS)}]}
 _INT: Final[dict[str, Any]] = {"type": "integer"}
 _STR: Final[dict[str, Any]] = {"type": "string"}
 _SIM_TIME: Final[dict[str, Any]] = {"type": "number", "minimum": 0, "description": "simulation time (s)"}
@@ -102,18 +107,18 @@ def _described(base: Mapping[str, Any], description: str) -> dict[str, Any]:
 VEHICLE_STATE: Final = Topic("/vehicle/state", "ftr.VehicleState", _object(
     "ftr.VehicleState", "One telemetry sample of the aircraft.", {
         "sim_time_s": _SIM_TIME,
-        "x_m": _described(_NUM_OR_NULL, "runway frame x (m), along runway 08 -> 26"),
-        "y_m": _described(_NUM_OR_NULL, "runway frame y (m), 90 deg left of x"),
-        "alt_m_msl": _described(_NUM_OR_NULL, "altitude (m MSL)"),
-        "lat_deg": _NUM_OR_NULL,
-        "lon_deg": _NUM_OR_NULL,
-        "heading_deg": _described(_NUM_OR_NULL, "nose heading, degrees true [0, 360)"),
-        "course_deg": _described(_NUM_OR_NULL, "course over ground, degrees true [0, 360)"),
-        "airspeed_m_s": _NUM_OR_NULL,
-        "groundspeed_m_s": _NUM_OR_NULL,
-        "vs_m_s": _described(_NUM_OR_NULL, "vertical speed (m/s), climb positive"),
-        "roll_deg": _described(_NUM_OR_NULL, "right wing down positive"),
-        "pitch_deg": _described(_NUM_OR_NULL, "nose up positive"),
+        "x_m": _described(_FLOAT, "runway frame x (m), along runway 08 -> 26"),
+        "y_m": _described(_FLOAT, "runway frame y (m), 90 deg left of x"),
+        "alt_m_msl": _described(_FLOAT, "altitude (m MSL)"),
+        "lat_deg": _FLOAT,
+        "lon_deg": _FLOAT,
+        "heading_deg": _described(_FLOAT, "nose heading, degrees true [0, 360)"),
+        "course_deg": _described(_FLOAT, "course over ground, degrees true [0, 360)"),
+        "airspeed_m_s": _FLOAT,
+        "groundspeed_m_s": _FLOAT,
+        "vs_m_s": _described(_FLOAT, "vertical speed (m/s), climb positive"),
+        "roll_deg": _described(_FLOAT, "right wing down positive"),
+        "pitch_deg": _described(_FLOAT, "nose up positive"),
         "mode": _described(_STR, "autopilot flight mode, e.g. GUIDED"),
     }))
 
@@ -128,15 +133,15 @@ PLANNER_DECISION: Final = Topic("/planner/decision", "ftr.PlannerDecision", _obj
             "additionalProperties": False,
         },
         "visits": _array({"type": "integer", "minimum": 0}, "root visit count per primitive"),
-        "q": _array(_NUM_OR_NULL, "mean backed-up value per primitive"),
-        "prior": _array(_NUM_OR_NULL, "policy prior per primitive"),
-        "h": _array(_NUM_OR_NULL, "mean normalised robustness per primitive"),
+        "q": _array(_FLOAT, "mean backed-up value per primitive"),
+        "prior": _array(_FLOAT, "policy prior per primitive"),
+        "h": _array(_FLOAT, "mean normalised robustness per primitive"),
         "simulations": {"type": "integer", "minimum": 0},
         "planning_wall_s": {"type": "number", "minimum": 0},
         "budget": {
             "type": "object",
             "description": "the search's bound: simulations and/or wall-clock seconds (null when unbounded)",
-            "properties": {"simulations": {"type": ["integer", "null"]}, "seconds": _NUM_OR_NULL},
+            "properties": {"simulations": {"type": ["integer", "null"]}, "seconds": _FLOAT},
             "required": ["simulations", "seconds"],
             "additionalProperties": False,
         },
@@ -153,24 +158,24 @@ PLANNER_TREE: Final = Topic("/planner/tree", "ftr.PlannerTree", _object(
         "parent": _array(_INT, f"parent node, -1 at the root, {_TREE_NODE_DOC}"),
         "action": _array(_INT, f"primitive into the node, -1 at the root, {_TREE_NODE_DOC}"),
         "visits": _array(_INT, f"visits of the edge into the node, {_TREE_NODE_DOC}"),
-        "q": _array(_NUM_OR_NULL, f"value of the edge into the node, {_TREE_NODE_DOC}"),
-        "prior": _array(_NUM_OR_NULL, f"prior of the edge into the node, {_TREE_NODE_DOC}"),
-        "h": _array(_NUM_OR_NULL, f"robustness term of the edge into the node, {_TREE_NODE_DOC}"),
-        "root_u": _array(_NUM_OR_NULL, "selection score U per root primitive"),
+        "q": _array(_FLOAT, f"value of the edge into the node, {_TREE_NODE_DOC}"),
+        "prior": _array(_FLOAT, f"prior of the edge into the node, {_TREE_NODE_DOC}"),
+        "h": _array(_FLOAT, f"robustness term of the edge into the node, {_TREE_NODE_DOC}"),
+        "root_u": _array(_FLOAT, "selection score U per root primitive"),
         "root_visits": _array(_INT, "visits per root primitive"),
-        "root_q": _array(_NUM_OR_NULL, "Q per root primitive"),
-        "root_h": _array(_NUM_OR_NULL, "H per root primitive"),
-        "root_prior": _array(_NUM_OR_NULL, "prior per root primitive"),
-        "root_rho": _array(_NUM_OR_NULL, "raw robustness (m) per root primitive"),
+        "root_q": _array(_FLOAT, "Q per root primitive"),
+        "root_h": _array(_FLOAT, "H per root primitive"),
+        "root_prior": _array(_FLOAT, "prior per root primitive"),
+        "root_rho": _array(_FLOAT, "raw robustness (m) per root primitive"),
     }))
 
 RULES_ROBUSTNESS: Final = Topic("/rules/robustness", "ftr.RulesRobustness", _object(
     "ftr.RulesRobustness", "Robustness (m) of each rule, for the flown trace and each root child's trace.", {
         "step": _STEP,
         "sim_time_s": _SIM_TIME,
-        "flown": {"type": "object", "additionalProperties": _NUM_OR_NULL,
+        "flown": {"type": "object", "additionalProperties": _FLOAT,
                   "description": "rule name -> robustness of the trace flown so far"},
-        "children": {"type": "object", "additionalProperties": _array(_NUM_OR_NULL),
+        "children": {"type": "object", "additionalProperties": _array(_FLOAT),
                      "description": "rule name -> robustness per root child (A entries)"},
     }))
 
@@ -181,7 +186,7 @@ LINK_COMMAND: Final = Topic("/link/command", "ftr.LinkCommand", _object(
         "command": _described(_STR, "MAVLink message or command name, e.g. SET_POSITION_TARGET_GLOBAL_INT"),
         "params": {"type": "object", "description": "the command's parameters, SI units named in the keys"},
         "result": _described({"type": ["string", "null"]}, "ack name, e.g. MAV_RESULT_ACCEPTED; null if none"),
-        "latency_s": _described(_NUM_OR_NULL, "send to ack (s); null without an ack"),
+        "latency_s": _described(_FLOAT, "send to ack (s); null without an ack"),
     }))
 
 FLIGHT_EVENT: Final = Topic("/flight/event", "ftr.FlightEvent", _object(
@@ -273,13 +278,14 @@ def sim_time_ns(sim_time_s: float) -> int:
 # -- JSON conversion ----------------------------------------------------------------------------------------
 def jsonable(value: Any) -> Any:
     """``value`` as plain JSON types: numpy arrays and scalars become lists and Python numbers, tuples lists,
-    dataclasses and mappings dicts with string keys, and non-finite floats None. TypeError for anything else."""
+    dataclasses and mappings dicts with string keys, infinities "inf" / "-inf" and NaN None. TypeError for
+    anything else."""
     if isinstance(value, np.generic):  # before the Python types: np.float64 is a float, np.str_ a str
         return jsonable(value.item())
     if value is None or isinstance(value, (str, bool, int)):
         return value
     if isinstance(value, float):
-        return value if math.isfinite(value) else None
+        return jsonfloat.to_json(value)
     if isinstance(value, np.ndarray):
         return jsonable(value.tolist())
     if isinstance(value, Mapping):
@@ -289,6 +295,25 @@ def jsonable(value: Any) -> Any:
     if dataclasses.is_dataclass(value) and not isinstance(value, type):
         return {f.name: jsonable(getattr(value, f.name)) for f in dataclasses.fields(value)}
     raise TypeError(f"cannot record a value of type {type(value).__name__} as JSON: {value!r}")
+
+
+def decode(value: Any, schema: Mapping[str, Any]) -> Any:
+    """A decoded JSON message (or part of one) with every "inf" / "-inf" where ``schema`` allows a ``_FLOAT``
+    turned back into a float; everything else, and whatever the schema does not describe, as it is."""
+    if isinstance(value, str):
+        if schema.get("anyOf") == _FLOAT["anyOf"]:
+            number = jsonfloat.from_json(value)
+            return value if number is None else number
+        return value
+    if isinstance(value, dict):
+        properties = schema.get("properties", {})
+        rest = schema.get("additionalProperties")
+        other: Mapping[str, Any] = rest if isinstance(rest, Mapping) else {}
+        return {k: decode(v, properties.get(k, other)) for k, v in value.items()}
+    if isinstance(value, list):
+        items = schema.get("items")
+        return [decode(v, items) for v in value] if isinstance(items, Mapping) else value
+    return value
 
 
 def flatten_metadata(values: Mapping[str, Any] | Any, prefix: str = "") -> dict[str, str]:

@@ -411,7 +411,7 @@ def test_numpy_and_non_finite_values_become_plain_json() -> None:
     msg = {"sim_time_s": np.float64(2.5), "i": np.int64(3), "f32": np.float32(0.5), "b": np.bool_(True),
            "arr": np.array([1.0, np.nan, np.inf, -np.inf]), "ints": np.arange(3), "t": (1, 2.0),
            "nested": {"m": np.array([[1, 2], [3, 4]]), "n": float("nan")}, "s": np.str_("x"), "none": None}
-    want = {"sim_time_s": 2.5, "i": 3, "f32": 0.5, "b": True, "arr": [1.0, None, None, None], "ints": [0, 1, 2],
+    want = {"sim_time_s": 2.5, "i": 3, "f32": 0.5, "b": True, "arr": [1.0, None, "inf", "-inf"], "ints": [0, 1, 2],
             "t": [1, 2.0], "nested": {"m": [[1, 2], [3, 4]], "n": None}, "s": "x", "none": None}
     assert json.loads(encode_json(msg)) == want
     assert t.jsonable(msg) == want
@@ -430,6 +430,31 @@ def test_numpy_and_non_finite_values_become_plain_json() -> None:
     got = read_flight(io.BytesIO(buf.getvalue())).payloads("/rules/robustness")
     assert got == [{"step": 0, "sim_time_s": 0.0, "flown": {"landing": None}, "children": {"landing": [None, -3.0]}}]
     jsonschema.validate(got[0], t.RULES_ROBUSTNESS.schema)
+
+
+def test_infinities_are_written_as_strings_and_read_back_as_floats() -> None:
+    msg = {"step": 1, "sim_time_s": 20.0, "flown": {"landing": -math.inf, "departure": math.inf},
+           "children": {"landing": np.array([-np.inf, 2.0, np.inf, np.nan])}}
+    written = json.loads(encode_json(msg))
+    assert written == {"step": 1, "sim_time_s": 20.0, "flown": {"landing": "-inf", "departure": "inf"},
+                       "children": {"landing": ["-inf", 2.0, "inf", None]}}
+    jsonschema.validate(written, t.RULES_ROBUSTNESS.schema)  # the strings are part of the schema
+    with pytest.raises(jsonschema.ValidationError):
+        jsonschema.validate({**written, "flown": {"landing": "minus infinity"}}, t.RULES_ROBUSTNESS.schema)
+    buf = io.BytesIO()
+    with Recorder(buf) as rec:
+        rec.robustness(msg)
+        rec.event({"sim_time_s": 30.0, "kind": fl.EVENT_END, "message": "end",
+                   "detail": {"robustness": {"landing": -math.inf}}})
+    log = read_flight(io.BytesIO(buf.getvalue()))
+    (back,) = log.payloads("/rules/robustness")
+    assert back["flown"] == {"landing": -math.inf, "departure": math.inf}
+    assert back["children"]["landing"][:3] == [-math.inf, 2.0, math.inf] and back["children"]["landing"][3] is None
+    # a free-form object (an event's detail) has no schema to say it holds numbers: the string stays a string
+    (end,) = log.payloads("/flight/event")
+    assert end["detail"] == {"robustness": {"landing": "-inf"}}
+    # a string field that happens to read "inf" is not a number
+    assert t.decode({"mode": "inf", "x_m": "inf"}, t.VEHICLE_STATE.schema) == {"mode": "inf", "x_m": math.inf}
 
 
 def test_publish_time_is_the_wall_clock_and_log_time_the_sim_time() -> None:
