@@ -74,6 +74,9 @@ TERMINAL_RADIUS_M: Final = 9000.0
 BOUNDARY_RADIUS_M: Final = 12000.0
 #: Outer starts lie at this distance from the field centre, inside the terminal area.
 OUTER_START_RADIUS_M: Final = 8500.0
+#: The largest magnitude (m) of any coordinate (x, y, altitude MSL) a rules file or a trace may hold: 1000 km, far
+#: beyond the 12 km area, and far from where arithmetic on positions overflows or loses its metres.
+MAX_COORDINATE_M: Final = 1.0e6
 
 # --- geodesy ------------------------------------------------------------------------------------------------
 

@@ -20,11 +20,18 @@ of the landing or departure direction).
 
 A region's signal is its signed margin in metres: the minimum over its bounds of (value - lower) and
 (upper - value), which is the robustness of the conjunction of its inequalities.
+
+Bounds on what a file may cost, each far above what the shipped files need (in brackets): at most
+MAX_RULES_FILE_BYTES bytes (6.4 kB), MAX_REGIONS regions (18) and MAX_RULES rules (3); region bounds within
+``airfield.MAX_COORDINATE_M`` of the origin; each formula within the bounds of ``planner.stl.syntax`` (size,
+nesting, horizon); and, per scenario, prefix summaries of at most MAX_SUMMARY_NUMBERS numbers per search node
+over all its rules and their stages (544). Names are plain ASCII identifiers that rtamt does not reserve.
 """
 
 from __future__ import annotations
 
 import math
+import re
 import tomllib
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -40,8 +47,9 @@ from numpy.typing import NDArray
 from core import airfield, units
 from core.errors import RulesError
 from core.kinematic import CHI, VS, V, X, Y, Z
-from planner.stl import CompiledFormula, Summary, compile_formula
+from planner.stl import CompiledFormula, Formula, Summary, compile_formula
 from planner.stl.stages import stage_prefixes
+from planner.stl.syntax import RESERVED_NAMES
 
 Array = NDArray[np.float64]
 
@@ -63,6 +71,17 @@ _BOUND_KEYS: dict[str, tuple[str, float, float]] = {
 #: Regions bound x, y and altitude MSL (height above the field is altitude less the field elevation).
 _REGION_AXES = ("x", "y", "alt")
 _PLACEHOLDERS = ("runway", "goal", "start", "runway_heading_deg", "downwind_sign")
+
+#: Bounds on a rules file (see the module docstring).
+MAX_RULES_FILE_BYTES = 1_000_000
+MAX_REGIONS = 1_000
+MAX_RULES = 100
+#: The most numbers the prefix summaries of a scenario's rules (every stage of every rule that applies) may hold
+#: per search node (``CompiledFormula.summary_size``): the search keeps one per node and term (160 kB per node,
+#: 80 MB for the default 500 simulations).
+MAX_SUMMARY_NUMBERS = 20_000
+#: A name of a region or a rule: ASCII letters, digits and _, not starting with a digit, at most 64 characters.
+_NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_]{0,63}")
 
 DEFAULT_RULES_NAME = "kbtp_rules.toml"
 #: The rule sets shipped in the package, by the name ``--rules`` also takes: the default (FAA-style pattern) rules
@@ -162,21 +181,37 @@ class RuleSet:
         rules = [self.compile_rule(r, scenario) for r in self.rules_for(scenario)]
         if not rules:
             return ScenarioRules(scenario, (), None)
+        self._check_summaries(scenario, rules)
         if len(rules) == 1:
             combined = rules[0]
         else:
+            # the conjunction of the parsed rules, as rtamt parses "(a) and (b) and (c)", without parsing it again
             text = " and ".join(f"({r.text})" for r in rules)
-            combined = CompiledRule("+".join(r.name for r in rules), text,
-                                    compile_formula(text, self.signal_names, f"{self.source}, {scenario}"), self)
+            formula = rules[0].compiled.formula
+            for r in rules[1:]:
+                formula = Formula("and", (formula, r.compiled.formula))
+            combined = CompiledRule("+".join(r.name for r in rules), text, CompiledFormula(formula, text), self)
         return ScenarioRules(scenario, tuple(rules), combined)
+
+    def _check_summaries(self, scenario: airfield.Scenario, rules: Sequence[CompiledRule]) -> None:
+        """RulesError when the prefix summaries the search would keep for ``rules`` (every stage of each) hold
+        more than MAX_SUMMARY_NUMBERS numbers per search node."""
+        sizes = {r.name: sum(st.compiled.summary_size for st in r.stages) for r in rules}
+        total = sum(sizes.values())
+        if total > MAX_SUMMARY_NUMBERS:
+            biggest = max(sizes, key=lambda n: sizes[n])
+            raise RulesError(f"{self.source}, {scenario}: the rules' prefix summaries would hold {total:,} numbers "
+                             f"per search node, more than {MAX_SUMMARY_NUMBERS:,} (rule '{biggest}': "
+                             f"{sizes[biggest]:,}; a summary holds leaves x window + 2^unbounded operators)")
 
     def check(self, scenarios: Iterable[airfield.Scenario]) -> dict[str, int]:
         """Compile every rule for every scenario it applies to; returns rule name -> number of scenarios.
         Raises RulesError on the first problem; a rule that applies to no scenario is an error too."""
         counts = {name: 0 for name in self.rules}
         for sc in scenarios:
-            for rule in self.rules_for(sc):
-                self.compile_rule(rule, sc)
+            compiled = [self.compile_rule(rule, sc) for rule in self.rules_for(sc)]
+            self._check_summaries(sc, compiled)
+            for rule in compiled:
                 counts[rule.name] += 1
         unused = [n for n, c in counts.items() if c == 0]
         if unused:
@@ -320,12 +355,36 @@ class ScenarioRules:
 # ---------------------------------------------------------------------------------------------------------------
 
 
+def _short(value: Any, most: int = 60) -> str:
+    """``repr(value)`` cut to ``most`` characters, so that a message quoting a file's value stays one short line."""
+    text = repr(value)
+    return text if len(text) <= most else text[: most - 3] + "..."
+
+
+def _check_name(where: str, what: str, name: str) -> None:
+    if not _NAME.fullmatch(name):
+        raise RulesError(f"{where}: the {what} name {_short(name)} must be a plain identifier (ASCII letters, "
+                         "digits and _, not starting with a digit, at most 64 characters)")
+    if name in RESERVED_NAMES:
+        raise RulesError(f"{where}: the {what} name '{name}' is reserved by the formula syntax (rtamt's words "
+                         "and one-letter operators, and time)")
+
+
+def _number(value: Any) -> float | None:
+    """A TOML number as a float; None for anything else, and for an integer too large to be a float."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        return None
+    try:
+        return float(value)
+    except OverflowError:
+        return None
+
+
 def _parse_region(source: str, name: str, table: Any) -> Region:
+    _check_name(f"{source}, regions", "region", name)
     where = f"{source}, region '{name}'"
     if not isinstance(table, dict):
         raise RulesError(f"{where}: must be a table of bounds like x_m = [lo, hi]")
-    if not name.isidentifier():
-        raise RulesError(f"{where}: a region name must be a plain identifier (letters, digits, _)")
     if name in STATE_SIGNALS:
         raise RulesError(f"{where}: the name is taken by a state signal")
     lower = [-math.inf] * 3
@@ -333,18 +392,22 @@ def _parse_region(source: str, name: str, table: Any) -> Region:
     seen: dict[str, str] = {}
     for key, value in table.items():
         if key not in _BOUND_KEYS:
-            raise RulesError(f"{where}: unknown bound '{key}' (use one of {', '.join(_BOUND_KEYS)})")
+            raise RulesError(f"{where}: unknown bound {_short(key)} (use one of {', '.join(_BOUND_KEYS)})")
         signal, scale, offset = _BOUND_KEYS[key]
         if signal in seen:
             raise RulesError(f"{where}: '{key}' and '{seen[signal]}' both bound the altitude"
                              if signal == "alt" else f"{where}: '{key}' is given twice")
         seen[signal] = key
-        if (not isinstance(value, list) or len(value) != 2
-                or not all(isinstance(v, int | float) and not isinstance(v, bool) for v in value)):
-            raise RulesError(f"{where}: '{key}' must be [lower, upper] numbers, got {value!r}")
-        lo, hi = (float(v) * scale + offset for v in value)
+        numbers = [_number(v) for v in value] if isinstance(value, list) and len(value) == 2 else [None]
+        low, high = (numbers[0], numbers[1]) if len(numbers) == 2 else (None, None)
+        if low is None or high is None:
+            raise RulesError(f"{where}: '{key}' must be [lower, upper] numbers, got {_short(value)}")
+        lo, hi = low * scale + offset, high * scale + offset
         if not (math.isfinite(lo) and math.isfinite(hi)) or lo >= hi:
-            raise RulesError(f"{where}: '{key}' must have finite lower < upper, got {value!r}")
+            raise RulesError(f"{where}: '{key}' must have finite lower < upper, got {_short(value)}")
+        if max(abs(lo), abs(hi)) > airfield.MAX_COORDINATE_M:
+            raise RulesError(f"{where}: '{key}' reaches beyond {airfield.MAX_COORDINATE_M / 1000:,.0f} km of the "
+                             f"runway frame's origin, got {_short(value)}")
         i = _REGION_AXES.index(signal)
         lower[i], upper[i] = lo, hi
     if not seen:
@@ -353,23 +416,29 @@ def _parse_region(source: str, name: str, table: Any) -> Region:
 
 
 def _parse_rule(source: str, name: str, table: Any) -> Rule:
+    _check_name(f"{source}, rules", "rule", name)
     where = f"{source}, rule '{name}'"
     if not isinstance(table, dict):
         raise RulesError(f"{where}: must be a table with 'formula' and 'applies_to'")
     unknown = set(table) - {"formula", "applies_to", "description", "robustness_scale"}
     if unknown:
-        raise RulesError(f"{where}: unknown key(s) {', '.join(sorted(unknown))} "
+        raise RulesError(f"{where}: unknown key(s) {', '.join(_short(k, 30) for k in sorted(unknown)[:5])} "
                          "(use formula, applies_to, description, robustness_scale)")
-    scale = table.get("robustness_scale")
-    if scale is not None and (isinstance(scale, bool) or not isinstance(scale, int | float)
-                              or not math.isfinite(scale) or scale <= 0):
-        raise RulesError(f"{where}: 'robustness_scale' must be a positive number, got {scale!r}")
+    raw_scale = table.get("robustness_scale")
+    scale = _number(raw_scale)
+    if raw_scale is not None and (scale is None or not math.isfinite(scale) or scale <= 0):
+        raise RulesError(f"{where}: 'robustness_scale' must be a positive number, got {_short(raw_scale)}")
     formula = table.get("formula")
     if not isinstance(formula, str) or not formula.strip():
         raise RulesError(f"{where}: 'formula' must be a non-empty string")
-    for _, field_name, _, _ in Formatter().parse(formula):
+    try:
+        fields = [field_name for _, field_name, _, _ in Formatter().parse(formula)]
+    except ValueError as exc:  # a lone '{' or '}'
+        raise RulesError(f"{where}: bad placeholder in the formula ({exc}); write a placeholder as {{runway}}") \
+            from None
+    for field_name in fields:
         if field_name is not None and field_name not in _PLACEHOLDERS:
-            raise RulesError(f"{where}: unknown placeholder '{{{field_name}}}' "
+            raise RulesError(f"{where}: unknown placeholder '{{{field_name[:30]}}}' "
                              f"(known: {', '.join('{' + p + '}' for p in _PLACEHOLDERS)})")
     applies = table.get("applies_to", "all")
     patterns = [applies] if isinstance(applies, str) else applies
@@ -379,34 +448,46 @@ def _parse_rule(source: str, name: str, table: Any) -> Rule:
         if p in ("landing", "takeoff", "all"):
             continue
         if "->" not in p:
-            raise RulesError(f"{where}: 'applies_to' entry '{p}' is not landing, takeoff, all or START->GOAL")
+            raise RulesError(f"{where}: 'applies_to' entry {_short(p)} is not landing, takeoff, all or START->GOAL")
         start, goal = p.split("->", 1)
         if start != "*" and start not in airfield.START_NAMES:
-            raise RulesError(f"{where}: 'applies_to' entry '{p}': unknown start '{start}'")
+            raise RulesError(f"{where}: 'applies_to' entry {_short(p)}: unknown start {_short(start, 20)}")
         if goal != "*" and goal not in airfield.GOAL_NAMES:
-            raise RulesError(f"{where}: 'applies_to' entry '{p}': unknown goal '{goal}'")
+            raise RulesError(f"{where}: 'applies_to' entry {_short(p)}: unknown goal {_short(goal, 20)}")
     description = table.get("description", "")
     if not isinstance(description, str):
         raise RulesError(f"{where}: 'description' must be a string")
-    return Rule(name, formula, tuple(patterns), description, None if scale is None else float(scale))
+    return Rule(name, formula, tuple(patterns), description, scale)
 
 
 def parse_rules(text: str, source: str) -> RuleSet:
     """Parse rules from TOML ``text``; ``source`` names the file in messages."""
+    if len(text) > MAX_RULES_FILE_BYTES:
+        raise RulesError(f"{source}: the rules file has {len(text):,} characters, more than the "
+                         f"{MAX_RULES_FILE_BYTES:,} a rules file may have")
     try:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise RulesError(f"{source}: not valid TOML ({exc})") from None
+        raise RulesError(f"{source}: not valid TOML ({' '.join(str(exc).split())})") from None
+    except RecursionError:
+        raise RulesError(f"{source}: not valid TOML (arrays or tables nested too deeply)") from None
+    except ValueError:  # tomllib's ValueError for an integer of more digits than Python converts (4300)
+        raise RulesError(f"{source}: not valid TOML (an integer has too many digits to be read)") from None
     unknown = set(doc) - {"regions", "rules", "meta"}
     if unknown:
-        raise RulesError(f"{source}: unknown top-level table(s) {', '.join(sorted(unknown))} "
-                         "(use [regions.NAME] and [rules.NAME])")
+        names = ", ".join(_short(k, 30) for k in sorted(unknown)[:5])
+        raise RulesError(f"{source}: unknown top-level table(s) {names} (use [regions.NAME] and [rules.NAME])")
     regions_doc = doc.get("regions", {})
     rules_doc = doc.get("rules", {})
     if not isinstance(regions_doc, dict) or not isinstance(rules_doc, dict):
         raise RulesError(f"{source}: 'regions' and 'rules' must be tables")
     if not rules_doc:
         raise RulesError(f"{source}: defines no rules")
+    if len(regions_doc) > MAX_REGIONS:
+        raise RulesError(f"{source}: {len(regions_doc):,} regions, more than the {MAX_REGIONS:,} a rules file may "
+                         "have")
+    if len(rules_doc) > MAX_RULES:
+        raise RulesError(f"{source}: {len(rules_doc):,} rules, more than the {MAX_RULES:,} a rules file may have")
     regions = {name: _parse_region(source, name, t) for name, t in regions_doc.items()}
     rules = {name: _parse_rule(source, name, t) for name, t in rules_doc.items()}
     return RuleSet(source, regions, rules)
@@ -422,9 +503,17 @@ def load_rules(path: str | Path | None = None) -> RuleSet:
         return parse_rules(text, name)
     p = Path(path)
     try:
-        text = p.read_text(encoding="utf-8")
+        if p.exists() and not p.is_file():  # a directory, or a pipe that would block the read
+            raise RulesError(f"{p}: cannot read the rules file (not a regular file)")
+        with p.open("rb") as fh:  # read one byte past the bound, never a whole huge (or endless) file
+            data = fh.read(MAX_RULES_FILE_BYTES + 1)
     except OSError as exc:
         raise RulesError(f"{p}: cannot read the rules file ({exc.strerror or exc})") from None
+    if len(data) > MAX_RULES_FILE_BYTES:
+        raise RulesError(f"{p}: the rules file is larger than the {MAX_RULES_FILE_BYTES:,} bytes a rules file may "
+                         "have")
+    try:
+        text = data.decode("utf-8")
     except UnicodeDecodeError:
         raise RulesError(f"{p}: the rules file is not UTF-8 text") from None
     return parse_rules(text, str(p))

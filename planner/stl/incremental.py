@@ -338,6 +338,15 @@ class CompiledFormula:
             return np.broadcast_to(summary.coef[..., None, 0], child_leaves.shape[1:-1]).copy()
         return self._lat.evaluate(summary.coef, self._start_values(window))
 
+    @property
+    def summary_size(self) -> int:
+        """How many numbers a prefix summary of this formula holds per prefix (per search node): the last W samples
+        of its L leaves and 2**M coefficients, L * W + 2**M; 0 for a formula outside the fast fragment, whose
+        prefixes are kept whole instead."""
+        if not self.incremental:
+            return 0
+        return len(self._leaves) * self.window + self._lat.k
+
     def best_case(self, summary: Summary) -> Array:
         """The highest robustness any continuation of the summarised prefixes can reach, (...,): the polynomial
         with every variable at +inf (it is monotone in them), so a value <= 0 means the prefix has already decided

@@ -8,12 +8,21 @@ Anything else rtamt can parse (next, prev, once, historically, since, rise, fall
 is refused with a :class:`~core.errors.RulesError` that says which operator and where; rtamt's own syntax errors
 are reworded into a line, a column and a cause.
 
+What a formula may cost is bounded, each bound far above what the shipped rules need (in brackets): at most
+MAX_FORMULA_CHARS characters (345), MAX_FORMULA_NODES nodes of its syntax tree, every operator, comparison,
+signal and number counted (71), MAX_FORMULA_DEPTH levels of nesting (12), and a horizon (the seconds ahead its
+value at a time depends on: the sum of the nested intervals' upper ends) of at most MAX_HORIZON_S (20). The
+characters and the nesting of brackets are checked before rtamt sees the text, so that its parser never
+recurses without end; a formula above a bound is refused with the bound and the formula's value.
+
 :func:`rtamt_robustness` evaluates a formula with rtamt itself: slow, it is the oracle the tests and benchmarks
 compare ``planner.stl.evaluate`` and ``planner.stl.incremental`` with.
 """
 
 from __future__ import annotations
 
+import functools
+import math
 import re
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
@@ -131,6 +140,25 @@ _IDENT = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
 _KEYWORDS = {"and", "or", "not", "eventually", "always", "until", "implies", "abs", "sqrt", "exp", "pow", "next",
              "prev", "once", "historically", "since", "rise", "fall", "xor", "iff", "true", "false", "s", "ms",
              "us", "ns", "unless", "precedes"}
+#: Every word rtamt's lexer reads as something other than a name (its operators have one-letter aliases: G, F,
+#: U, ...), and "time", the name of its time stamps: none of them can name a signal or a region.
+RESERVED_NAMES: frozenset[str] = frozenset(_KEYWORDS | {
+    "G", "F", "X", "U", "H", "O", "S", "Y", "W", "TRUE", "FALSE", "ps", "topic", "import", "input", "output",
+    "internal", "const", "real", "float", "long", "complex", "int", "bool", "assertion", "specification", "from",
+    "time"})
+
+#: Bounds on what one formula may cost (see the module docstring).
+MAX_FORMULA_CHARS = 10_000
+MAX_FORMULA_NODES = 1_000
+MAX_FORMULA_DEPTH = 40
+#: The longest horizon (s) a formula may look ahead: every interval's upper end, and their sum along a nesting.
+MAX_HORIZON_S = 3_600
+#: A number in a formula longer than this many characters is refused (rtamt would convert it to inf or fail).
+_MAX_NUMBER_CHARS = 30
+#: The characters of the accepted syntax (rtamt's lexer knows a few more, which it drops with a message on
+#: stderr, or uses for what this project refuses: ';' starts a second specification, '@' a ROS topic).
+_ALLOWED_CHARS = frozenset("ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789_ \t\r\n()[]+-*/<>=!&|,.:")
+_NUMBER = re.compile(r"(?<![A-Za-z0-9_.])[0-9][0-9.]*(?:[eE][+-]?[0-9]+)?")
 
 
 def _clean_rtamt_message(message: str) -> str:
@@ -151,29 +179,114 @@ def _first_use(text: str, name: str) -> str:
     return f"column {m.start() + 1}" if m else "unknown column"
 
 
+def _listing(names: Sequence[str], most: int = 25) -> str:
+    """Names joined by commas, the first ``most`` of them and how many more."""
+    shown = ", ".join(names[:most])
+    return shown if len(names) <= most else f"{shown} and {len(names) - most} more"
+
+
+def _check_text(text: str, where: str) -> None:
+    """Refuse, before rtamt parses it, a formula too long, with a character outside the syntax, brackets nested
+    too deeply or a number too long to be one."""
+    if len(text) > MAX_FORMULA_CHARS:
+        raise RulesError(f"{where}: the formula has {len(text):,} characters, more than the {MAX_FORMULA_CHARS:,} "
+                         "a formula may have")
+    depth = 0
+    for i, c in enumerate(text):
+        if c not in _ALLOWED_CHARS:
+            raise RulesError(f"{where}: column {i + 1}: the character {c!r} is not part of the formula syntax")
+        if c in "([":
+            depth += 1
+            if depth > MAX_FORMULA_DEPTH:
+                raise RulesError(f"{where}: column {i + 1}: brackets nested more than {MAX_FORMULA_DEPTH} deep")
+        elif c in ")]":
+            depth -= 1
+    for m in _NUMBER.finditer(text):
+        if len(m.group(0)) > _MAX_NUMBER_CHARS:
+            raise RulesError(f"{where}: column {m.start() + 1}: the number {m.group(0)[:12]}... is longer than "
+                             f"{_MAX_NUMBER_CHARS} characters")
+
+
+def _measure(f: Formula) -> tuple[int, int, int]:
+    """(nodes, depth, horizon in samples) of a formula tree: every formula and expression node counted, the depth
+    in nodes along the longest path, the horizon the largest sum of the intervals' upper ends along a path."""
+    nodes = 0
+    depth = 0
+    horizon = 0
+    stack: list[tuple[Formula | Expr, int, int]] = [(f, 1, 0)]
+    while stack:
+        node, d, h = stack.pop()
+        nodes += 1
+        depth = max(depth, d)
+        if isinstance(node, Formula):
+            h += node.interval[1] if node.interval is not None else 0
+            horizon = max(horizon, h)
+            stack.extend((c, d + 1, h) for c in node.children)
+            stack.extend((e, d + 1, h) for e in (node.lhs, node.rhs) if e is not None)
+        else:
+            stack.extend((a, d + 1, h) for a in node.args)
+    return nodes, depth, horizon
+
+
+def check_cost(f: Formula, where: str) -> None:
+    """RulesError when ``f`` has more than MAX_FORMULA_NODES nodes, is nested deeper than MAX_FORMULA_DEPTH or
+    looks further ahead than MAX_HORIZON_S seconds."""
+    nodes, depth, horizon = _measure(f)
+    if nodes > MAX_FORMULA_NODES:
+        raise RulesError(f"{where}: the formula has {nodes:,} nodes (operators, comparisons, signals and numbers), "
+                         f"more than the {MAX_FORMULA_NODES:,} a formula may have")
+    if depth > MAX_FORMULA_DEPTH:
+        raise RulesError(f"{where}: the formula is nested {depth} levels deep, more than the {MAX_FORMULA_DEPTH} "
+                         "a formula may have")
+    if horizon > MAX_HORIZON_S:
+        raise RulesError(f"{where}: the formula looks {horizon:,} s ahead (the sum of its nested intervals' upper "
+                         f"ends), more than the {MAX_HORIZON_S:,} s a formula may")
+
+
+#: What the cached parser puts where a message names the formula; ``parse_formula`` puts its ``where`` there.
+_WHERE = "<where>"
+
+
 def parse_formula(text: str, signals: Iterable[str], where: str = "formula") -> Formula:
     """Parse ``text`` (rtamt syntax) over the given signal names into a :class:`Formula`.
 
     ``where`` prefixes every error message (e.g. "rules.toml, rule 'landing'"). Raises RulesError with the
-    position and the cause in plain words for syntax errors, unknown names and refused operators.
+    position and the cause in plain words for syntax errors, unknown names, refused operators and formulas
+    beyond the bounds. A formula is parsed once per set of signal names (rtamt takes milliseconds; a rules file
+    instantiates one rule to the same text for many scenarios); formulas are immutable, so they are shared.
     """
+    try:
+        return _parse(text, tuple(sorted(set(signals))))
+    except RulesError as exc:
+        message = str(exc)
+        raise RulesError(where + message[len(_WHERE):] if message.startswith(_WHERE) else message) from None
+
+
+@functools.lru_cache(maxsize=512)
+def _parse(text: str, names: tuple[str, ...]) -> Formula:
     import rtamt  # imported lazily: it pulls in antlr and is slow to import
     from rtamt.exception.exception import RTAMTException
 
-    names = sorted(set(signals))
+    where = _WHERE
     if not text or not text.strip():
         raise RulesError(f"{where}: the formula is empty")
+    _check_text(text, where)
     # rtamt silently declares unknown names (with a warning) or raises a bare KeyError: check first.
+    known = set(names)
+    used: set[str] = set()
     for m in _IDENT.finditer(text):
         ident = m.group(0)
-        if ident in _KEYWORDS or ident in names:
+        if ident in _KEYWORDS:
+            continue
+        if ident in known:
+            used.add(ident)
             continue
         if m.start() > 0 and (text[m.start() - 1].isdigit() or text[m.start() - 1] == "."):
-            continue  # a unit suffix like "10s"
-        known = ", ".join(names)
-        raise RulesError(f"{where}: column {m.start() + 1}: unknown signal or region '{ident}' (known: {known})")
+            continue  # a unit suffix like "10s", or the exponent of a number like "1e5"
+        raise RulesError(f"{where}: column {m.start() + 1}: unknown signal or region '{ident}' "
+                         f"(known: {_listing(names)})")
     spec = rtamt.StlDiscreteTimeSpecification(semantics=rtamt.Semantics.STANDARD)
-    for n in names:
+    for n in sorted(used):  # only the names the formula reads: a file's other regions cost rtamt nothing
         spec.declare_var(n, "float")
     spec.spec = text
     try:
@@ -183,10 +296,24 @@ def parse_formula(text: str, signals: Iterable[str], where: str = "formula") -> 
     except KeyError as exc:
         name = str(exc.args[0]) if exc.args else "?"
         raise RulesError(f"{where}: {_first_use(text, name)}: unknown signal or region '{name}'") from None
+    except RecursionError:
+        raise RulesError(f"{where}: rtamt cannot parse the formula: it nests or chains operators too deeply "
+                         f"(a formula may nest {MAX_FORMULA_DEPTH} levels)") from None
     except Exception as exc:  # rtamt raises assorted internal errors on odd input
-        raise RulesError(f"{where}: cannot parse the formula ({type(exc).__name__}: {exc})") from None
+        raise RulesError(f"{where}: cannot parse the formula ({type(exc).__name__}: "
+                         f"{' '.join(str(exc).split())[:200]})") from None
+    if not spec.ast.specs:
+        raise RulesError(f"{where}: the formula is empty")
     top = spec.ast.specs[-1]
-    return _convert(top, text, where)
+    try:
+        formula = _convert(top, text, where)
+    except RecursionError:
+        raise RulesError(f"{where}: the formula is nested more than {MAX_FORMULA_DEPTH} levels deep") from None
+    check_cost(formula, where)
+    if not formula.signals():
+        raise RulesError(f"{where}: the formula reads no signal or region, so its value does not depend on the "
+                         "flight")
+    return formula
 
 
 def _kids(node: Any, n: int) -> list[Any]:
@@ -202,6 +329,9 @@ def _interval(node: Any, text: str, where: str) -> tuple[int, int]:
                          "(the trace is sampled at 1 Hz)")
     if begin < 0 or end < begin:
         raise RulesError(f"{where}: interval [{node.begin},{node.end}] must satisfy 0 <= a <= b")
+    if end > MAX_HORIZON_S:
+        raise RulesError(f"{where}: interval [{node.begin},{node.end}] reaches {end} s ahead, more than the "
+                         f"{MAX_HORIZON_S:,} s a formula may look ahead")
     return int(begin), int(end)
 
 
@@ -210,7 +340,13 @@ def _convert_expr(node: Any, text: str, where: str) -> Expr:
     if kind == "Variable":
         return Expr("var", name=node.var)
     if kind == "Constant":
-        return Expr("const", value=float(node.val))
+        try:
+            value = float(node.val)
+        except (OverflowError, ValueError):
+            value = math.nan
+        if not math.isfinite(value):
+            raise RulesError(f"{where}: a number in the formula is too large to be a finite number")
+        return Expr("const", value=value)
     if kind == "Abs":
         return Expr("abs", (_convert_expr(_kids(node, 1)[0], text, where),))
     ops = {"Addition": "add", "Subtraction": "sub", "Multiplication": "mul", "Division": "div"}
