@@ -10,7 +10,7 @@ from numpy.typing import NDArray
 
 from app.output import EXIT_OK, print_json
 from core import airfield
-from core.errors import ConfigError
+from core.errors import ConfigError, DataError
 from planner.flight import satisfied
 from planner.rules import all_scenarios, load_rules
 from planner.traces import read_csv_trace, states_from_positions, trajair_track
@@ -65,13 +65,17 @@ def read_trace(path: str, aircraft: str | None) -> NDArray[np.float64]:
         raise ConfigError(f"{path}: no such file")
     if not p.is_file():
         raise ConfigError(f"{path}: not a file")
-    with p.open("rb") as fh:
-        head = fh.read(256).decode("utf-8", errors="replace")
+    try:
+        with p.open("rb") as fh:
+            head = fh.read(256).decode("utf-8", errors="replace").lstrip("\ufeff")  # a byte-order mark is no text
+    except OSError as exc:
+        raise DataError(f"{path}: cannot read the trace ({exc.strerror or exc})") from None
     first = head.splitlines()[0] if head.strip() else ""
     if first.replace(" ", "").startswith(CSV_HEADER):
         _, pos = read_csv_trace(p)
     elif "," in first:
-        raise ConfigError(f"{path}, line 1: a CSV trace needs the header {CSV_HEADER} (s, m, m, m MSL), got {first!r}")
+        raise ConfigError(f"{path}, line 1: a CSV trace needs the header {CSV_HEADER} (s, m, m, m MSL), got "
+                          f"{first[:40]!r}")
     else:
         _, pos = trajair_track(p, aircraft)
     return states_from_positions(pos)

@@ -2,18 +2,25 @@
 
 TrajAir scene format: one text file per scene, space-delimited rows ``Frame ID x y z headwind crosswind``;
 Frame in seconds at 1 Hz, x y z in kilometres in the runway frame (z MSL), wind in m/s.
+
+Numbers are plain decimal numbers (``1.5``, ``-2e3``): not NaN or infinite, no digit separators (``1_000``) or
+non-ASCII digits (which Python's ``float`` would take), positions within ``airfield.MAX_COORDINATE_M`` of the
+origin on every axis, wind speeds at most MAX_WIND_M_S. A malformed file is a DataError naming the file and
+the line.
 """
 
 from __future__ import annotations
 
 import csv
 import math
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
 
+from core import airfield
 from core.errors import DataError
 from core.kinematic import CHI, STATE_DIM, VS, V, X, Y, Z
 
@@ -21,6 +28,36 @@ Array = NDArray[np.float64]
 
 KM_TO_M = 1000.0
 TRAJAIR_COLUMNS = ("Frame", "ID", "x", "y", "z", "headwind", "crosswind")
+#: The strongest wind component (m/s, about 190 kt) a TrajAir row may hold.
+MAX_WIND_M_S = 100.0
+#: A plain decimal number, as the files hold them.
+_DECIMAL = re.compile(r"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")
+
+
+def _numbers(p: Path, lineno: int, fields: list[str], line: str) -> list[float]:
+    """``fields`` as floats; DataError naming the file and line when one is not a plain finite number."""
+    out: list[float] = []
+    for text in fields:
+        text = text.strip()
+        if not _DECIMAL.fullmatch(text):
+            raise DataError(f"{p}, line {lineno}: a field is not a number: {_excerpt(line)}")
+        v = float(text)
+        if not math.isfinite(v):
+            raise DataError(f"{p}, line {lineno}: a field is not finite: {_excerpt(line)}")
+        out.append(v)
+    return out
+
+
+def _excerpt(line: str, most: int = 80) -> str:
+    """A line of a file as it can be quoted in a one-line message: repr'd (no control characters), cut short."""
+    text = repr(line)
+    return text if len(text) <= most else text[: most - 3] + "..."
+
+
+def _check_position(p: Path, lineno: int, xyz_m: tuple[float, float, float]) -> None:
+    if max(abs(v) for v in xyz_m) > airfield.MAX_COORDINATE_M:
+        raise DataError(f"{p}, line {lineno}: the position is more than {airfield.MAX_COORDINATE_M / 1000:,.0f} km "
+                        "from the runway frame's origin")
 
 
 @dataclass(frozen=True)
@@ -41,7 +78,7 @@ def read_trajair_scene(path: str | Path) -> list[TrajAirRow]:
     """Every row of a TrajAir scene file; DataError naming the file and line for a malformed row."""
     p = Path(path)
     try:
-        text = p.read_text(encoding="utf-8")
+        text = p.read_text(encoding="utf-8-sig")
     except OSError as exc:
         raise DataError(f"{p}: cannot read ({exc.strerror or exc})") from None
     except UnicodeDecodeError:
@@ -57,17 +94,18 @@ def read_trajair_scene(path: str | Path) -> list[TrajAirRow]:
         if len(parts) != len(TRAJAIR_COLUMNS):
             raise DataError(f"{p}, line {lineno}: expected {len(TRAJAIR_COLUMNS)} space-separated fields "
                             f"({' '.join(TRAJAIR_COLUMNS)}), got {len(parts)}")
-        try:
-            values = [float(parts[i]) for i in (0, 2, 3, 4, 5, 6)]
-        except ValueError:
-            raise DataError(f"{p}, line {lineno}: a field is not a number: {line!r}") from None
-        if not all(math.isfinite(v) for v in values):
-            raise DataError(f"{p}, line {lineno}: a field is not finite: {line!r}")
-        frame, x, y, z, hw, cw = values
+        frame, x, y, z, hw, cw = _numbers(p, lineno, [parts[i] for i in (0, 2, 3, 4, 5, 6)], line)
+        xyz = (x * KM_TO_M, y * KM_TO_M, z * KM_TO_M)
+        _check_position(p, lineno, xyz)
+        if max(abs(hw), abs(cw)) > MAX_WIND_M_S:
+            raise DataError(f"{p}, line {lineno}: a wind component is stronger than {MAX_WIND_M_S:g} m/s")
         aircraft = parts[1]
+        if not aircraft.isprintable() or len(aircraft) > 32:
+            raise DataError(f"{p}, line {lineno}: the aircraft id {_excerpt(aircraft, 40)} is not a short printable "
+                            "name")
         if aircraft.endswith(".0"):
             aircraft = aircraft[:-2]
-        rows.append(TrajAirRow(frame, aircraft, x * KM_TO_M, y * KM_TO_M, z * KM_TO_M, hw, cw, lineno))
+        rows.append(TrajAirRow(frame, aircraft, *xyz, hw, cw, lineno))
     if not rows:
         raise DataError(f"{p}: no data rows")
     return rows
@@ -98,15 +136,17 @@ def trajair_track(path: str | Path, aircraft: str | None = None) -> tuple[Array,
 def read_csv_trace(path: str | Path) -> tuple[Array, Array]:
     """Times (T,) s and positions (T, 3) m from a CSV with header ``t,x,y,alt`` (s, m, m, m MSL) at 1 Hz."""
     p = Path(path)
+    reader = None
     try:
-        with p.open(newline="", encoding="utf-8") as fh:
+        with p.open(newline="", encoding="utf-8-sig") as fh:
             reader = csv.reader(fh)
             header = next(reader, None)
             if header is None:
                 raise DataError(f"{p}: empty file")
             names = [h.strip() for h in header]
             if names[:4] != ["t", "x", "y", "alt"]:
-                raise DataError(f"{p}, line 1: the header must start with t,x,y,alt, got {','.join(names)}")
+                raise DataError(f"{p}, line 1: the header must start with t,x,y,alt, got "
+                                f"{_excerpt(','.join(names))}")
             t_list: list[float] = []
             pos: list[list[float]] = []
             for row in reader:
@@ -115,12 +155,8 @@ def read_csv_trace(path: str | Path) -> tuple[Array, Array]:
                     continue
                 if len(row) < 4:
                     raise DataError(f"{p}, line {lineno}: expected 4 fields t,x,y,alt, got {len(row)}")
-                try:
-                    vals = [float(c) for c in row[:4]]
-                except ValueError:
-                    raise DataError(f"{p}, line {lineno}: a field is not a number: {','.join(row)}") from None
-                if not all(math.isfinite(v) for v in vals):
-                    raise DataError(f"{p}, line {lineno}: a field is not finite")
+                vals = _numbers(p, lineno, row[:4], ",".join(row))
+                _check_position(p, lineno, (vals[1], vals[2], vals[3]))
                 if t_list and abs(vals[0] - t_list[-1] - 1.0) > 1e-6:
                     raise DataError(f"{p}, line {lineno}: t must advance by 1 s per row "
                                     f"({t_list[-1]:g} -> {vals[0]:g})")
@@ -130,6 +166,8 @@ def read_csv_trace(path: str | Path) -> tuple[Array, Array]:
         raise DataError(f"{p}: cannot read ({exc.strerror or exc})") from None
     except UnicodeDecodeError:
         raise DataError(f"{p}: not a text file") from None
+    except csv.Error as exc:  # a field longer than the csv module's limit, a quote left open at the end
+        raise DataError(f"{p}, line {reader.line_num if reader is not None else 1}: not a CSV row ({exc})") from None
     if not t_list:
         raise DataError(f"{p}: no data rows")
     return np.array(t_list), np.array(pos)
