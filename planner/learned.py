@@ -46,6 +46,10 @@ from __future__ import annotations
 import functools
 import json
 import math
+import os
+import pickle
+import secrets
+import warnings
 from dataclasses import asdict, dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -259,6 +263,20 @@ def _mlp(sizes: list[int]) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
+#: The largest value of each network size argument a model (or discriminator) may have: far above the defaults
+#: (32 channels, 3-4 levels, kernel 3, 16-32 goal features, 128-256 hidden units), low enough that a checkpoint
+#: cannot make the loader allocate gigabytes before its weights are even compared (hidden 4096: a 4096 x 4096
+#: layer, 64 MB).
+MAX_NETWORK_ARGS: Final = {"channels": 1024, "levels": 8, "kernel": 16, "goal_dim": 1024, "hidden": 4096}
+
+
+def _check_network_args(what: str, args: Any) -> None:
+    for name, most in MAX_NETWORK_ARGS.items():
+        v = getattr(args, name)
+        if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= most:
+            raise ConfigError(f"{what} argument {name} must be a whole number from 1 to {most}, got {v!r}")
+
+
 @dataclass(frozen=True)
 class ModelArgs:
     """Constructor arguments of TrajectoryModel (stored in checkpoints). ``goal_input`` False makes the paper's
@@ -272,10 +290,7 @@ class ModelArgs:
     goal_input: bool = True
 
     def __post_init__(self) -> None:
-        for name in ("channels", "levels", "kernel", "goal_dim", "hidden"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ConfigError(f"model argument {name} must be a positive integer, got {v!r}")
+        _check_network_args("model", self)
         if not isinstance(self.goal_input, bool):
             raise ConfigError(f"model argument goal_input must be true or false, got {self.goal_input!r}")
         if 1 + (self.kernel - 1) * (2**self.levels - 1) * 2 < HISTORY_SAMPLES:
@@ -325,6 +340,9 @@ class DiscriminatorArgs:
     kernel: int = 3
     goal_dim: int = 16
     hidden: int = 128
+
+    def __post_init__(self) -> None:
+        _check_network_args("discriminator", self)
 
 
 class Discriminator(nn.Module):
@@ -480,38 +498,118 @@ def save_checkpoint(path: str | Path, algo: str, model: TrajectoryModel, metadat
                                             for k, v in discriminator.state_dict().items()}
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
-    torch.save(blob, p)
+    # Written beside the target and renamed over it, so that a failure (a full disk, a kill) leaves no half file.
+    tmp = p.with_name(f".{p.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
+    try:
+        with tmp.open("xb") as fh:
+            torch.save(blob, fh)
+        os.replace(tmp, p)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
     return p
 
 
-def _load_blob(source: Any, label: str) -> Checkpoint:
+def _first_sentence(exc: BaseException) -> str:
+    """The first sentence of an exception's message (torch's run over several lines and paragraphs)."""
+    text = " ".join(str(exc).split())
+    for stop in (". ", "; "):
+        if stop in text:
+            text = text[: text.index(stop)]
+    text = text.rstrip(".")
+    return text[:200] if text else type(exc).__name__
+
+
+def _torch_load(source: Any, label: str) -> Any:
+    """``torch.load`` with ``weights_only=True``: tensors and plain data only, so that no code in the file runs
+    (an explicit ``weights_only=True`` is not overridden by TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD)."""
     try:
-        blob = torch.load(source, map_location="cpu", weights_only=True)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # e.g. "Detected pickle protocol 4": the file is refused or read anyway
+            return torch.load(source, map_location="cpu", weights_only=True)
     except FileNotFoundError:
         raise ConfigError(f"{label}: no such checkpoint file") from None
-    except Exception as exc:  # torch raises pickle, zip and runtime errors for a file that is not a checkpoint
-        raise DataError(f"{label}: not a policy checkpoint ({type(exc).__name__}: {exc})") from None
-    if not isinstance(blob, dict) or blob.get("format") != CHECKPOINT_FORMAT or blob.get("algo") not in ALGOS:
+    except pickle.UnpicklingError as exc:
+        if "GLOBAL" in str(exc) or "global" in str(exc):
+            raise DataError(f"{label}: not a policy checkpoint: it holds objects other than tensors and plain data, "
+                            "which are not loaded because loading them could run code") from None
+        raise DataError(f"{label}: not a policy checkpoint (not a readable PyTorch file: "
+                        f"{_first_sentence(exc)})") from None
+    except EOFError:
+        raise DataError(f"{label}: not a policy checkpoint (the file is empty or ends early)") from None
+    except (MemoryError, RecursionError) as exc:
+        raise DataError(f"{label}: not a policy checkpoint (it cannot be read: {type(exc).__name__})") from None
+    except Exception as exc:  # torch raises zip, runtime and value errors for a file that is not a checkpoint
+        raise DataError(f"{label}: not a policy checkpoint (a damaged or foreign file: "
+                        f"{_first_sentence(exc)})") from None
+
+
+def _check_state_dict(label: str, what: str, state: Any, module: nn.Module) -> None:
+    """DataError unless ``state`` holds exactly ``module``'s tensors, with its shapes, as finite floats."""
+    if not isinstance(state, dict) or not all(isinstance(k, str) for k in state):
+        raise DataError(f"{label}: the {what} weights must be a table of named tensors")
+    want = module.state_dict()
+    missing = [k for k in want if k not in state]
+    extra = [k for k in state if k not in want]
+    if missing or extra:
+        which = f"it lacks the weight {missing[0]}" if missing else f"it has an unknown weight {extra[0]}"
+        raise DataError(f"{label}: the checkpoint does not match the {what} ({which})")
+    for name, ref in want.items():
+        got = state[name]
+        if not isinstance(got, torch.Tensor) or not got.is_floating_point():
+            raise DataError(f"{label}: the {what} weight {name} is not a tensor of floats")
+        if tuple(got.shape) != tuple(ref.shape):
+            raise DataError(f"{label}: the checkpoint does not match the {what} (its weight {name} has shape "
+                            f"{tuple(got.shape)}, the {what}'s {tuple(ref.shape)})")
+        if not bool(torch.isfinite(got).all()):
+            raise DataError(f"{label}: the {what} weight {name} holds a NaN or an infinity")
+
+
+def _network_args(label: str, what: str, kind: type[Any], args: Any) -> Any:
+    if not isinstance(args, dict) or not all(isinstance(k, str) for k in args):
+        raise DataError(f"{label}: the {what} arguments must be a table of named values")
+    try:
+        return kind(**args)
+    except TypeError:
+        raise DataError(f"{label}: unknown {what} argument(s) {', '.join(sorted(args))} "
+                        f"(expected {', '.join(kind.__dataclass_fields__)})") from None
+    except ConfigError as exc:
+        raise DataError(f"{label}: {exc}") from None
+
+
+def _load_blob(source: Any, label: str) -> Checkpoint:
+    blob = _torch_load(source, label)
+    if (not isinstance(blob, dict) or type(blob.get("format")) is not int or blob["format"] != CHECKPOINT_FORMAT
+            or not isinstance(blob.get("algo"), str) or blob["algo"] not in ALGOS):
         raise DataError(f"{label}: not a policy checkpoint of format {CHECKPOINT_FORMAT} "
                         f"(expected keys format, algo, model_args, state_dict)")
-    try:
-        model = TrajectoryModel(ModelArgs(**blob["model_args"]))
-        model.load_state_dict(blob["state_dict"])
-        disc = None
-        if "discriminator_state_dict" in blob:
-            disc = Discriminator(DiscriminatorArgs(**blob["discriminator_args"]))
-            disc.load_state_dict(blob["discriminator_state_dict"])
-    except (KeyError, TypeError, RuntimeError) as exc:
-        raise DataError(f"{label}: the checkpoint does not match the model ({exc})") from None
-    return Checkpoint(str(blob["algo"]), model.eval(), dict(blob.get("metadata", {})), disc)
+    metadata = blob.get("metadata", {})
+    if not isinstance(metadata, dict):
+        raise DataError(f"{label}: the checkpoint's metadata must be a table, got {type(metadata).__name__}")
+    model = TrajectoryModel(_network_args(label, "model", ModelArgs, blob.get("model_args")))
+    _check_state_dict(label, "model", blob.get("state_dict"), model)
+    model.load_state_dict(blob["state_dict"])
+    disc = None
+    if "discriminator_state_dict" in blob or "discriminator_args" in blob:
+        disc = Discriminator(_network_args(label, "discriminator", DiscriminatorArgs,
+                                           blob.get("discriminator_args")))
+        _check_state_dict(label, "discriminator", blob.get("discriminator_state_dict"), disc)
+        disc.load_state_dict(blob["discriminator_state_dict"])
+    return Checkpoint(str(blob["algo"]), model.eval(), dict(metadata), disc)
 
 
 def load_checkpoint(path: str | Path) -> Checkpoint:
-    """Read a checkpoint and rebuild its model(s); ConfigError for a missing file, DataError for a bad one."""
+    """Read a checkpoint and rebuild its model(s); ConfigError for a missing file, DataError for a bad one (a
+    truncated, damaged or foreign file, one that holds objects other than tensors and plain data, weights that do
+    not fit the model or are not finite, network sizes beyond MAX_NETWORK_ARGS)."""
     p = Path(path)
     if not p.is_file():
         raise ConfigError(f"{p}: no such checkpoint file")
-    with p.open("rb") as fh:
+    try:
+        fh = p.open("rb")
+    except OSError as exc:
+        raise DataError(f"{p}: cannot read the checkpoint ({exc.strerror or exc})") from None
+    with fh:
         return _load_blob(fh, str(p))
 
 
