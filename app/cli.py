@@ -91,6 +91,11 @@ def build_parser() -> argparse.ArgumentParser:
                      help=f"decisions before timeout (default {DEFAULT_MAX_STEPS})")
     fly.add_argument("--log", metavar="PATH", help="MCAP file to record to (default runs/<time>_<scenario>.mcap)")
     fly.add_argument("--gcs", metavar="URL", help="forward to a ground station, e.g. udpout:127.0.0.1:14550")
+    key = fly.add_mutually_exclusive_group()
+    key.add_argument("--signing-key", metavar="FILE",
+                     help="MAVLink 2 signing with the key in FILE (32 bytes or 64 hex digits), on every link")
+    key.add_argument("--signing-passphrase", metavar="TEXT",
+                     help="the same with the key of TEXT, as MAVProxy's `signing setup TEXT` makes it")
     fly.add_argument("--json", action="store_true", help="print one JSON object as the last line")
 
     ev = sub.add_parser("evaluate", help="the paper's Table I: episodes per cell, planner and mode, in wind")
@@ -190,6 +195,7 @@ def cmd_fly(args: argparse.Namespace) -> int:
                           rules=args.rules, value=args.value, stl=not args.no_stl, simulations=args.simulations,
                           budget=args.budget, speedup=args.speedup, max_steps=args.max_steps, seed=args.seed,
                           log=args.log, gcs=args.gcs, json=args.json, wind=args.wind,
+                          signing_key=args.signing_key, signing_passphrase=args.signing_passphrase,
                           temperature=args.temperature))
 
 

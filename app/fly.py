@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import sys
+import tempfile
 from contextlib import ExitStack
 from dataclasses import dataclass
 from datetime import datetime
@@ -21,6 +22,7 @@ from core.wind import WindSpec
 from logs.recorder import Recorder, default_log_path
 from logs.sink import RecorderSink
 from mav.link import Link
+from mav.signing import Signing, signing_from, write_key_file
 from planner.flight import (
     DEFAULT_MAX_STEPS,
     RESULT_GOAL,
@@ -47,7 +49,9 @@ class FlyOptions:
     decisions before a timeout; seed; log: the MCAP path (None: runs/<time>_<scenario>.mcap); gcs: a ground
     station URL; json: print one JSON object as the last line; wind: the started simulator's wind
     (``core.wind.WindSpec``, drawn from the seed; a vehicle named by ``connect`` has its own); temperature: 0 flies
-    the most visited primitive, 1 samples in proportion to the visits (the paper's).
+    the most visited primitive, 1 samples in proportion to the visits (the paper's); signing_key (a file) or
+    signing_passphrase: MAVLink 2 signing on the vehicle link and the ground station's (``mav.signing``); a
+    simulator ``fly`` starts gets the same key.
     """
 
     sim: str = "kinematic"
@@ -68,6 +72,8 @@ class FlyOptions:
     json: bool = False
     wind: str = "random"
     temperature: float = 0.0
+    signing_key: str | None = None
+    signing_passphrase: str | None = None
 
     def __post_init__(self) -> None:
         WindSpec.parse(self.wind)  # a bad --wind is a usage error, found before anything starts
@@ -83,6 +89,11 @@ class FlyOptions:
             raise ConfigError(f"--max-steps must be at least 1, got {self.max_steps}")
         if self.gcs:
             check_url(self.gcs)  # a bad --gcs URL is a usage error, found before anything starts
+        self.signing()  # a missing or bad key too
+
+    def signing(self) -> Signing | None:
+        """The signing of ``signing_key`` / ``signing_passphrase`` (None: unsigned)."""
+        return signing_from(self.signing_key, self.signing_passphrase)
 
 
 def describe(out: FlightOutcome) -> str:
@@ -132,24 +143,34 @@ def fly(options: FlyOptions) -> int:
 
     log_path = Path(options.log) if options.log else default_log_path(RUNS_DIR, scenario, datetime.now())
     ensure_writable(log_path, "flight log")  # before the simulator starts, which can take a while (JSBSim)
+    signing = options.signing()
     sim: SimulatorProcess | None = None
+    keydir: tempfile.TemporaryDirectory[str] | None = None
     try:
         if options.connect:
             url = options.connect
             say(f"connecting to {url}")
         else:
+            extra: list[str] = []
+            if signing is not None:  # the simulator gets the key in a file only we can read, not on its argv
+                keydir = tempfile.TemporaryDirectory(prefix="fly-signing-")
+                key_file = Path(keydir.name) / "key"
+                write_key_file(key_file, signing.key)
+                extra = ["--signing-key", str(key_file)]
             sim = SimulatorProcess(options.sim, scenario.start, speedup=options.speedup, seed=options.seed,
-                                   wind=options.wind)
+                                   wind=options.wind, extra_args=extra)
             say(f"starting the {options.sim} simulator (speed-up {options.speedup:g})")
             url = sim.start()
             say(f"simulator pid {sim.pid} serving {url}")
-        with Link.open(url, timeout_s=CONNECT_TIMEOUT_S) as link, Recorder(log_path) as rec, ExitStack() as stack:
+        with (Link.open(url, timeout_s=CONNECT_TIMEOUT_S, signing=signing) as link, Recorder(log_path) as rec,
+              ExitStack() as stack):
             link.wait_heartbeat(timeout_s=CONNECT_TIMEOUT_S)
             sinks: list[FlightSink] = [RecorderSink(rec)]
             station = None
             if options.gcs:
                 station = stack.enter_context(GroundStation.open(options.gcs, link,
-                                                                 [r.name for r in setup.rules.rules]))
+                                                                 [r.name for r in setup.rules.rules],
+                                                                 signing=signing))
                 sinks.append(station)
                 say(f"ground station {options.gcs}: forwarding the vehicle, with the plan as a mission")
             rec.config({
@@ -159,6 +180,7 @@ def fly(options: FlyOptions) -> int:
                 "speedup": options.speedup, "max_steps": options.max_steps,
                 "wind": "vehicle's own" if options.connect else options.wind,
                 "search": dataclasses.asdict(setup.config), "primitives": setup.library.variant,
+                "signing": signing is not None,
             })
             rec.enable_foxglove(setup.ruleset.regions, [r.text for r in setup.rules.rules])
             say(f"flying {scenario}: policy {setup.policy.name}, "
@@ -176,6 +198,8 @@ def fly(options: FlyOptions) -> int:
     finally:
         if sim is not None:
             sim.stop()
+        if keydir is not None:
+            keydir.cleanup()
     say(describe(outcome))
     if options.json:
         print_json(outcome_json(outcome, str(log_path)))

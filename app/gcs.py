@@ -28,6 +28,7 @@ from core.state import Telemetry
 from mav.link import Link
 from mav.messages import SEVERITY, MAVMessage, finite, named_value, statustext, value_names
 from mav.mission import Waypoint
+from mav.signing import Signing
 from mav.station import StationBridge
 from mav.transport import parse_url
 from planner.flight import (
@@ -107,12 +108,13 @@ class GroundStation:
         self._value_names = rule_value_names(rules)
 
     @classmethod
-    def open(cls, url: str, vehicle: Link, rules: Sequence[str] = (), *, timeout_s: float = 5.0) -> GroundStation:
-        """Open the station link at ``url`` and start forwarding. ConfigError for a bad URL, LinkError when the link
-        cannot be made or no vehicle has been heard yet."""
+    def open(cls, url: str, vehicle: Link, rules: Sequence[str] = (), *, timeout_s: float = 5.0,
+             signing: Signing | None = None) -> GroundStation:
+        """Open the station link at ``url`` and start forwarding (signed with ``signing``). ConfigError for a bad
+        URL, LinkError when the link cannot be made or no vehicle has been heard yet."""
         if vehicle.vehicle is None:
             raise LinkError(f"no vehicle heard on {vehicle.name} yet: wait for its heartbeat first")
-        return cls(StationBridge.open(url, vehicle, timeout_s=timeout_s), rules)
+        return cls(StationBridge.open(url, vehicle, timeout_s=timeout_s, signing=signing), rules)
 
     def bind(self, request_stop: Callable[[str], None]) -> None:
         self.bridge.bind(request_stop)

@@ -31,10 +31,11 @@ from core import airfield
 from core.angles import wrap_bearing
 from core.state import DEFAULT_CLIMB_RATE_M_S, AircraftState, Setpoint, Telemetry
 from mav import plane
-from mav.messages import MAVMessage, clamp_int, codec, command_ack, finite, result_name, source
+from mav.messages import MAVMessage, clamp_int, codec, command_ack, finite, result_name, source, statustext
 from mav.mission import MissionItem, MissionStore, for_system
 from mav.params import ParamTable
 from mav.plane import Command, PlaneMode
+from mav.signing import Signing
 from mav.transport import Listeners, MavUrl, Peer
 
 log = logging.getLogger(__name__)
@@ -43,6 +44,8 @@ SYSTEM_ID: Final = 1
 COMPONENT_ID: Final = 1
 #: Highest altitude a setpoint may ask for (m MSL); the lowest is the field elevation.
 MAX_ALTITUDE_M_MSL: Final = 5000.0
+#: Refused frames (signing) are reported at most this often (simulation s).
+SIGNING_REPORT_S: Final = 1.0
 #: The ArduPlane modes the simulated vehicle flies (others are DENIED).
 SIM_MODES: Final = frozenset({PlaneMode.MANUAL, PlaneMode.FBWA, PlaneMode.AUTO, PlaneMode.RTL, PlaneMode.LOITER,
                               PlaneMode.TAKEOFF, PlaneMode.GUIDED})
@@ -89,18 +92,26 @@ class PlaneEndpoint:
     """ArduPlane's side of the protocol for one simulated aircraft (see the module docstring).
 
     command: called with every new setpoint for the aircraft; params: the parameter table; mode: the mode it
-    starts in (one of SIM_MODES); sim_time: the caller's simulation clock (s).
+    starts in (one of SIM_MODES); sim_time: the caller's simulation clock (s); signing: MAVLink 2 signing
+    (``mav.signing``): everything sent is signed and only frames signed with the key are taken, bar the ids the
+    ``Signing`` allows unsigned; refusals are logged and reported as STATUSTEXT at most every
+    SIGNING_REPORT_S of simulation time.
     """
 
     def __init__(self, command: Callable[[Setpoint], None], params: ParamTable, *, mode: PlaneMode,
-                 sim_time: Callable[[], float]) -> None:
+                 sim_time: Callable[[], float], signing: Signing | None = None) -> None:
         if mode not in SIM_MODES:
             raise ValueError(f"mode must be one of {sorted(m.name for m in SIM_MODES)}, got {mode!r}")
         self._command = command
         self.params = params
         self._initial_mode = mode
         self._sim_time = sim_time
+        self.signing = signing
         self._encoder = codec(SYSTEM_ID, COMPONENT_ID)
+        if signing is not None:
+            signing.arm(self._encoder)
+        self._refusals_reported = 0
+        self._refusals_report_due_s = -math.inf
         self._memory_peers: list[Peer] = []
         self._listeners: Listeners | None = None
         lat, lon, alt = airfield.runway_to_geodetic(0.0, 0.0, airfield.FIELD_ELEVATION_M)
@@ -189,11 +200,26 @@ class PlaneEndpoint:
     def emit_due(self, t: float) -> None:
         """Send the heartbeat and the streams due at simulation time ``t`` to every peer."""
         peers = self._all_peers()
+        if self.signing is not None and peers:
+            self._report_refusals(t, peers)
         if self._heartbeat.due(t) and peers:
             self._send(peers, self._heartbeat_msg())
         for name, stream in self._streams.items():
             if stream.due(t) and peers:
                 self._send(peers, self._telemetry_msg(name))
+
+    def _report_refusals(self, t: float, peers: list[Peer]) -> None:
+        assert self.signing is not None
+        total = self.signing.refused_total
+        if total == self._refusals_reported or t < self._refusals_report_due_s:
+            return
+        new = total - self._refusals_reported
+        self._refusals_reported = total
+        self._refusals_report_due_s = t + SIGNING_REPORT_S
+        last = self.signing.last_refused
+        what = "" if last is None else f": last {last[0]}, {last[1]}"
+        log.warning("signing: refused %d frame(s) (%d in all%s)", new, total, what)
+        self._send(peers, statustext(f"Signing: refused {total}{what}"[:50], mavlink.MAV_SEVERITY_WARNING))
 
     def _limits(self) -> tuple[float, float]:
         return self.params["AIRSPEED_MIN"], self.params["AIRSPEED_MAX"]
@@ -206,6 +232,8 @@ class PlaneEndpoint:
 
     def feed(self, peer: Peer, data: bytes) -> None:
         """Parse ``data`` received from ``peer`` and handle every complete, valid message; drop the rest."""
+        if self.signing is not None and not Signing.armed(peer.parser):
+            self.signing.arm(peer.parser)  # a new peer, or one whose parser was reset
         try:
             messages = peer.parser.parse_buffer(data) or []
         except Exception as exc:  # a parser bug must not kill the vehicle: start that peer's stream afresh
@@ -253,6 +281,8 @@ class PlaneEndpoint:
         return peers
 
     def _send(self, peers: Sequence[Peer], msg: MAVMessage) -> None:
+        if self.signing is not None:
+            self.signing.refresh(self._encoder)
         try:
             data = msg.pack(self._encoder)
         except Exception as exc:  # an unencodable field value is a bug, but the vehicle keeps serving

@@ -42,6 +42,7 @@ from core.errors import LinkError
 from core.state import Setpoint, Telemetry
 from mav import plane
 from mav.messages import ACCEPTED_RESULT, TIMEOUT_RESULT, MAVMessage, codec, command_name, result_name, source
+from mav.signing import Signing
 from mav.transport import Transport, open_transport, parse_url
 
 log = logging.getLogger(__name__)
@@ -110,6 +111,7 @@ class Link:
         link_timeout_s: float = DEFAULT_LINK_TIMEOUT_S,
         heartbeat_hz: float = 1.0,
         max_queued_states: int = MAX_QUEUED_STATES,
+        signing: Signing | None = None,
     ) -> None:
         for name, value in (("source_system", source_system), ("source_component", source_component)):
             if not (isinstance(value, int) and 1 <= value <= 255):
@@ -125,9 +127,10 @@ class Link:
         self.link_timeout_s = float(link_timeout_s)
         self._heartbeat_period_s = 1.0 / heartbeat_hz if heartbeat_hz > 0 else math.inf
         # Two codec objects: the link thread parses with one, senders pack with the other under _send_lock.
-        self._parser = codec(source_system, source_component)
-        self._encoder = codec(source_system, source_component)
+        self._signing = signing
         self._ids = (source_system, source_component)
+        self._parser = self._codec()
+        self._encoder = self._codec()
 
         self._cond = threading.Condition()  # guards everything below, down to _closed
         self._vehicle: tuple[int, int] | None = None
@@ -158,12 +161,15 @@ class Link:
         source_component: int = PLANNER_COMPONENT_ID,
         link_timeout_s: float = DEFAULT_LINK_TIMEOUT_S,
         heartbeat_hz: float = 1.0,
+        signing: Signing | None = None,
     ) -> Link:
         """Connect to ``url`` (``mav.transport.parse_url``) and start the link thread; returns the running Link.
 
         timeout_s: wall seconds to wait for a TCP connection (a refused connection is retried until then).
         ConfigError for a bad URL, LinkError when the connection cannot be made. heartbeat_hz: our HEARTBEAT
-        rate (wall time; 0 = none, e.g. for a link that only relays a ground station's traffic).
+        rate (wall time; 0 = none, e.g. for a link that only relays a ground station's traffic). signing:
+        MAVLink 2 signing (``mav.signing``): everything sent is signed, and only frames signed with the key are
+        taken.
         """
         if not (math.isfinite(timeout_s) and timeout_s > 0):
             raise ValueError(f"timeout_s must be finite and positive, got {timeout_s!r}")
@@ -175,6 +181,7 @@ class Link:
                 source_component=source_component,
                 link_timeout_s=link_timeout_s,
                 heartbeat_hz=heartbeat_hz,
+                signing=signing,
             )
         except BaseException:
             transport.close()
@@ -232,9 +239,18 @@ class Link:
                 self._raise_if_failed()
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
-                    raise LinkError(f"no heartbeat from a vehicle at {self.name} within {timeout_s:g} s")
+                    raise LinkError(f"no heartbeat from a vehicle at {self.name} within {timeout_s:g} s"
+                                    + self._signing_hint())
                 self._cond.wait(min(remaining, POLL_S))
             return self._vehicle
+
+    def _signing_hint(self) -> str:
+        s = self._signing
+        if s is None or not s.refused_total:
+            return ""
+        reasons = ", ".join(f"{n} {reason}" for reason, n in sorted(s.refused.items()))
+        return (f" ({s.refused_total} frames refused by signing: {reasons}; does the vehicle sign with the same "
+                "key?)")
 
     def latest(self) -> Telemetry | None:
         """The newest state (None before the first); no liveness check (see ``check_alive``)."""
@@ -299,6 +315,8 @@ class Link:
     def send(self, msg: MAVMessage) -> None:
         """Pack a pymavlink message under our ids (next sequence number) and send it; LinkError on failure."""
         with self._send_lock:
+            if self._signing is not None:
+                self._signing.refresh(self._encoder)
             data = msg.pack(self._encoder)
             self._encoder.seq = (self._encoder.seq + 1) % 256
             self._transport.send(data)
@@ -454,12 +472,16 @@ class Link:
     def _send_heartbeat(self) -> None:
         self.send(plane.gcs_heartbeat())
 
+    def _codec(self) -> Any:
+        mav = codec(*self._ids)
+        return mav if self._signing is None else self._signing.arm(mav)
+
     def _handle_bytes(self, data: bytes) -> None:
         try:
             msgs = self._parser.parse_buffer(data) or []
         except Exception as exc:  # pymavlink can raise on corrupt input despite robust_parsing
             log.debug("%s: parser error %r; starting the stream afresh", self.name, exc)
-            self._parser = codec(*self._ids)
+            self._parser = self._codec()
             return
         for msg in msgs:
             self.handle_message(msg)

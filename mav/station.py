@@ -17,7 +17,8 @@ sharing the ids is the sequence number: the station counts lost packets per (sys
 would show as losses of the vehicle's. ``StationStream`` therefore numbers the autopilot's frames it forwards
 after the first added one anew (their sequence shifted by the number of frames added, CRC recomputed; a signed
 frame is passed unchanged), so the station sees one gap-free sequence, and the vehicle's real losses still show
-as gaps.
+as gaps. With signing, the frames we add are signed as a stream of their own (link id ADDED_LINK_ID), and the
+station's frames must be signed to be taken or forwarded.
 
 Taking control: a station that switches the vehicle out of GUIDED (SET_MODE or COMMAND_LONG / COMMAND_INT
 MAV_CMD_DO_SET_MODE to another mode) stops the planner at once (the ``bind`` callback, with a reason such as
@@ -51,9 +52,12 @@ from mav.link import GCS_SYSTEM_ID, PLANNER_COMPONENT_ID, Link
 from mav.messages import MAVMessage, command_ack, frame_seq, resequence, source
 from mav.mission import MISSION_TIMEOUT_S, MissionServer, Waypoint, for_system
 from mav.plane import PlaneMode
+from mav.signing import Signing
 
 log = logging.getLogger(__name__)
 
+#: The signing link id of the frames the bridge adds under the vehicle's ids (the vehicle signs as link 0).
+ADDED_LINK_ID: Final = 1
 #: Longest wait of the sender thread (wall s): bounds the mission timeouts' lateness and the reaction to close().
 SENDER_POLL_S: Final = 0.1
 #: At most this many messages wait for the sender (the oldest are dropped: the station sees a gap).
@@ -74,12 +78,18 @@ class StationStream:
     least every SENDER_POLL_S. A station that cannot be reached costs a logged warning, never an exception.
     """
 
-    def __init__(self, station: Link, identity: tuple[int, int], *, max_queued: int = MAX_QUEUED) -> None:
+    def __init__(self, station: Link, identity: tuple[int, int], *, max_queued: int = MAX_QUEUED,
+                 signing: Signing | None = None) -> None:
         if max_queued < 1:
             raise ValueError(f"max_queued must be >= 1, got {max_queued!r}")
         self.station = station
         self.identity = (int(identity[0]), int(identity[1]))
         self._encoder = mavlink.MAVLink(None, srcSystem=self.identity[0], srcComponent=self.identity[1])
+        # Signed, our frames are a stream of their own (ADDED_LINK_ID): the vehicle's signed frames under the same
+        # ids carry the vehicle's timestamps, and one stream's timestamps must only grow.
+        self._signing = None if signing is None else signing.for_link(ADDED_LINK_ID)
+        if self._signing is not None:
+            self._signing.arm(self._encoder)
         self._cond = threading.Condition()
         self._queue: collections.deque[tuple[bytes | None, Any]] = collections.deque(maxlen=max_queued)
         self._busy = False
@@ -173,6 +183,8 @@ class StationStream:
     def _pack(self, msg: Any) -> bytes:
         seq = 0 if self._last_seq is None else (self._last_seq + 1) % 256
         self._encoder.seq = seq
+        if self._signing is not None:
+            self._signing.refresh(self._encoder)
         data = bytes(msg.pack(self._encoder))
         self._offset = (self._offset + 1) % 256
         self._last_seq = seq
@@ -195,13 +207,13 @@ class StationStream:
         return frame
 
 
-def open_station_link(url: str, timeout_s: float = 5.0) -> Link:
+def open_station_link(url: str, timeout_s: float = 5.0, signing: Signing | None = None) -> Link:
     """The link to a station: no heartbeat of its own (what the station gets is packed by StationStream).
 
     Its own ids are the planner's (255/195, ``mav.link``), not the vehicle's: whatever the Link itself might send
-    must never pass for the autopilot."""
+    must never pass for the autopilot. With ``signing`` the station's frames must be signed with the key."""
     return Link.open(url, timeout_s, source_system=GCS_SYSTEM_ID, source_component=PLANNER_COMPONENT_ID,
-                     heartbeat_hz=0)
+                     heartbeat_hz=0, signing=signing)
 
 
 class StationBridge:
@@ -212,14 +224,14 @@ class StationBridge:
     """
 
     def __init__(self, vehicle: Link, station: Link, *, mission_timeout_s: float = MISSION_TIMEOUT_S,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], float] = time.monotonic, signing: Signing | None = None) -> None:
         ids = vehicle.vehicle
         if ids is None:
             raise LinkError(f"no vehicle heard on {vehicle.name} yet: wait for its heartbeat first")
         self.vehicle_link = vehicle
         self.station_link = station
         self.vehicle_ids = ids
-        self.stream = StationStream(station, ids)
+        self.stream = StationStream(station, ids, signing=signing)
         self.mission = MissionServer(self.stream.send, ids[0], timeout_s=mission_timeout_s, clock=clock)
         self.stream.add_ticker(self.mission.tick)
         self._lock = threading.Lock()
@@ -240,14 +252,16 @@ class StationBridge:
         station.on_message(self._from_station)
 
     @classmethod
-    def open(cls, url: str, vehicle: Link, *, timeout_s: float = 5.0) -> StationBridge:
+    def open(cls, url: str, vehicle: Link, *, timeout_s: float = 5.0, signing: Signing | None = None
+             ) -> StationBridge:
         """Open the station link at ``url`` (``mav.transport.parse_url``: udpout:HOST:PORT, udpin:, tcp:) and start
-        forwarding. ConfigError for a bad URL, LinkError when the link cannot be made."""
+        forwarding. ConfigError for a bad URL, LinkError when the link cannot be made. With ``signing`` the
+        station must sign with the key, and what we add for it is signed."""
         if vehicle.vehicle is None:
             raise LinkError(f"no vehicle heard on {vehicle.name} yet: wait for its heartbeat first")
-        station = open_station_link(url, timeout_s)
+        station = open_station_link(url, timeout_s, signing)
         try:
-            return cls(vehicle, station)
+            return cls(vehicle, station, signing=signing)
         except BaseException:
             station.close()
             raise

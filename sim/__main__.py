@@ -2,6 +2,7 @@
 
     python -m sim --model {kinematic,jsbsim} --listen URL [--start NAME] [--speedup K] [--seed N]
                   [--wind calm|random|SPEED_KT@DIR_DEG[Ggust]]
+                  [--signing-key FILE | --signing-passphrase TEXT [--allow-unsigned-readonly]]
 
 ``--wind`` (default calm; ``core.wind.WindSpec``) is drawn once from ``--seed`` (``WindSpec.draw``): a mean wind
 and its gusts. The kinematic model flies it with its Gauss-Markov gusts and the autopilot tracking error
@@ -9,6 +10,11 @@ and its gusts. The kinematic model flies it with its Gauss-Markov gusts and the 
 turbulence. ``--seed`` seeds the wind draw and all of these disturbances (without it the wind draw is that of
 seed 0 and the disturbances differ from run to run). The backends are made by ``sim.inprocess.make_backend``,
 the same as in-process evaluation flies.
+
+``--signing-key`` / ``--signing-passphrase`` turn on MAVLink 2 signing (``mav.signing``): the vehicle signs
+everything and refuses commands, mode changes and every other input not signed with the key (or replayed),
+counting and reporting them as STATUSTEXT; ``--allow-unsigned-readonly`` still answers unsigned read-only
+requests (heartbeats, stream rates, parameter and mission reads).
 
 Prints the wind drawn on stderr (one line, ``wind ...``) and then ``listening URL`` on stdout (one line per
 listen URL, flushed) once it is serving, so a parent that asked for port 0 can read the port. Exit status: 0
@@ -84,6 +90,13 @@ def _parser() -> _Parser:
                    help="seed of the wind draw, the gusts / turbulence and the tracking error")
     p.add_argument("--wind", default="calm", metavar="SPEC",
                    help="calm, random or SPEED_KT@DIR_DEG[Ggust] (e.g. 12@250G18; default calm)")
+    key = p.add_mutually_exclusive_group()
+    key.add_argument("--signing-key", metavar="FILE",
+                     help="sign MAVLink 2 with the key in FILE (32 bytes, or 64 hex digits) and refuse unsigned input")
+    key.add_argument("--signing-passphrase", metavar="TEXT",
+                     help="the same with the key made from TEXT as MAVProxy's `signing setup TEXT` makes it")
+    p.add_argument("--allow-unsigned-readonly", action="store_true",
+                   help="with signing: still answer unsigned heartbeats, stream-rate, parameter and mission reads")
     p.add_argument("-v", "--verbose", action="store_true", help="log what the vehicle does (stderr)")
     return p
 
@@ -92,6 +105,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         args = _parser().parse_args(argv)
         wind = WindSpec.parse(args.wind).draw(args.seed)
+        from mav.signing import READ_ONLY_MESSAGES, signing_from
+
+        if args.allow_unsigned_readonly and args.signing_key is None and args.signing_passphrase is None:
+            raise ConfigError("--allow-unsigned-readonly needs --signing-key or --signing-passphrase")
+        signing = signing_from(args.signing_key, args.signing_passphrase,
+                               allow_unsigned=READ_ONLY_MESSAGES if args.allow_unsigned_readonly else ())
     except (_UsageError, ValueError) as exc:  # ConfigError is a ValueError
         print(f"python -m sim: {exc}.", file=sys.stderr)
         return 2
@@ -106,7 +125,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         initial, setpoint = initial_conditions(airfield.start_state(args.start))
         backend = make_backend(args.model, wind, args.seed)
-        vehicle = Vehicle(backend, initial, setpoint, listen=args.listen or [DEFAULT_LISTEN], speedup=args.speedup)
+        vehicle = Vehicle(backend, initial, setpoint, listen=args.listen or [DEFAULT_LISTEN], speedup=args.speedup,
+                          signing=signing)
     except (ConfigError, ValueError) as exc:
         print(f"python -m sim: {exc}.", file=sys.stderr)
         return 2

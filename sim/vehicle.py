@@ -23,6 +23,7 @@ from mav.endpoint import SYSTEM_ID, PlaneEndpoint
 from mav.mission import MissionItem
 from mav.params import ParamTable, default_params
 from mav.plane import PlaneMode
+from mav.signing import Signing
 from mav.transport import Peer, parse_url
 from sim.backend import AircraftBackend
 
@@ -63,7 +64,8 @@ class Vehicle:
     altitude and airspeed); listen: one URL or several (``mav.transport.parse_url``, server form; port 0 picks a
     free port, see ``urls`` / ``port``); speedup: simulation seconds per wall second (> 0); tick_hz: simulation
     steps per simulation second (the backend is stepped by 1 / tick_hz s, and the highest telemetry rate is
-    tick_hz); mode: the ArduPlane mode it starts in.
+    tick_hz); mode: the ArduPlane mode it starts in; signing: MAVLink 2 signing (``mav.signing.Signing``; None:
+    unsigned, as ArduPilot's default).
 
     Lifecycle: ``start()`` (bind, reset the backend, serve in a thread) and ``stop()``; or ``open()`` then
     ``run()`` in the calling thread, ended by ``request_stop()`` (safe from a signal handler).
@@ -71,7 +73,8 @@ class Vehicle:
 
     def __init__(self, backend: AircraftBackend, initial: AircraftState, setpoint: Setpoint | None = None, *,
                  listen: str | Sequence[str] = DEFAULT_LISTEN, speedup: float = 1.0,
-                 tick_hz: float = DEFAULT_TICK_HZ, mode: PlaneMode | int = PlaneMode.FBWA) -> None:
+                 tick_hz: float = DEFAULT_TICK_HZ, mode: PlaneMode | int = PlaneMode.FBWA,
+                 signing: Signing | None = None) -> None:
         if not _looks_like_backend(backend):
             raise TypeError(f"backend must implement AircraftBackend, got {type(backend).__name__}")
         if not (isinstance(speedup, int | float) and math.isfinite(speedup) and speedup > 0):
@@ -94,7 +97,7 @@ class Vehicle:
         self.dt_s = 1.0 / self.tick_hz
         self._ticks = 0
         self.endpoint = PlaneEndpoint(backend.command, ParamTable(default_params(SYSTEM_ID, self.speedup)),
-                                      mode=initial_mode, sim_time=lambda: self.sim_time_s)
+                                      mode=initial_mode, sim_time=lambda: self.sim_time_s, signing=signing)
         self.endpoint.reset(initial, setpoint or self.endpoint.initial_setpoint(initial))
         self._state = initial
         self._stop = threading.Event()
