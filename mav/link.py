@@ -141,6 +141,8 @@ class Link:
         self._pending: dict[int, _Pending] = {}
         self._last_rx_s = time.monotonic()
         self._error: LinkError | None = None
+        #: Whether the vehicle's frames come signed (a hint when an unsigned link gets no answers).
+        self._vehicle_signs = False
         self._closed = False
 
         self._send_lock = threading.Lock()
@@ -337,8 +339,11 @@ class Link:
         number = plane.mode_number(name)
         (result,) = self._transact([plane.set_mode_command(self._require_vehicle(), number)], timeout_s)
         if not result.acknowledged:
+            hint = ""
+            if self._signing is None and self._vehicle_signs:
+                hint = " (it signs its frames: it may refuse unsigned commands; give the signing key)"
             raise LinkError(
-                f"the vehicle at {self.name} did not answer the change to mode {name} within {timeout_s:g} s"
+                f"the vehicle at {self.name} did not answer the change to mode {name} within {timeout_s:g} s{hint}"
             )
         return result
 
@@ -499,6 +504,8 @@ class Link:
             if self._vehicle is None or sender[0] == self._vehicle[0]:
                 self._last_rx_s = time.monotonic()
             if sender == self._vehicle:
+                if msg._header.incompat_flags & mavlink.MAVLINK_IFLAG_SIGNED:
+                    self._vehicle_signs = True
                 state = self._decoder.feed(msg)
                 if state is not None:
                     if len(self._queue) == self._queue.maxlen:

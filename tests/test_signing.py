@@ -273,7 +273,7 @@ def test_a_signed_flight_flies_while_an_unsigned_or_wrong_key_client_is_refused(
                 intruder.request_streams(4.0)
                 time.sleep(0.2)
             # ... but its mode change and setpoints are refused without an answer, and the flight goes on
-            with pytest.raises(LinkError, match="did not answer the change to mode LOITER"):
+            with pytest.raises(LinkError, match="did not answer the change to mode LOITER.*signs its frames"):
                 intruder.set_mode("LOITER", timeout_s=1.0)
             results = intruder.send_setpoint(Setpoint(airspeed_m_s=40.0, alt_m_msl=900.0, climb_rate_m_s=2.0,
                                                       heading_deg=0.0), timeout_s=1.0)
