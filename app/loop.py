@@ -10,6 +10,12 @@ One flight, step by step (all times are simulation time, from the vehicle's tele
    searches for primitive k + 1 from the *predicted* end of primitive k, while the vehicle flies, so that
    nothing waits at the next boundary.
 
+The search for primitive k + 1 stops when the vehicle's clock comes within DEADLINE_MARGIN_S of boundary k + 1
+(event ``deadline``: it flies what the search found by then), so a slow machine never sends a boundary late
+because of planning. An exception in the planner sends a hold setpoint (the current heading, altitude and
+airspeed) and ends the flight with result ``planner_error`` and the error recorded (event ``error``): the aircraft
+is never left without a setpoint and the log is kept.
+
 Every receive has a timeout; a lost link (no telemetry for 3 s of wall time, or a closed connection) ends the
 flight with result ``link_lost``. Everything the flight does goes to its sinks (``planner.flight.FlightSink``:
 the recorder, a ground station).
@@ -28,18 +34,21 @@ import numpy as np
 
 from core.errors import LinkError
 from core.kinematic import STATE_DIM
-from core.state import Setpoint, Telemetry
+from core.state import DEFAULT_CLIMB_RATE_M_S, Setpoint, Telemetry
 from mav.link import CommandResult, Link
 from mav.plane import PlaneMode
 from planner.decision import Decision, InFlight, Planner
 from planner.flight import (
+    EVENT_DEADLINE,
     EVENT_END,
+    EVENT_ERROR,
     EVENT_GOAL,
     EVENT_LINK_LOST,
     EVENT_MODE_CHANGE,
     EVENT_START,
     RESULT_GOAL,
     RESULT_LINK_LOST,
+    RESULT_PLANNER_ERROR,
     RESULT_TAKEN_OVER,
     CommandRecord,
     Episode,
@@ -60,6 +69,8 @@ MODE_TIMEOUT_S = 5.0
 STATE_TIMEOUT_S = 5.0
 #: A primitive whose setpoints leave more than this after its nominal boundary (simulation s) counts as late.
 LATE_BOUNDARY_S = 0.5
+#: The search for the next primitive stops this long (simulation s) before its boundary.
+DEADLINE_MARGIN_S = 0.5
 
 
 @dataclass
@@ -144,18 +155,52 @@ class FlightLoop:
     def _send(self, decision: Decision) -> tuple[float, tuple[CommandResult, ...]]:
         assert self.latest is not None
         now = self.latest
-        sp = self.planner.setpoint(decision, now.state)
+        return now.sim_time_s, self._command(self.planner.setpoint(decision, now.state), {"primitive": decision.action})
+
+    def _command(self, sp: Setpoint, label: dict[str, object]) -> tuple[CommandResult, ...]:
+        """Send ``sp`` and record its three commands (their parameters plus ``label``)."""
+        t = self.latest.sim_time_s if self.latest is not None else 0.0
         wall = self.wall_clock()
         results = self.link.send_setpoint(sp)
         for r, params in zip(results, setpoint_params(sp), strict=True):
-            record = CommandRecord(now.sim_time_s, wall, r.command, {**params, "primitive": decision.action},
+            record = CommandRecord(t, wall, r.command, {**params, **label},
                                    r.result if r.acknowledged else None, r.latency_s if r.acknowledged else None)
             for sink in self.sinks:
                 sink.on_command(record)
         refused = [r for r in results if not r.ok]
         if refused:
             log.warning("setpoint not accepted: %s", ", ".join(f"{r.command} {r.result}" for r in refused))
-        return now.sim_time_s, results
+        return results
+
+    def _decide(self, flown: np.ndarray, in_flight: InFlight | None, boundary: float | None) -> Decision:
+        """The planner's next decision, its search stopped by a take-over or, with ``boundary`` (vehicle time),
+        DEADLINE_MARGIN_S before it; a cut search is recorded as a ``deadline`` event. Exceptions propagate."""
+        def cut() -> bool:
+            if boundary is None:
+                return False
+            latest = self.link.latest()
+            return latest is not None and latest.sim_time_s >= boundary - DEADLINE_MARGIN_S
+
+        decision = self.planner.decide(flown, in_flight, stop=lambda: self.stopped or cut())
+        wanted = self.planner.config.simulations
+        if not self.stopped and boundary is not None and cut() and (
+                wanted is None or decision.result.simulations < wanted):
+            self._event(EVENT_DEADLINE, f"decision {decision.step + 1} cut at its boundary after "
+                        f"{decision.result.simulations} simulations",
+                        {"step": decision.step + 1, "simulations": decision.result.simulations})
+        return decision
+
+    def _hold(self, reason: str) -> None:
+        """Leave the aircraft flying its current heading, altitude and airspeed, and say why."""
+        state = self.latest.state if self.latest is not None else None
+        if state is not None:
+            hold = Setpoint(airspeed_m_s=state.airspeed_m_s, alt_m_msl=state.alt_m_msl,
+                            climb_rate_m_s=DEFAULT_CLIMB_RATE_M_S, heading_deg=state.heading_deg)
+            try:
+                self._command(hold, {"hold": True})
+            except LinkError as exc:
+                log.warning("could not send the hold setpoint: %s", exc)
+        self._event(EVENT_ERROR, reason)
 
     # -- the flight -----------------------------------------------------------------------------------------
     def _fly(self) -> None:
@@ -175,9 +220,8 @@ class FlightLoop:
         self._ingest([first])
         self._event(EVENT_START, f"flying {scenario}",
                     {"scenario": str(scenario), "start": scenario.start, "goal": scenario.goal})
-        stop = lambda: self.stopped  # noqa: E731
         # Decision 0 is made on the spot; every later one while the previous primitive flies.
-        decision = self.planner.decide(self.history.samples, stop=stop)
+        decision = self._decide(self.history.samples, None, None)
         # The vehicle flew on while decision 0 was planned: take in that telemetry, so that boundary 0 and the
         # setpoint's stamp are the moment it is really sent (not the first sample's time).
         self._ingest(link.drain_states())
@@ -201,7 +245,7 @@ class FlightLoop:
                      f"visits {int(res.visits[res.action]):4d}/{res.simulations}  {res.elapsed_s * 1000:6.0f} ms  "
                      f"child robustness {res.rho[res.action]:8.1f} m")
             if step + 1 < self.max_steps:
-                decision = self.planner.decide(flown, InFlight(start, decision.action), stop=stop)
+                decision = self._decide(flown, InFlight(start, decision.action), boundary + DURATION_S)
         self._wait_until(boundary0 + DURATION_S * self.max_steps)
 
     def run(self) -> FlightOutcome:
@@ -215,6 +259,12 @@ class FlightLoop:
                 self._event(EVENT_MODE_CHANGE, self._stop_reason)
         except LinkError as exc:
             stopped = (RESULT_LINK_LOST, str(exc))
+        except Exception as exc:  # a planner bug: hold the aircraft, keep the log, end with its own result
+            log.exception("the planner failed")
+            message = f"the planner failed: {type(exc).__name__}: {exc}"
+            self.say(f"  {message}; the aircraft holds its heading, altitude and speed")
+            self._hold(message)
+            stopped = (RESULT_PLANNER_ERROR, message)
         if self.history is not None:
             ep = episode_of(scenario, self.history, self.steps, self.planner.rules, stopped=stopped)
             outcome = FlightOutcome(ep.scenario, ep.result, ep.steps, ep.trace, ep.event, ep.robustness, [],

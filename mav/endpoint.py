@@ -110,6 +110,9 @@ class PlaneEndpoint:
         self._encoder = codec(SYSTEM_ID, COMPONENT_ID)
         if signing is not None:
             signing.arm(self._encoder)
+        #: Simulation time of the last HEARTBEAT from the ground station's system (SYSID_MYGCS); None: none yet.
+        self._gcs_seen_s: float | None = None
+        self.gcs_failsafe = False
         self._refusals_reported = 0
         self._refusals_report_due_s = -math.inf
         self._memory_peers: list[Peer] = []
@@ -153,6 +156,8 @@ class PlaneEndpoint:
         self._heartbeat = _Stream(1.0)
         self._streams = {name: _Stream(1.0 / hz) for name, hz in DEFAULT_RATES_HZ.items()}
         self.mission.clear()
+        self._gcs_seen_s = None
+        self.gcs_failsafe = False
 
     def listen(self, urls: Sequence[MavUrl]) -> list[str]:
         """Bind the listen URLs (OSError if one cannot be bound); return the bound URLs."""
@@ -199,6 +204,7 @@ class PlaneEndpoint:
 
     def emit_due(self, t: float) -> None:
         """Send the heartbeat and the streams due at simulation time ``t`` to every peer."""
+        self._check_gcs_failsafe(t)
         peers = self._all_peers()
         if self.signing is not None and peers:
             self._report_refusals(t, peers)
@@ -207,6 +213,36 @@ class PlaneEndpoint:
         for name, stream in self._streams.items():
             if stream.due(t) and peers:
                 self._send(peers, self._telemetry_msg(name))
+
+    def _check_gcs_failsafe(self, t: float) -> None:
+        """ArduPlane's GCS heartbeat failsafe: with FS_GCS_ENABL 1 or 2 (3: in AUTO only), once a ground station
+        was heard, FS_LONG_TIMEOUT s of silence from SYSID_MYGCS starts the long failsafe: GUIDED and AUTO switch to
+        RTL when FS_LONG_ACTN is 1 (0 flies on), the manual modes, LOITER and TAKEOFF to RTL either way, RTL stays;
+        a heartbeat within the timeout clears it (the mode stays). Both are announced as STATUSTEXT."""
+        enabled = int(self.params["FS_GCS_ENABL"])
+        if self._gcs_seen_s is None or enabled == 0:
+            return
+        silent = t - self._gcs_seen_s > self.params["FS_LONG_TIMEOUT"]
+        if self.gcs_failsafe:
+            if not silent:
+                self.gcs_failsafe = False
+                self._announce("GCS Failsafe Cleared")
+            return
+        if not silent or (enabled == 3 and self.mode != PlaneMode.AUTO):
+            return
+        self.gcs_failsafe = True
+        if self.mode in (PlaneMode.GUIDED, PlaneMode.AUTO):
+            switch = int(self.params["FS_LONG_ACTN"]) == 1
+        else:
+            switch = self.mode != PlaneMode.RTL
+        if switch:
+            self._enter_mode(PlaneMode.RTL)
+            self._send(self._all_peers(), self._heartbeat_msg())  # the new mode at once, as ArduPlane does
+        self._announce(f"GCS Failsafe On: switched to {self.mode.name}")
+
+    def _announce(self, text: str) -> None:
+        log.warning("%s", text)
+        self._send(self._all_peers(), statustext(text, mavlink.MAV_SEVERITY_WARNING))
 
     def _report_refusals(self, t: float, peers: list[Peer]) -> None:
         assert self.signing is not None
@@ -249,6 +285,9 @@ class PlaneEndpoint:
     def handle(self, peer: Peer, msg: MAVMessage) -> None:
         """Answer one message from ``peer``; messages for other systems are ignored, as ArduPilot does."""
         kind = msg.get_type()
+        if kind == "HEARTBEAT" and source(msg)[0] == int(self.params["SYSID_MYGCS"]):
+            self._gcs_seen_s = self._sim_time()
+            return
         if kind == "SET_MODE":
             request = plane.requested_mode(msg, SYSTEM_ID)
             if request is not None:
@@ -391,7 +430,11 @@ class PlaneEndpoint:
         number = plane.custom_mode_of(base_mode, custom_mode)
         if number is None or number not in {int(m) for m in SIM_MODES}:
             return mavlink.MAV_RESULT_DENIED
-        mode = PlaneMode(number)
+        self._enter_mode(PlaneMode(number))
+        return mavlink.MAV_RESULT_ACCEPTED
+
+    def _enter_mode(self, mode: PlaneMode) -> None:
+        """Switch to ``mode`` (if it is not the current one), holding the current heading, altitude and speed."""
         if mode != self.mode:
             assert self._state is not None
             hold = hold_setpoint(self._state, self.setpoint, self._limits())
@@ -399,7 +442,6 @@ class PlaneEndpoint:
             self.setpoint = hold
             log.info("mode %s -> %s", self.mode.name, mode.name)
             self.mode = mode
-        return mavlink.MAV_RESULT_ACCEPTED
 
     def _cmd_arm_disarm(self, cmd: Command) -> int:
         if not finite(cmd.p1):

@@ -2,7 +2,8 @@
 PARAM_SET answered as ArduPilot answers them (PARAM_VALUE with the value in force, unknown names unanswered).
 
 ``default_params`` is the simulated ArduPlane's table: ArduPlane's names where ArduPlane has the parameter
-(AIRSPEED_MIN / _MAX / _CRUISE in m/s, ROLL_LIMIT_DEG, SYSID_THISMAV, SYSID_MYGCS) plus SIM_SPEEDUP.
+(AIRSPEED_MIN / _MAX / _CRUISE in m/s, ROLL_LIMIT_DEG, SYSID_THISMAV, SYSID_MYGCS, the GCS failsafe's FS_GCS_ENABL,
+FS_LONG_TIMEOUT and FS_LONG_ACTN) plus SIM_SPEEDUP.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from typing import Final
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from core.errors import ConfigError
 from core.units import KT_TO_M_S
 from mav.messages import MAVMessage
 
@@ -47,6 +49,10 @@ def default_params(system_id: int, speedup: float) -> list[Param]:
         Param("AIRSPEED_CRUISE", 90.0 * KT_TO_M_S, REAL32, 5.0, 100.0),
         Param("ROLL_LIMIT_DEG", 30.0, REAL32, 0.0, 90.0, writable=False),
         Param("SIM_SPEEDUP", float(speedup), REAL32, 0.0, math.inf, writable=False),
+        # The ground-station heartbeat failsafe, as ArduPlane's (``mav.endpoint``): off by default, as there.
+        Param("FS_GCS_ENABL", 0.0, INT16, 0, 3),
+        Param("FS_LONG_TIMEOUT", 5.0, REAL32, 1.0, 300.0),
+        Param("FS_LONG_ACTN", 0.0, INT16, 0, 1),
     ]
 
 
@@ -95,7 +101,17 @@ class ParamTable:
             return False
         return True
 
-    def _set(self, index: int, value: float) -> None:
+    def set(self, name: str, value: float) -> None:
+        """Set ``name`` as PARAM_SET would; ConfigError for an unknown name or a value it refuses."""
+        index = self._index.get(name)
+        if index is None:
+            raise ConfigError(f"no parameter {name!r}; the vehicle has {', '.join(self._index)}")
+        if not self._set(index, float(value)):
+            p = self._params[index]
+            why = "read-only" if not p.writable else f"outside {p.low:g}..{p.high:g} or out of order"
+            raise ConfigError(f"parameter {name} cannot be set to {value:g} ({why})")
+
+    def _set(self, index: int, value: float) -> bool:
         p = self._params[index]
         if p.param_type != REAL32 and math.isfinite(value):
             value = float(round(value))
@@ -109,3 +125,4 @@ class ParamTable:
             p.value = value
         else:
             log.info("refused PARAM_SET %s = %r", p.name, value)
+        return ok

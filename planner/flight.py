@@ -35,8 +35,10 @@ RESULT_GROUND: Final = "ground"
 RESULT_LINK_LOST: Final = "link_lost"
 #: Someone else (a ground station) switched the vehicle out of GUIDED.
 RESULT_TAKEN_OVER: Final = "taken_over"
+#: The planner failed (an exception in the search): the aircraft was left holding its heading, altitude, speed.
+RESULT_PLANNER_ERROR: Final = "planner_error"
 RESULTS: Final = (RESULT_GOAL, RESULT_WRONG_GOAL, RESULT_TIMEOUT, RESULT_OUT_OF_BOUNDS, RESULT_GROUND,
-                  RESULT_LINK_LOST, RESULT_TAKEN_OVER)
+                  RESULT_LINK_LOST, RESULT_TAKEN_OVER, RESULT_PLANNER_ERROR)
 #: Decisions before an episode times out: 15 minutes of flight, a pattern from an outer start and one go-around.
 DEFAULT_MAX_STEPS: Final = 45
 
@@ -47,7 +49,10 @@ EVENT_END: Final = "end"
 EVENT_LINK_LOST: Final = "link_lost"
 EVENT_MODE_CHANGE: Final = "mode_change"
 EVENT_ERROR: Final = "error"
-EVENT_KINDS: Final = (EVENT_START, EVENT_GOAL, EVENT_END, EVENT_LINK_LOST, EVENT_MODE_CHANGE, EVENT_ERROR)
+#: A search cut short at the primitive boundary (the decision is what it had found by then).
+EVENT_DEADLINE: Final = "deadline"
+EVENT_KINDS: Final = (EVENT_START, EVENT_GOAL, EVENT_END, EVENT_LINK_LOST, EVENT_MODE_CHANGE, EVENT_ERROR,
+                      EVENT_DEADLINE)
 
 
 def result_of_event(code: int, wanted: int) -> str:

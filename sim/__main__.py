@@ -71,6 +71,20 @@ def _seed(text: str) -> int:
     return value
 
 
+def _params(items: Sequence[str]) -> dict[str, float]:
+    out: dict[str, float] = {}
+    for item in items:
+        name, sep, text = item.partition("=")
+        try:
+            value = float(text)
+        except ValueError:
+            value = math.nan
+        if not sep or not name.strip() or not math.isfinite(value):
+            raise ConfigError(f"--param takes NAME=VALUE with a finite number, got {item!r}")
+        out[name.strip().upper()] = value
+    return out
+
+
 def _parser() -> _Parser:
     p = _Parser(prog="python -m sim", description="Serve a simulated aircraft over MAVLink as an ArduPlane.")
     p.add_argument("--model", required=True, choices=MODELS, help="aircraft model")
@@ -97,6 +111,8 @@ def _parser() -> _Parser:
                      help="the same with the key made from TEXT as MAVProxy's `signing setup TEXT` makes it")
     p.add_argument("--allow-unsigned-readonly", action="store_true",
                    help="with signing: still answer unsigned heartbeats, stream-rate, parameter and mission reads")
+    p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                   help="set a vehicle parameter at start (repeatable), e.g. FS_GCS_ENABL=1 FS_LONG_ACTN=1")
     p.add_argument("-v", "--verbose", action="store_true", help="log what the vehicle does (stderr)")
     return p
 
@@ -111,6 +127,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise ConfigError("--allow-unsigned-readonly needs --signing-key or --signing-passphrase")
         signing = signing_from(args.signing_key, args.signing_passphrase,
                                allow_unsigned=READ_ONLY_MESSAGES if args.allow_unsigned_readonly else ())
+        params = _params(args.param)
     except (_UsageError, ValueError) as exc:  # ConfigError is a ValueError
         print(f"python -m sim: {exc}.", file=sys.stderr)
         return 2
@@ -126,7 +143,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         initial, setpoint = initial_conditions(airfield.start_state(args.start))
         backend = make_backend(args.model, wind, args.seed)
         vehicle = Vehicle(backend, initial, setpoint, listen=args.listen or [DEFAULT_LISTEN], speedup=args.speedup,
-                          signing=signing)
+                          signing=signing, params=params)
     except (ConfigError, ValueError) as exc:
         print(f"python -m sim: {exc}.", file=sys.stderr)
         return 2

@@ -65,7 +65,8 @@ class Vehicle:
     free port, see ``urls`` / ``port``); speedup: simulation seconds per wall second (> 0); tick_hz: simulation
     steps per simulation second (the backend is stepped by 1 / tick_hz s, and the highest telemetry rate is
     tick_hz); mode: the ArduPlane mode it starts in; signing: MAVLink 2 signing (``mav.signing.Signing``; None:
-    unsigned, as ArduPilot's default).
+    unsigned, as ArduPilot's default); params: parameter values to start with (``mav.params``; ConfigError for
+    an unknown name or a refused value).
 
     Lifecycle: ``start()`` (bind, reset the backend, serve in a thread) and ``stop()``; or ``open()`` then
     ``run()`` in the calling thread, ended by ``request_stop()`` (safe from a signal handler).
@@ -74,7 +75,7 @@ class Vehicle:
     def __init__(self, backend: AircraftBackend, initial: AircraftState, setpoint: Setpoint | None = None, *,
                  listen: str | Sequence[str] = DEFAULT_LISTEN, speedup: float = 1.0,
                  tick_hz: float = DEFAULT_TICK_HZ, mode: PlaneMode | int = PlaneMode.FBWA,
-                 signing: Signing | None = None) -> None:
+                 signing: Signing | None = None, params: dict[str, float] | None = None) -> None:
         if not _looks_like_backend(backend):
             raise TypeError(f"backend must implement AircraftBackend, got {type(backend).__name__}")
         if not (isinstance(speedup, int | float) and math.isfinite(speedup) and speedup > 0):
@@ -96,7 +97,10 @@ class Vehicle:
         self.tick_hz = float(tick_hz)
         self.dt_s = 1.0 / self.tick_hz
         self._ticks = 0
-        self.endpoint = PlaneEndpoint(backend.command, ParamTable(default_params(SYSTEM_ID, self.speedup)),
+        table = ParamTable(default_params(SYSTEM_ID, self.speedup))
+        for name, value in (params or {}).items():
+            table.set(name, value)
+        self.endpoint = PlaneEndpoint(backend.command, table,
                                       mode=initial_mode, sim_time=lambda: self.sim_time_s, signing=signing)
         self.endpoint.reset(initial, setpoint or self.endpoint.initial_setpoint(initial))
         self._state = initial

@@ -1,0 +1,112 @@
+"""The closed loop's guards (app/loop.py): a search that would run past the boundary is cut there, and a planner
+that fails leaves the aircraft holding with the flight ended cleanly. A real vehicle on loopback, in-process."""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+import pytest
+
+from app.loop import DEADLINE_MARGIN_S, FlightLoop
+from app.setup import build_setup
+from core import airfield
+from mav.link import Link
+from planner.decision import Decision, Planner
+from planner.flight import EVENT_DEADLINE, EVENT_END, EVENT_ERROR, RESULT_PLANNER_ERROR, EventRecord
+
+SPEEDUP = 20.0
+
+
+class _Events:
+    """A sink that keeps the events and the commands."""
+
+    def __init__(self) -> None:
+        self.events: list[EventRecord] = []
+        self.commands: list[Any] = []
+
+    def on_state(self, sample: Any) -> None:
+        pass
+
+    def on_decision(self, record: Any) -> None:
+        pass
+
+    def on_command(self, record: Any) -> None:
+        self.commands.append(record)
+
+    def on_event(self, record: EventRecord) -> None:
+        self.events.append(record)
+
+
+class _Planner:
+    """A real planner whose searches are slow (``batch_s`` of wall time per batch) or fail at decision ``fail_at``."""
+
+    def __init__(self, inner: Planner, batch_s: float = 0.0, fail_at: int | None = None) -> None:
+        self._inner = inner
+        self.batch_s = batch_s
+        self.fail_at = fail_at
+        self.simulations: list[int] = []
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._inner, name)
+
+    def decide(self, flown: np.ndarray, in_flight: Any = None, stop: Any = None) -> Decision:
+        if self.fail_at is not None and self._inner.steps == self.fail_at:
+            raise RuntimeError("the prior's weights are NaN")
+
+        def slow_stop() -> bool:
+            time.sleep(self.batch_s)
+            return bool(stop is not None and stop())
+
+        decision = self._inner.decide(flown, in_flight, stop=slow_stop)
+        self.simulations.append(decision.result.simulations)
+        return decision
+
+
+def _loop(vehicle_serve: Any, planner: _Planner, steps: int) -> tuple[FlightLoop, _Events, Link, Any]:
+    vehicle = vehicle_serve("W", speedup=SPEEDUP)
+    link = Link.open(vehicle.urls[0], timeout_s=5.0)
+    link.wait_heartbeat(timeout_s=5.0)
+    events = _Events()
+    return FlightLoop(link, planner, steps, [events]), events, link, vehicle  # type: ignore[arg-type]
+
+
+def _planner(simulations: int) -> Planner:
+    setup = build_setup(airfield.Scenario("W", "R26"), "heuristic", None, True, simulations=simulations)
+    return setup.planner(0)
+
+
+def test_a_search_that_would_overrun_the_boundary_is_cut_and_nothing_is_late(vehicle_serve: Any) -> None:
+    # 400 simulations in batches of 8 at 60 ms a batch take 3 s of wall time; a primitive lasts 1 s at speed-up 20.
+    planner = _Planner(_planner(400), batch_s=0.06)
+    loop, events, link, _ = _loop(vehicle_serve, planner, 3)
+    with link:
+        outcome = loop.run()
+    assert outcome.steps == 3 and outcome.late_boundaries == 0
+    assert planner.simulations[0] == 400  # decision 0 is made before the flight starts: no boundary to meet
+    assert all(0 < n < 400 for n in planner.simulations[1:]), planner.simulations
+    cut = [e for e in events.events if e.kind == EVENT_DEADLINE]
+    assert [e.detail["step"] for e in cut] == [2, 3]
+    assert [e.detail["simulations"] for e in cut] == planner.simulations[1:]
+    # each cut search still left its decision in time: setpoints go out within the late margin of the boundary
+    sent = sorted({c.sim_time_s for c in events.commands})
+    assert len(sent) == 3 and np.all(np.abs(np.diff(sent) - 20.0) < 0.5 + DEADLINE_MARGIN_S), sent
+
+
+def test_a_failing_planner_leaves_the_aircraft_holding_and_ends_the_flight_cleanly(vehicle_serve: Any) -> None:
+    planner = _Planner(_planner(20), fail_at=2)
+    loop, events, link, vehicle = _loop(vehicle_serve, planner, 5)
+    with link:
+        outcome = loop.run()
+        state = link.wait_state(timeout_s=5.0)
+    assert outcome.result == RESULT_PLANNER_ERROR and outcome.steps == 2
+    assert "RuntimeError: the prior's weights are NaN" in outcome.message
+    (error,) = [e for e in events.events if e.kind == EVENT_ERROR]
+    assert error.message == outcome.message
+    assert events.events[-1].kind == EVENT_END and events.events[-1].detail["result"] == RESULT_PLANNER_ERROR
+    hold = vehicle.setpoint  # what the vehicle now flies: the hold, from the state when the planner failed
+    assert hold.heading_deg == pytest.approx(state.state.heading_deg, abs=2.0)
+    assert hold.alt_m_msl == pytest.approx(state.state.alt_m_msl, abs=15.0)
+    assert hold.airspeed_m_s == pytest.approx(state.state.airspeed_m_s, abs=1.0)
+    assert len(events.commands) == 3 * 2 + 3  # two decisions' setpoints, then the hold
