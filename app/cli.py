@@ -91,6 +91,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help=f"decisions before timeout (default {DEFAULT_MAX_STEPS})")
     fly.add_argument("--log", metavar="PATH", help="MCAP file to record to (default runs/<time>_<scenario>.mcap)")
     fly.add_argument("--gcs", metavar="URL", help="forward to a ground station, e.g. udpout:127.0.0.1:14550")
+    fly.add_argument("--foxglove", nargs="?", const="127.0.0.1:8765", metavar="HOST:PORT",
+                     help="serve the flight live to Foxglove (WebSocket; default 127.0.0.1:8765, port 0: any free)")
     key = fly.add_mutually_exclusive_group()
     key.add_argument("--signing-key", metavar="FILE",
                      help="MAVLink 2 signing with the key in FILE (32 bytes or 64 hex digits), on every link")
@@ -196,6 +198,7 @@ def cmd_fly(args: argparse.Namespace) -> int:
                           budget=args.budget, speedup=args.speedup, max_steps=args.max_steps, seed=args.seed,
                           log=args.log, gcs=args.gcs, json=args.json, wind=args.wind,
                           signing_key=args.signing_key, signing_passphrase=args.signing_passphrase,
+                          foxglove=args.foxglove,
                           temperature=args.temperature))
 
 

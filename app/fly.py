@@ -19,6 +19,7 @@ from app.setup import DEFAULT_POLICY, DEFAULT_SIMULATIONS, DEFAULT_VALUE, build_
 from app.simproc import SimulatorProcess
 from core.errors import ConfigError, LinkError
 from core.wind import WindSpec
+from logs.live import LiveView, parse_address
 from logs.recorder import Recorder, default_log_path
 from logs.sink import RecorderSink
 from mav.link import Link
@@ -51,7 +52,8 @@ class FlyOptions:
     (``core.wind.WindSpec``, drawn from the seed; a vehicle named by ``connect`` has its own); temperature: 0 flies
     the most visited primitive, 1 samples in proportion to the visits (the paper's); signing_key (a file) or
     signing_passphrase: MAVLink 2 signing on the vehicle link and the ground station's (``mav.signing``); a
-    simulator ``fly`` starts gets the same key.
+    simulator ``fly`` starts gets the same key; foxglove: HOST:PORT to serve the flight live to Foxglove
+    (``logs.live``).
     """
 
     sim: str = "kinematic"
@@ -74,6 +76,7 @@ class FlyOptions:
     temperature: float = 0.0
     signing_key: str | None = None
     signing_passphrase: str | None = None
+    foxglove: str | None = None
 
     def __post_init__(self) -> None:
         WindSpec.parse(self.wind)  # a bad --wind is a usage error, found before anything starts
@@ -90,6 +93,8 @@ class FlyOptions:
         if self.gcs:
             check_url(self.gcs)  # a bad --gcs URL is a usage error, found before anything starts
         self.signing()  # a missing or bad key too
+        if self.foxglove is not None:
+            parse_address(self.foxglove)
 
     def signing(self) -> Signing | None:
         """The signing of ``signing_key`` / ``signing_passphrase`` (None: unsigned)."""
@@ -144,6 +149,10 @@ def fly(options: FlyOptions) -> int:
     log_path = Path(options.log) if options.log else default_log_path(RUNS_DIR, scenario, datetime.now())
     ensure_writable(log_path, "flight log")  # before the simulator starts, which can take a while (JSBSim)
     signing = options.signing()
+    live: LiveView | None = None
+    if options.foxglove is not None:  # first, so that Foxglove can connect while the simulator starts
+        live = LiveView.start(*parse_address(options.foxglove))
+        say(f"Foxglove live view at {live.url} (in Foxglove: Open connection, Foxglove WebSocket)")
     sim: SimulatorProcess | None = None
     keydir: tempfile.TemporaryDirectory[str] | None = None
     try:
@@ -162,7 +171,8 @@ def fly(options: FlyOptions) -> int:
             say(f"starting the {options.sim} simulator (speed-up {options.speedup:g})")
             url = sim.start()
             say(f"simulator pid {sim.pid} serving {url}")
-        with (Link.open(url, timeout_s=CONNECT_TIMEOUT_S, signing=signing) as link, Recorder(log_path) as rec,
+        with (Link.open(url, timeout_s=CONNECT_TIMEOUT_S, signing=signing) as link,
+              Recorder(log_path, mirror=live) as rec,
               ExitStack() as stack):
             link.wait_heartbeat(timeout_s=CONNECT_TIMEOUT_S)
             sinks: list[FlightSink] = [RecorderSink(rec)]
@@ -200,6 +210,8 @@ def fly(options: FlyOptions) -> int:
             sim.stop()
         if keydir is not None:
             keydir.cleanup()
+        if live is not None:
+            live.close()
     say(describe(outcome))
     if options.json:
         print_json(outcome_json(outcome, str(log_path)))

@@ -86,16 +86,28 @@ def _sim_time_of(message: Any) -> float:
     return float(value)
 
 
+class Mirror(Protocol):
+    """Whoever also gets every channel and message the recorder writes, as written (``logs.live.LiveView``)."""
+
+    def add_channel(self, topic: str, message_encoding: str, schema_name: str, schema_encoding: str,
+                    schema_data: bytes) -> None: ...
+
+    def publish(self, topic: str, data: bytes, log_time_ns: int) -> None: ...
+
+
 class Recorder:
     """Writes one flight to ``target``: a path (parent directories are created; the file is overwritten) or a
     binary stream (left open on close, e.g. ``io.BytesIO``).
 
     Messages are mappings or dataclasses with the fields of their topic's schema (``logs.topics``'s builders
-    make them). ``wall_clock_ns`` gives publish times (tests inject a fixed clock).
+    make them). ``wall_clock_ns`` gives publish times (tests inject a fixed clock). ``mirror`` (a live view)
+    gets every channel as it is registered and every message as it is written; the file is the same with or
+    without it.
     """
 
     def __init__(self, target: str | os.PathLike[str] | IO[bytes], *,
-                 wall_clock_ns: Callable[[], int] = time.time_ns, chunk_size: int = DEFAULT_CHUNK_SIZE) -> None:
+                 wall_clock_ns: Callable[[], int] = time.time_ns, chunk_size: int = DEFAULT_CHUNK_SIZE,
+                 mirror: Mirror | None = None) -> None:
         if isinstance(target, (str, os.PathLike)):
             self.path: Path | None = Path(target)
             self._stream: IO[bytes] | None = None
@@ -113,6 +125,7 @@ class Recorder:
         #: Static Foxglove messages waiting for the flight's first log time: (topic, builder of log time s).
         self._pending: list[tuple[str, Callable[[float], Any]]] = []
         self._last_log_ns: int | None = None
+        self._mirror = mirror
 
     # -- lifecycle ------------------------------------------------------------------------------------------
     def start(self) -> Recorder:
@@ -132,6 +145,7 @@ class Recorder:
             schema_id = writer.register_schema(topic.schema_name, topic.schema_encoding, topic.schema_data)
             self._channels[topic.name] = writer.register_channel(topic.name, topic.message_encoding, schema_id)
             self._sequence[topic.name] = 0
+            self._advertise(topic)
         self._writer = writer
         return self
 
@@ -199,6 +213,13 @@ class Recorder:
                            sequence=sequence)
         self._sequence[topic] = sequence + 1
         self._last_log_ns = log_time
+        if self._mirror is not None:
+            self._mirror.publish(topic, data, log_time)
+
+    def _advertise(self, topic: t.Topic | t.FoxgloveTopic) -> None:
+        if self._mirror is not None:
+            self._mirror.add_channel(topic.name, topic.message_encoding, topic.schema_name, topic.schema_encoding,
+                                     topic.schema_data)
 
     def _write_proto(self, topic: str, message: Any, log_time: int) -> None:
         """Add a protobuf ``message`` on the Foxglove ``topic`` at ``log_time`` (ns)."""
@@ -229,6 +250,7 @@ class Recorder:
             self._channels[topic.name] = writer.register_channel(topic.name, topic.message_encoding,
                                                                  schemas[topic.schema_name])
             self._sequence[topic.name] = 0
+            self._advertise(topic)
         self._foxglove = True
         self._pending.append((t.FOXGLOVE_TRANSFORM.name, fg.map_transform))
         self._pending.append((t.SCENE_REGIONS.name, lambda s: fg.regions_update(items, active, s)))
