@@ -11,6 +11,11 @@
 - ArduPlane's GUIDED setpoint commands 43000-43002 and mode changes, each answered with a COMMAND_ACK:
   ACCEPTED, DENIED (out of range, not finite), FAILED (not in GUIDED; disarming in flight), UNSUPPORTED.
   Every mode change starts by holding the current heading, altitude and airspeed; GUIDED setpoints follow.
+- MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN as ArduPilot answers it (GCS_MAVLINK::handle_preflight_reboot): the vehicle is
+  always armed, so without ArduPilot's force value in param6 (``plane.FORCE_REBOOT_MAGIC``, 20190226) it is
+  FAILED; forced, param1 1 (reboot) or 3 (reboot to the bootloader, which a simulator does not have: a plain
+  reboot) is ACCEPTED and the owner's ``reboot`` callback restarts the aircraft (``sim.vehicle.Vehicle``: back at
+  its start, time 0); any other param1 is UNSUPPORTED. Without a ``reboot`` callback it is UNSUPPORTED.
 
 The owner (``sim.vehicle.Vehicle``) feeds it the aircraft's state every tick (``update``) and lets it emit what
 is due (``emit_due``); new setpoints reach the aircraft through the ``command`` callback. Bytes come in through
@@ -95,11 +100,14 @@ class PlaneEndpoint:
     starts in (one of SIM_MODES); sim_time: the caller's simulation clock (s); signing: MAVLink 2 signing
     (``mav.signing``): everything sent is signed and only frames signed with the key are taken, bar the ids the
     ``Signing`` allows unsigned; refusals are logged and reported as STATUSTEXT at most every
-    SIGNING_REPORT_S of simulation time.
+    SIGNING_REPORT_S of simulation time; reboot: called for an accepted MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, before
+    its ACCEPTED ack is sent (the owner restarts the aircraft and calls ``reset(..., reboot=True)``; None: the
+    command is UNSUPPORTED).
     """
 
     def __init__(self, command: Callable[[Setpoint], None], params: ParamTable, *, mode: PlaneMode,
-                 sim_time: Callable[[], float], signing: Signing | None = None) -> None:
+                 sim_time: Callable[[], float], signing: Signing | None = None,
+                 reboot: Callable[[], None] | None = None) -> None:
         if mode not in SIM_MODES:
             raise ValueError(f"mode must be one of {sorted(m.name for m in SIM_MODES)}, got {mode!r}")
         self._command = command
@@ -107,6 +115,9 @@ class PlaneEndpoint:
         self._initial_mode = mode
         self._sim_time = sim_time
         self.signing = signing
+        self._reboot = reboot
+        #: Reboots accepted so far (MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN).
+        self.reboots = 0
         self._encoder = codec(SYSTEM_ID, COMPONENT_ID)
         if signing is not None:
             signing.arm(self._encoder)
@@ -135,6 +146,7 @@ class PlaneEndpoint:
             mavlink.MAV_CMD_DO_SET_MODE: lambda cmd: self._set_mode(cmd.p1, cmd.p2),
             mavlink.MAV_CMD_SET_MESSAGE_INTERVAL: self._cmd_set_message_interval,
             mavlink.MAV_CMD_COMPONENT_ARM_DISARM: self._cmd_arm_disarm,
+            mavlink.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN: self._cmd_reboot,
         }
         #: Commands whose answer is a message besides the ack: (peer, command) -> result.
         self._requests: dict[int, Callable[[Peer, Command], int]] = {
@@ -146,8 +158,10 @@ class PlaneEndpoint:
 
     # -- lifecycle ---------------------------------------------------------------------------------------------
 
-    def reset(self, state: AircraftState, setpoint: Setpoint) -> None:
-        """Start over at ``state`` flying ``setpoint``: initial mode, armed, default rates, no mission."""
+    def reset(self, state: AircraftState, setpoint: Setpoint, *, reboot: bool = False) -> None:
+        """Start over at ``state`` flying ``setpoint``: initial mode, armed, default rates, no GCS failsafe, and
+        no mission. A ``reboot`` keeps what ArduPilot keeps in storage across one: the parameters (always kept
+        here), the stored mission (an upload in progress is dropped) and the signing key and timestamp."""
         self.mode = self._initial_mode
         self.armed = True
         self.setpoint = setpoint
@@ -155,7 +169,10 @@ class PlaneEndpoint:
         self._geo_cache = None
         self._heartbeat = _Stream(1.0)
         self._streams = {name: _Stream(1.0 / hz) for name, hz in DEFAULT_RATES_HZ.items()}
-        self.mission.clear()
+        if reboot:
+            self.mission.cancel_upload()
+        else:
+            self.mission.clear()
         self._gcs_seen_s = None
         self.gcs_failsafe = False
 
@@ -451,6 +468,21 @@ class PlaneEndpoint:
         if cmd.p1 == 0:
             return mavlink.MAV_RESULT_FAILED  # a flying aeroplane is not disarmed
         return mavlink.MAV_RESULT_DENIED
+
+    def _cmd_reboot(self, cmd: Command) -> int:
+        """ArduPilot's order: FAILED while armed (always, here) unless forced, then UNSUPPORTED for a param1 other
+        than reboot (1) or reboot to the bootloader (3), else reboot and ACCEPTED (the ack goes out after the
+        restart, so nothing from before the reboot follows it)."""
+        if self._reboot is None:
+            return mavlink.MAV_RESULT_UNSUPPORTED
+        if self.armed and not plane.reboot_forced(cmd):
+            return mavlink.MAV_RESULT_FAILED
+        if cmd.p1 not in (plane.REBOOT_AUTOPILOT, plane.REBOOT_TO_BOOTLOADER):
+            return mavlink.MAV_RESULT_UNSUPPORTED
+        log.info("reboot (forced while armed): the aircraft restarts at its start")
+        self.reboots += 1
+        self._reboot()
+        return mavlink.MAV_RESULT_ACCEPTED
 
     # -- streams and requests ----------------------------------------------------------------------------------
 

@@ -347,6 +347,20 @@ class Link:
             )
         return result
 
+    def reboot(self, force: bool = False, timeout_s: float = 3.0) -> CommandResult:
+        """Ask the vehicle to reboot (MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, ``plane.reboot_command``); return its ack.
+
+        An armed ArduPilot refuses (FAILED) unless ``force`` (ArduPilot's magic value in param6): a forced reboot
+        of a flying aircraft is for simulators (``python -m sim`` restarts at its start). After an ACCEPTED
+        reboot the vehicle's clock (time_boot_ms) starts again at 0: this link's ``latest``, ``wait_state`` and
+        queued states still hold the time before, so fly on a fresh link. LinkError if no ack within
+        ``timeout_s`` wall seconds; a refusal is a result, not an error.
+        """
+        (result,) = self._transact([plane.reboot_command(self._require_vehicle(), force)], timeout_s)
+        if not result.acknowledged:
+            raise LinkError(f"the vehicle at {self.name} did not answer the reboot within {timeout_s:g} s")
+        return result
+
     def request_streams(
         self, rate_hz: float = 4.0, timeout_s: float = DEFAULT_SETPOINT_TIMEOUT_S
     ) -> list[CommandResult]:

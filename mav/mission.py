@@ -138,6 +138,10 @@ class MissionStore:
         self.items = []
         self._upload = None
 
+    def cancel_upload(self) -> None:
+        """Drop an upload in progress (the stored mission stays)."""
+        self._upload = None
+
     def handle(self, msg: MAVMessage, peer: object, reply: Callable[[MAVMessage], None]) -> bool:
         kind = msg.get_type()
         mission_type = getattr(msg, "mission_type", MISSION)

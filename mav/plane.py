@@ -10,6 +10,8 @@ planner's link (``mav.link``) and the ground-station bridge and replay (``mav.st
 - Setpoints: ``setpoint_commands`` are the three GUIDED commands (MAV_CMD_GUIDED_CHANGE_SPEED / _ALTITUDE /
   _HEADING as COMMAND_INT) that fly a ``core.state.Setpoint``; ``Command`` brings a received COMMAND_LONG or
   COMMAND_INT to one shape.
+- Reboot: ``reboot_command`` (MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, param1 1) and ``reboot_forced`` (ArduPilot's rule
+  for rebooting while armed: param6 must carry ``FORCE_REBOOT_MAGIC``).
 
 Units: SI and the runway frame inside (``core``); degE7, mm, cm/s, centidegrees and degrees true only here.
 """
@@ -337,6 +339,29 @@ def command_long(target: tuple[int, int], command: int, *params: float) -> MAVMe
     """A COMMAND_LONG of ``command`` with up to seven parameters (the rest 0) to ``target``."""
     p = [float(v) for v in params] + [0.0] * (7 - len(params))
     return mavlink.MAVLink_command_long_message(target[0], target[1], command, 0, *p)
+
+
+#: MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN param1: reboot the autopilot (REBOOT_SHUTDOWN_ACTION_REBOOT), or reboot and
+#: stay in the bootloader (REBOOT_SHUTDOWN_ACTION_REBOOT_TO_BOOTLOADER); ArduPilot answers UNSUPPORTED to any other.
+REBOOT_AUTOPILOT: Final = 1
+REBOOT_TO_BOOTLOADER: Final = 3
+#: ArduPilot refuses to reboot while armed (MAV_RESULT_FAILED) unless param6 (a COMMAND_INT's y) is this value
+#: (``magic_force_reboot_value`` in GCS_MAVLINK::handle_preflight_reboot, libraries/GCS_MAVLink/GCS_Common.cpp).
+FORCE_REBOOT_MAGIC: Final = 20190226
+
+
+def reboot_command(target: tuple[int, int], force: bool = False) -> MAVMessage:
+    """MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN rebooting the autopilot (p1 = REBOOT_AUTOPILOT); with ``force`` p6 carries
+    FORCE_REBOOT_MAGIC, without which an armed ArduPilot refuses. (20190226 is exact in the float32 field.)"""
+    return command_long(target, mavlink.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, float(REBOOT_AUTOPILOT), 0.0, 0.0, 0.0,
+                        0.0, float(FORCE_REBOOT_MAGIC) if force else 0.0)
+
+
+def reboot_forced(cmd: Command) -> bool:
+    """Whether a MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN carries ArduPilot's force value in p6. ArduPilot converts a
+    COMMAND_LONG's param6 to the int32 y of a COMMAND_INT (truncating) and compares it with FORCE_REBOOT_MAGIC."""
+    p6 = cmd.params[5]
+    return math.isfinite(p6) and int(p6) == FORCE_REBOOT_MAGIC
 
 
 def set_mode_command(target: tuple[int, int], mode: int) -> MAVMessage:

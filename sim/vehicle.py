@@ -4,6 +4,13 @@
 second) and the backend (``sim.backend.AircraftBackend``); everything MAVLink (the protocol, ArduPlane's modes
 and setpoints, parameters, missions, the sockets) is ``mav.endpoint.PlaneEndpoint``'s. Without sockets, for tests:
 ``reset()``, ``attach(MemoryPeer())``, ``feed(peer, data)`` and ``advance(ticks)``.
+
+A reboot (MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, forced: the aircraft is always armed; see ``mav.endpoint``) restarts
+the simulation as it began: the backend back at the initial state and setpoint (a seeded backend draws the same
+disturbances again), the initial mode, default stream rates, and the clock at 0, so that time_boot_ms restarts at
+0 as ArduPilot's does after a reboot. Unlike a real reboot the sockets stay open and connected clients stay
+connected (a client sees time_boot_ms jump back; the soak benchmark opens a fresh link per flight), and the
+parameters and the stored mission are kept, as ArduPilot keeps them in storage.
 """
 
 from __future__ import annotations
@@ -100,13 +107,15 @@ class Vehicle:
         table = ParamTable(default_params(SYSTEM_ID, self.speedup))
         for name, value in (params or {}).items():
             table.set(name, value)
-        self.endpoint = PlaneEndpoint(backend.command, table,
-                                      mode=initial_mode, sim_time=lambda: self.sim_time_s, signing=signing)
+        self.endpoint = PlaneEndpoint(backend.command, table, mode=initial_mode, sim_time=lambda: self.sim_time_s,
+                                      signing=signing, reboot=self._reboot)
         self.endpoint.reset(initial, setpoint or self.endpoint.initial_setpoint(initial))
         self._state = initial
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._is_reset = False
+        #: Resets so far (``reset()``, and every reboot): ``run()`` re-anchors its clock when this changes.
+        self.resets = 0
         self.error: BaseException | None = None
 
     # -- public state ----------------------------------------------------------------------------------------
@@ -172,14 +181,21 @@ class Vehicle:
 
     # -- lifecycle -------------------------------------------------------------------------------------------
 
-    def reset(self) -> AircraftState:
-        """Reset the backend to the initial state and setpoint, time 0, initial mode; returns the state."""
+    def reset(self, *, reboot: bool = False) -> AircraftState:
+        """Reset the backend to the initial state and setpoint, time 0, initial mode; returns the state. A
+        ``reboot`` keeps the stored mission (``PlaneEndpoint.reset``)."""
         self._ticks = 0
         setpoint = self._initial_setpoint or self.endpoint.initial_setpoint(self._initial)
         self._state = self._backend.reset(self._initial, setpoint)
-        self.endpoint.reset(self._state, setpoint)
+        self.endpoint.reset(self._state, setpoint, reboot=reboot)
         self._is_reset = True
+        self.resets += 1
         return self._state
+
+    def _reboot(self) -> None:
+        """An accepted reboot (called by the endpoint, in the thread that serves it): restart the simulation."""
+        self.reset(reboot=True)
+        log.info("rebooted: back at the start, simulation time 0")
 
     def open(self) -> list[str]:
         """Bind the listen URLs (OSError if one cannot be bound), reset the backend; return the bound URLs."""
@@ -241,10 +257,13 @@ class Vehicle:
         max_batch = max(1, int(0.02 / wall_period))  # ticks per loop pass before servicing the sockets
         max_lag = max(max_batch * 4, int(self.tick_hz * self.speedup))  # one wall second of ticks
         wall0, ticks0 = time.monotonic(), self._ticks
+        resets = self.resets
         warned = False
         try:
             while not self._stop.is_set():
                 now = time.monotonic()
+                if self.resets != resets:  # a reboot set the clock back to 0: count from here
+                    wall0, ticks0, resets = now, self._ticks, self.resets
                 behind = ticks0 + int((now - wall0) / wall_period) - self._ticks
                 if behind > max_lag:
                     if not warned:

@@ -21,7 +21,9 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from core import airfield
 from core.errors import ConfigError
 from core.state import Setpoint
-from mav.plane import FLIGHT_SW_VERSION, SET_MODE_ACK_COMMAND, PlaneMode, base_mode_for
+from mav.link import Link
+from mav.mission import MissionItem
+from mav.plane import FLIGHT_SW_VERSION, FORCE_REBOOT_MAGIC, SET_MODE_ACK_COMMAND, PlaneMode, base_mode_for
 from mav.transport import MemoryPeer
 from sim import vehicle as vehicle_module
 from sim.vehicle import Vehicle, initial_conditions
@@ -37,6 +39,7 @@ SPEED = mavlink.MAV_CMD_GUIDED_CHANGE_SPEED
 ALTITUDE = mavlink.MAV_CMD_GUIDED_CHANGE_ALTITUDE
 HEADING = mavlink.MAV_CMD_GUIDED_CHANGE_HEADING
 SET_MODE = mavlink.MAV_CMD_DO_SET_MODE
+REBOOT = mavlink.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN
 CUSTOM = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
 GUIDED_BIT = mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
 STABILIZE_BIT = mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED
@@ -196,6 +199,95 @@ def test_garbage_is_dropped_in_memory(vehicle_stub_backend: Callable[[], Any]) -
     vehicle.feed(peer, good)
     types = [m.get_type() for m in _parse(gcs, peer.take())]
     assert types == ["HOME_POSITION", "COMMAND_ACK"]
+
+
+def _reboot_ack(vehicle: Vehicle, peer: MemoryPeer, gcs: mavlink.MAVLink, p1: float, p6: float,
+                as_int: bool = False) -> tuple[int, list[Any]]:
+    """Send MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN (COMMAND_LONG, or COMMAND_INT with p6 as y); return the ack's result
+    and everything the vehicle sent in answer."""
+    if as_int:
+        msg = gcs.command_int_encode(1, 1, 0, REBOOT, 0, 0, p1, 0, 0, 0, 0, int(p6), 0.0)
+    else:
+        msg = gcs.command_long_encode(1, 1, REBOOT, 0, p1, 0, 0, 0, 0, p6, 0)
+    vehicle.feed(peer, msg.pack(gcs))
+    gcs.seq = (gcs.seq + 1) % 256
+    out = _parse(gcs, peer.take())
+    acks = [m for m in out if m.get_type() == "COMMAND_ACK"]
+    assert [a.command for a in acks] == [REBOOT]
+    return acks[0].result, out
+
+
+def test_reboot_is_refused_while_armed_unless_forced_in_memory(vehicle_stub_backend: Callable[[], Any]) -> None:
+    """ArduPilot's GCS_MAVLINK::handle_preflight_reboot: armed (our vehicle always is) -> FAILED unless param6 is
+    20190226, checked before param1; then param1 must be 1 (reboot) or 3 (to the bootloader), else UNSUPPORTED."""
+    backend = vehicle_stub_backend()
+    vehicle, peer, gcs = _memory_vehicle(backend)
+    vehicle.feed(peer, gcs.command_long_encode(1, 1, SET_MODE, 0, CUSTOM, PlaneMode.GUIDED, 0, 0, 0, 0, 0).pack(gcs))
+    gcs.seq += 1
+    vehicle.advance(500)
+    peer.take()
+    assert FORCE_REBOOT_MAGIC == 20190226
+    for p1, p6, as_int in ((1, 0.0, False), (1, 0.0, True), (3, 0.0, False), (2, 0.0, False), (0, 0.0, False),
+                           (1, NAN, False), (1, FORCE_REBOOT_MAGIC - 2, False), (1, FORCE_REBOOT_MAGIC + 2, True)):
+        result, _ = _reboot_ack(vehicle, peer, gcs, p1, p6, as_int)
+        assert result == FAILED, (p1, p6, as_int)
+    for p1 in (0, 2, 4, 42, NAN):  # forced, but not a reboot: shutdown (2) and the rest are not supported
+        result, _ = _reboot_ack(vehicle, peer, gcs, p1, FORCE_REBOOT_MAGIC)
+        assert result == UNSUPPORTED, p1
+    # Nothing of that touched the flight.
+    assert vehicle.sim_time_s == pytest.approx(10.0)
+    assert vehicle.mode == PlaneMode.GUIDED and vehicle.endpoint.reboots == 0 and vehicle.armed
+
+
+@pytest.mark.parametrize("as_int, p1", [(False, 1), (True, 1), (False, 3)])
+def test_forced_reboot_restarts_the_aircraft_in_memory(vehicle_stub_backend: Callable[[], Any], as_int: bool,
+                                                        p1: int) -> None:
+    backend = vehicle_stub_backend()
+    vehicle, peer, gcs = _memory_vehicle(backend, "W")
+    initial, setpoint = initial_conditions(airfield.start_state("W"))
+    # Fly away from the start in GUIDED, with a parameter changed, a mission stored and a fast stream.
+    vehicle.feed(peer, gcs.command_long_encode(1, 1, SET_MODE, 0, CUSTOM, PlaneMode.GUIDED, 0, 0, 0, 0, 0).pack(gcs))
+    gcs.seq += 1
+    vehicle.feed(peer, gcs.command_long_encode(1, 1, HEADING, 0, 1, 180.0, 2.0, 0, 0, 0, 0).pack(gcs))
+    gcs.seq += 1
+    vehicle.feed(peer, gcs.command_long_encode(1, 1, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                               mavlink.MAVLINK_MSG_ID_ATTITUDE, 20_000, 0, 0, 0, 0, 0).pack(gcs))
+    gcs.seq += 1
+    vehicle.feed(peer, gcs.param_set_encode(1, 1, b"FS_LONG_TIMEOUT", 9.0, mavlink.MAV_PARAM_TYPE_REAL32).pack(gcs))
+    gcs.seq += 1
+    item = MissionItem.of(mavlink.MAVLink_mission_item_int_message(
+        1, 1, 0, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, mavlink.MAV_CMD_NAV_WAYPOINT, 0, 1, 0, 0, 0, 0,
+        407745480, -799592370, 300.0, mavlink.MAV_MISSION_TYPE_MISSION))
+    vehicle.endpoint.mission.items = [item]
+    vehicle.advance(50 * 30)
+    assert vehicle.state.x_m != pytest.approx(initial.x_m, abs=100.0)
+    peer.take()
+
+    result, out = _reboot_ack(vehicle, peer, gcs, p1, FORCE_REBOOT_MAGIC, as_int)
+    assert result == ACCEPTED
+    assert [m.get_type() for m in out] == ["COMMAND_ACK"]  # the ack, and nothing from before the reboot after it
+    assert vehicle.endpoint.reboots == 1
+    # Back at the start as the vehicle began: time 0, initial mode, state and setpoint, default stream rates.
+    assert vehicle.sim_time_s == 0.0 and vehicle.mode == PlaneMode.FBWA and vehicle.armed
+    s = vehicle.state
+    assert (s.x_m, s.y_m, s.alt_m_msl, s.heading_rad, s.airspeed_m_s) == pytest.approx(
+        (initial.x_m, initial.y_m, initial.alt_m_msl, initial.heading_rad, initial.airspeed_m_s))
+    assert backend.commands == [setpoint] and vehicle.setpoint == setpoint
+    # Kept, as ArduPilot keeps them in storage: parameters and the stored mission.
+    assert vehicle.params["FS_LONG_TIMEOUT"] == 9.0
+    assert vehicle.mission == (item,)
+    # time_boot_ms restarts at 0, ATTITUDE at its default 4 Hz again, the heartbeat in the initial mode.
+    vehicle.advance(50)
+    after = _parse(gcs, peer.take())
+    times = [m.time_boot_ms for m in after if m.get_type() == "GLOBAL_POSITION_INT"]
+    assert times and times[0] <= 50 and times[-1] <= 1000
+    assert len([m for m in after if m.get_type() == "ATTITUDE"]) <= 5
+    heartbeats = [m for m in after if m.get_type() == "HEARTBEAT"]
+    assert heartbeats and all(hb.custom_mode == PlaneMode.FBWA for hb in heartbeats)
+    # The backend flies on from the start with the initial setpoint (the stub holds heading 090).
+    vehicle.advance(50 * 10)
+    assert float(airfield.course_to_bearing_deg(vehicle.state.heading_rad)) == pytest.approx(
+        setpoint.heading_deg, abs=0.5)
 
 
 def test_base_mode_bits() -> None:
@@ -653,6 +745,66 @@ def test_run_drops_the_backlog_when_the_host_cannot_keep_up(
     # Never in bursts: between two polls of the sockets at most one batch (20 ms of wall time's ticks).
     batch = int(0.02 * vehicle.tick_hz * speedup) * vehicle.dt_s
     assert max(b - a for (_, a), (_, b) in zip(polls, polls[1:], strict=False)) <= batch + 1e-9
+
+
+def test_run_restarts_its_clock_after_a_reboot(monkeypatch: pytest.MonkeyPatch,
+                                               vehicle_stub_backend: Callable[[], Any],
+                                               caplog: pytest.LogCaptureFixture) -> None:
+    """A reboot in the middle of run(): the clock starts again at 0 and keeps pace with the (fake) wall clock from
+    there, without taking the jump back for a host that cannot keep up."""
+    caplog.set_level(logging.WARNING, logger="sim.vehicle")
+    wall = _FakeWall()
+    monkeypatch.setattr(vehicle_module, "time", SimpleNamespace(monotonic=wall.monotonic))
+    initial, setpoint = initial_conditions(airfield.start_state("W"))
+    speedup = 20.0
+    vehicle = Vehicle(vehicle_stub_backend(), initial, setpoint, listen="tcp:127.0.0.1:0", speedup=speedup)
+    peer = MemoryPeer()
+    vehicle.attach(peer)
+    gcs = _gcs()
+    reboot = gcs.command_long_encode(1, 1, REBOOT, 0, 1, 0, 0, 0, 0, FORCE_REBOOT_MAGIC, 0).pack(gcs)
+    before: list[float] = []
+
+    def poll(timeout_s: float) -> None:
+        wall.t += max(timeout_s, 1e-6)
+        if not before and wall.elapsed >= 1.0:
+            before.append(vehicle.sim_time_s)
+            vehicle.feed(peer, reboot)
+        if wall.elapsed >= 2.0:
+            vehicle.request_stop()
+
+    monkeypatch.setattr(vehicle.endpoint, "poll", poll)
+    vehicle.run()
+    assert before[0] == pytest.approx(1.0 * speedup, abs=0.1) and vehicle.endpoint.reboots == 1
+    assert vehicle.sim_time_s == pytest.approx(1.0 * speedup, abs=2 * vehicle.dt_s)  # 1 wall s since the reboot
+    assert not [r for r in caplog.records if "keep up" in r.getMessage()]
+
+
+def test_reboot_over_loopback(vehicle_serve: Serve, vehicle_connect: Connect) -> None:
+    """Link.reboot: refused without force, accepted with it; on the wire time_boot_ms starts again from 0, the
+    heartbeat says FBWA again, and the vehicle serves on at its speed-up."""
+    vehicle = vehicle_serve(speedup=10.0)
+    watcher = vehicle_connect(vehicle.url)
+    with Link.open(vehicle.url, timeout_s=WAIT_S) as link:
+        link.wait_heartbeat(timeout_s=WAIT_S)
+        assert link.set_mode("GUIDED").ok
+        before = link.wait_state(min_sim_time_s=3.0, timeout_s=WAIT_S)
+        refused = link.reboot()
+        assert (refused.command, refused.result) == ("MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN", "FAILED")
+        assert vehicle.mode == PlaneMode.GUIDED
+        watcher.clear()
+        accepted = link.reboot(force=True)
+        assert accepted.ok, accepted
+    assert vehicle.endpoint.reboots == 1
+    after = watcher.recv_match("GLOBAL_POSITION_INT", lambda m: m.time_boot_ms < before.sim_time_s * 1000)
+    assert after is not None, "time_boot_ms did not start again after the reboot"
+    assert watcher.recv_match("HEARTBEAT", lambda m: m.custom_mode == PlaneMode.FBWA) is not None
+    assert watcher.recv_match("GLOBAL_POSITION_INT", lambda m: m.time_boot_ms >= 5000) is not None
+    # A fresh link after the reboot flies the restarted vehicle.
+    with Link.open(vehicle.url, timeout_s=WAIT_S) as link:
+        link.wait_heartbeat(timeout_s=WAIT_S)
+        assert link.set_mode("GUIDED").ok
+        first = link.wait_state(timeout_s=WAIT_S)
+        assert link.wait_state(min_sim_time_s=first.sim_time_s + 2.0, timeout_s=WAIT_S).mode == "GUIDED"
 
 
 def test_reconnect_and_two_clients(vehicle_serve: Serve, vehicle_connect: Connect) -> None:

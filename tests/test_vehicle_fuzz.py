@@ -56,6 +56,7 @@ COMMANDS = (
     mavlink.MAV_CMD_GET_HOME_POSITION,
     mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES,
     mavlink.MAV_CMD_COMPONENT_ARM_DISARM,
+    mavlink.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN,  # never with the force value: refused (FAILED), the flight goes on
 )
 PARAM_NAMES = tuple(p.name for p in default_params(1, 1.0))
 CLASSES = {cls.msgname: cls for cls in mavlink.mavlink_map.values()}
