@@ -48,23 +48,34 @@ class SimulatorProcess:
     def pid(self) -> int:
         return -1 if self.proc is None else self.proc.pid
 
+    @property
+    def stderr_tail(self) -> list[str]:
+        """The last 50 lines the simulator wrote on stderr (its warnings, e.g. that it cannot keep up)."""
+        return list(self._stderr)
+
     def start(self) -> str:
         """Start the process and wait for its ``listening URL`` line; returns the URL."""
         self.proc = subprocess.Popen(self.cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                      stdin=subprocess.DEVNULL, env={**os.environ, "PYTHONUNBUFFERED": "1"})
         lines: queue.Queue[str | None] = queue.Queue()
 
+        proc = self.proc
+
+        # Each pump closes its pipe at the end of the stream (the process exited), so that a stopped simulator
+        # leaves no descriptor open however long this object lives.
         def pump_stdout() -> None:
-            assert self.proc is not None and self.proc.stdout is not None
-            for line in self.proc.stdout:
-                lines.put(line)
+            assert proc.stdout is not None
+            with proc.stdout:
+                for line in proc.stdout:
+                    lines.put(line)
             lines.put(None)
 
         def pump_stderr() -> None:
-            assert self.proc is not None and self.proc.stderr is not None
-            for line in self.proc.stderr:
-                self._stderr.append(line.rstrip())
-                del self._stderr[:-50]
+            assert proc.stderr is not None
+            with proc.stderr:
+                for line in proc.stderr:
+                    self._stderr.append(line.rstrip())
+                    del self._stderr[:-50]
 
         threading.Thread(target=pump_stdout, daemon=True, name="sim-stdout").start()
         threading.Thread(target=pump_stderr, daemon=True, name="sim-stderr").start()
