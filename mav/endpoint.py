@@ -11,6 +11,11 @@
 - ArduPlane's GUIDED setpoint commands 43000-43002 and mode changes, each answered with a COMMAND_ACK:
   ACCEPTED, DENIED (out of range, not finite), FAILED (not in GUIDED; disarming in flight), UNSUPPORTED.
   Every mode change starts by holding the current heading, altitude and airspeed; GUIDED setpoints follow.
+- MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN as ArduPilot answers it (GCS_MAVLINK::handle_preflight_reboot): the vehicle is
+  always armed, so without ArduPilot's force value in param6 (``plane.FORCE_REBOOT_MAGIC``, 20190226) it is
+  FAILED; forced, param1 1 (reboot) or 3 (reboot to the bootloader, which a simulator does not have: a plain
+  reboot) is ACCEPTED and the owner's ``reboot`` callback restarts the aircraft (``sim.vehicle.Vehicle``: back at
+  its start, time 0); any other param1 is UNSUPPORTED. Without a ``reboot`` callback it is UNSUPPORTED.
 
 The owner (``sim.vehicle.Vehicle``) feeds it the aircraft's state every tick (``update``) and lets it emit what
 is due (``emit_due``); new setpoints reach the aircraft through the ``command`` callback. Bytes come in through
@@ -31,10 +36,11 @@ from core import airfield
 from core.angles import wrap_bearing
 from core.state import DEFAULT_CLIMB_RATE_M_S, AircraftState, Setpoint, Telemetry
 from mav import plane
-from mav.messages import MAVMessage, clamp_int, codec, command_ack, finite, result_name, source
+from mav.messages import MAVMessage, clamp_int, codec, command_ack, finite, result_name, source, statustext
 from mav.mission import MissionItem, MissionStore, for_system
 from mav.params import ParamTable
 from mav.plane import Command, PlaneMode
+from mav.signing import Signing
 from mav.transport import Listeners, MavUrl, Peer
 
 log = logging.getLogger(__name__)
@@ -43,6 +49,8 @@ SYSTEM_ID: Final = 1
 COMPONENT_ID: Final = 1
 #: Highest altitude a setpoint may ask for (m MSL); the lowest is the field elevation.
 MAX_ALTITUDE_M_MSL: Final = 5000.0
+#: Refused frames (signing) are reported at most this often (simulation s).
+SIGNING_REPORT_S: Final = 1.0
 #: The ArduPlane modes the simulated vehicle flies (others are DENIED).
 SIM_MODES: Final = frozenset({PlaneMode.MANUAL, PlaneMode.FBWA, PlaneMode.AUTO, PlaneMode.RTL, PlaneMode.LOITER,
                               PlaneMode.TAKEOFF, PlaneMode.GUIDED})
@@ -89,18 +97,35 @@ class PlaneEndpoint:
     """ArduPlane's side of the protocol for one simulated aircraft (see the module docstring).
 
     command: called with every new setpoint for the aircraft; params: the parameter table; mode: the mode it
-    starts in (one of SIM_MODES); sim_time: the caller's simulation clock (s).
+    starts in (one of SIM_MODES); sim_time: the caller's simulation clock (s); signing: MAVLink 2 signing
+    (``mav.signing``): everything sent is signed and only frames signed with the key are taken, bar the ids the
+    ``Signing`` allows unsigned; refusals are logged and reported as STATUSTEXT at most every
+    SIGNING_REPORT_S of simulation time; reboot: called for an accepted MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, before
+    its ACCEPTED ack is sent (the owner restarts the aircraft and calls ``reset(..., reboot=True)``; None: the
+    command is UNSUPPORTED).
     """
 
     def __init__(self, command: Callable[[Setpoint], None], params: ParamTable, *, mode: PlaneMode,
-                 sim_time: Callable[[], float]) -> None:
+                 sim_time: Callable[[], float], signing: Signing | None = None,
+                 reboot: Callable[[], None] | None = None) -> None:
         if mode not in SIM_MODES:
             raise ValueError(f"mode must be one of {sorted(m.name for m in SIM_MODES)}, got {mode!r}")
         self._command = command
         self.params = params
         self._initial_mode = mode
         self._sim_time = sim_time
+        self.signing = signing
+        self._reboot = reboot
+        #: Reboots accepted so far (MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN).
+        self.reboots = 0
         self._encoder = codec(SYSTEM_ID, COMPONENT_ID)
+        if signing is not None:
+            signing.arm(self._encoder)
+        #: Simulation time of the last HEARTBEAT from the ground station's system (SYSID_MYGCS); None: none yet.
+        self._gcs_seen_s: float | None = None
+        self.gcs_failsafe = False
+        self._refusals_reported = 0
+        self._refusals_report_due_s = -math.inf
         self._memory_peers: list[Peer] = []
         self._listeners: Listeners | None = None
         lat, lon, alt = airfield.runway_to_geodetic(0.0, 0.0, airfield.FIELD_ELEVATION_M)
@@ -121,6 +146,7 @@ class PlaneEndpoint:
             mavlink.MAV_CMD_DO_SET_MODE: lambda cmd: self._set_mode(cmd.p1, cmd.p2),
             mavlink.MAV_CMD_SET_MESSAGE_INTERVAL: self._cmd_set_message_interval,
             mavlink.MAV_CMD_COMPONENT_ARM_DISARM: self._cmd_arm_disarm,
+            mavlink.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN: self._cmd_reboot,
         }
         #: Commands whose answer is a message besides the ack: (peer, command) -> result.
         self._requests: dict[int, Callable[[Peer, Command], int]] = {
@@ -132,8 +158,10 @@ class PlaneEndpoint:
 
     # -- lifecycle ---------------------------------------------------------------------------------------------
 
-    def reset(self, state: AircraftState, setpoint: Setpoint) -> None:
-        """Start over at ``state`` flying ``setpoint``: initial mode, armed, default rates, no mission."""
+    def reset(self, state: AircraftState, setpoint: Setpoint, *, reboot: bool = False) -> None:
+        """Start over at ``state`` flying ``setpoint``: initial mode, armed, default rates, no GCS failsafe, and
+        no mission. A ``reboot`` keeps what ArduPilot keeps in storage across one: the parameters (always kept
+        here), the stored mission (an upload in progress is dropped) and the signing key and timestamp."""
         self.mode = self._initial_mode
         self.armed = True
         self.setpoint = setpoint
@@ -141,7 +169,12 @@ class PlaneEndpoint:
         self._geo_cache = None
         self._heartbeat = _Stream(1.0)
         self._streams = {name: _Stream(1.0 / hz) for name, hz in DEFAULT_RATES_HZ.items()}
-        self.mission.clear()
+        if reboot:
+            self.mission.cancel_upload()
+        else:
+            self.mission.clear()
+        self._gcs_seen_s = None
+        self.gcs_failsafe = False
 
     def listen(self, urls: Sequence[MavUrl]) -> list[str]:
         """Bind the listen URLs (OSError if one cannot be bound); return the bound URLs."""
@@ -188,12 +221,58 @@ class PlaneEndpoint:
 
     def emit_due(self, t: float) -> None:
         """Send the heartbeat and the streams due at simulation time ``t`` to every peer."""
+        self._check_gcs_failsafe(t)
         peers = self._all_peers()
+        if self.signing is not None and peers:
+            self._report_refusals(t, peers)
         if self._heartbeat.due(t) and peers:
             self._send(peers, self._heartbeat_msg())
         for name, stream in self._streams.items():
             if stream.due(t) and peers:
                 self._send(peers, self._telemetry_msg(name))
+
+    def _check_gcs_failsafe(self, t: float) -> None:
+        """ArduPlane's GCS heartbeat failsafe: with FS_GCS_ENABL 1 or 2 (3: in AUTO only), once a ground station
+        was heard, FS_LONG_TIMEOUT s of silence from SYSID_MYGCS starts the long failsafe: GUIDED and AUTO switch to
+        RTL when FS_LONG_ACTN is 1 (0 flies on), the manual modes, LOITER and TAKEOFF to RTL either way, RTL stays;
+        a heartbeat within the timeout clears it (the mode stays). Both are announced as STATUSTEXT."""
+        enabled = int(self.params["FS_GCS_ENABL"])
+        if self._gcs_seen_s is None or enabled == 0:
+            return
+        silent = t - self._gcs_seen_s > self.params["FS_LONG_TIMEOUT"]
+        if self.gcs_failsafe:
+            if not silent:
+                self.gcs_failsafe = False
+                self._announce("GCS Failsafe Cleared")
+            return
+        if not silent or (enabled == 3 and self.mode != PlaneMode.AUTO):
+            return
+        self.gcs_failsafe = True
+        if self.mode in (PlaneMode.GUIDED, PlaneMode.AUTO):
+            switch = int(self.params["FS_LONG_ACTN"]) == 1
+        else:
+            switch = self.mode != PlaneMode.RTL
+        if switch:
+            self._enter_mode(PlaneMode.RTL)
+            self._send(self._all_peers(), self._heartbeat_msg())  # the new mode at once, as ArduPlane does
+        self._announce(f"GCS Failsafe On: switched to {self.mode.name}")
+
+    def _announce(self, text: str) -> None:
+        log.warning("%s", text)
+        self._send(self._all_peers(), statustext(text, mavlink.MAV_SEVERITY_WARNING))
+
+    def _report_refusals(self, t: float, peers: list[Peer]) -> None:
+        assert self.signing is not None
+        total = self.signing.refused_total
+        if total == self._refusals_reported or t < self._refusals_report_due_s:
+            return
+        new = total - self._refusals_reported
+        self._refusals_reported = total
+        self._refusals_report_due_s = t + SIGNING_REPORT_S
+        last = self.signing.last_refused
+        what = "" if last is None else f": last {last[0]}, {last[1]}"
+        log.warning("signing: refused %d frame(s) (%d in all%s)", new, total, what)
+        self._send(peers, statustext(f"Signing: refused {total}{what}"[:50], mavlink.MAV_SEVERITY_WARNING))
 
     def _limits(self) -> tuple[float, float]:
         return self.params["AIRSPEED_MIN"], self.params["AIRSPEED_MAX"]
@@ -206,6 +285,8 @@ class PlaneEndpoint:
 
     def feed(self, peer: Peer, data: bytes) -> None:
         """Parse ``data`` received from ``peer`` and handle every complete, valid message; drop the rest."""
+        if self.signing is not None and not Signing.armed(peer.parser):
+            self.signing.arm(peer.parser)  # a new peer, or one whose parser was reset
         try:
             messages = peer.parser.parse_buffer(data) or []
         except Exception as exc:  # a parser bug must not kill the vehicle: start that peer's stream afresh
@@ -221,6 +302,9 @@ class PlaneEndpoint:
     def handle(self, peer: Peer, msg: MAVMessage) -> None:
         """Answer one message from ``peer``; messages for other systems are ignored, as ArduPilot does."""
         kind = msg.get_type()
+        if kind == "HEARTBEAT" and source(msg)[0] == int(self.params["SYSID_MYGCS"]):
+            self._gcs_seen_s = self._sim_time()
+            return
         if kind == "SET_MODE":
             request = plane.requested_mode(msg, SYSTEM_ID)
             if request is not None:
@@ -253,6 +337,8 @@ class PlaneEndpoint:
         return peers
 
     def _send(self, peers: Sequence[Peer], msg: MAVMessage) -> None:
+        if self.signing is not None:
+            self.signing.refresh(self._encoder)
         try:
             data = msg.pack(self._encoder)
         except Exception as exc:  # an unencodable field value is a bug, but the vehicle keeps serving
@@ -361,7 +447,11 @@ class PlaneEndpoint:
         number = plane.custom_mode_of(base_mode, custom_mode)
         if number is None or number not in {int(m) for m in SIM_MODES}:
             return mavlink.MAV_RESULT_DENIED
-        mode = PlaneMode(number)
+        self._enter_mode(PlaneMode(number))
+        return mavlink.MAV_RESULT_ACCEPTED
+
+    def _enter_mode(self, mode: PlaneMode) -> None:
+        """Switch to ``mode`` (if it is not the current one), holding the current heading, altitude and speed."""
         if mode != self.mode:
             assert self._state is not None
             hold = hold_setpoint(self._state, self.setpoint, self._limits())
@@ -369,7 +459,6 @@ class PlaneEndpoint:
             self.setpoint = hold
             log.info("mode %s -> %s", self.mode.name, mode.name)
             self.mode = mode
-        return mavlink.MAV_RESULT_ACCEPTED
 
     def _cmd_arm_disarm(self, cmd: Command) -> int:
         if not finite(cmd.p1):
@@ -379,6 +468,21 @@ class PlaneEndpoint:
         if cmd.p1 == 0:
             return mavlink.MAV_RESULT_FAILED  # a flying aeroplane is not disarmed
         return mavlink.MAV_RESULT_DENIED
+
+    def _cmd_reboot(self, cmd: Command) -> int:
+        """ArduPilot's order: FAILED while armed (always, here) unless forced, then UNSUPPORTED for a param1 other
+        than reboot (1) or reboot to the bootloader (3), else reboot and ACCEPTED (the ack goes out after the
+        restart, so nothing from before the reboot follows it)."""
+        if self._reboot is None:
+            return mavlink.MAV_RESULT_UNSUPPORTED
+        if self.armed and not plane.reboot_forced(cmd):
+            return mavlink.MAV_RESULT_FAILED
+        if cmd.p1 not in (plane.REBOOT_AUTOPILOT, plane.REBOOT_TO_BOOTLOADER):
+            return mavlink.MAV_RESULT_UNSUPPORTED
+        log.info("reboot (forced while armed): the aircraft restarts at its start")
+        self.reboots += 1
+        self._reboot()
+        return mavlink.MAV_RESULT_ACCEPTED
 
     # -- streams and requests ----------------------------------------------------------------------------------
 

@@ -2,6 +2,7 @@
 
     python -m sim --model {kinematic,jsbsim} --listen URL [--start NAME] [--speedup K] [--seed N]
                   [--wind calm|random|SPEED_KT@DIR_DEG[Ggust]]
+                  [--signing-key FILE | --signing-passphrase TEXT [--allow-unsigned-readonly]]
 
 ``--wind`` (default calm; ``core.wind.WindSpec``) is drawn once from ``--seed`` (``WindSpec.draw``): a mean wind
 and its gusts. The kinematic model flies it with its Gauss-Markov gusts and the autopilot tracking error
@@ -9,6 +10,11 @@ and its gusts. The kinematic model flies it with its Gauss-Markov gusts and the 
 turbulence. ``--seed`` seeds the wind draw and all of these disturbances (without it the wind draw is that of
 seed 0 and the disturbances differ from run to run). The backends are made by ``sim.inprocess.make_backend``,
 the same as in-process evaluation flies.
+
+``--signing-key`` / ``--signing-passphrase`` turn on MAVLink 2 signing (``mav.signing``): the vehicle signs
+everything and refuses commands, mode changes and every other input not signed with the key (or replayed),
+counting and reporting them as STATUSTEXT; ``--allow-unsigned-readonly`` still answers unsigned read-only
+requests (heartbeats, stream rates, parameter and mission reads).
 
 Prints the wind drawn on stderr (one line, ``wind ...``) and then ``listening URL`` on stdout (one line per
 listen URL, flushed) once it is serving, so a parent that asked for port 0 can read the port. Exit status: 0
@@ -65,6 +71,20 @@ def _seed(text: str) -> int:
     return value
 
 
+def _params(items: Sequence[str]) -> dict[str, float]:
+    out: dict[str, float] = {}
+    for item in items:
+        name, sep, text = item.partition("=")
+        try:
+            value = float(text)
+        except ValueError:
+            value = math.nan
+        if not sep or not name.strip() or not math.isfinite(value):
+            raise ConfigError(f"--param takes NAME=VALUE with a finite number, got {item!r}")
+        out[name.strip().upper()] = value
+    return out
+
+
 def _parser() -> _Parser:
     p = _Parser(prog="python -m sim", description="Serve a simulated aircraft over MAVLink as an ArduPlane.")
     p.add_argument("--model", required=True, choices=MODELS, help="aircraft model")
@@ -84,6 +104,15 @@ def _parser() -> _Parser:
                    help="seed of the wind draw, the gusts / turbulence and the tracking error")
     p.add_argument("--wind", default="calm", metavar="SPEC",
                    help="calm, random or SPEED_KT@DIR_DEG[Ggust] (e.g. 12@250G18; default calm)")
+    key = p.add_mutually_exclusive_group()
+    key.add_argument("--signing-key", metavar="FILE",
+                     help="sign MAVLink 2 with the key in FILE (32 bytes, or 64 hex digits) and refuse unsigned input")
+    key.add_argument("--signing-passphrase", metavar="TEXT",
+                     help="the same with the key made from TEXT as MAVProxy's `signing setup TEXT` makes it")
+    p.add_argument("--allow-unsigned-readonly", action="store_true",
+                   help="with signing: still answer unsigned heartbeats, stream-rate, parameter and mission reads")
+    p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                   help="set a vehicle parameter at start (repeatable), e.g. FS_GCS_ENABL=1 FS_LONG_ACTN=1")
     p.add_argument("-v", "--verbose", action="store_true", help="log what the vehicle does (stderr)")
     return p
 
@@ -92,6 +121,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         args = _parser().parse_args(argv)
         wind = WindSpec.parse(args.wind).draw(args.seed)
+        from mav.signing import READ_ONLY_MESSAGES, signing_from
+
+        if args.allow_unsigned_readonly and args.signing_key is None and args.signing_passphrase is None:
+            raise ConfigError("--allow-unsigned-readonly needs --signing-key or --signing-passphrase")
+        signing = signing_from(args.signing_key, args.signing_passphrase,
+                               allow_unsigned=READ_ONLY_MESSAGES if args.allow_unsigned_readonly else ())
+        params = _params(args.param)
     except (_UsageError, ValueError) as exc:  # ConfigError is a ValueError
         print(f"python -m sim: {exc}.", file=sys.stderr)
         return 2
@@ -106,7 +142,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         initial, setpoint = initial_conditions(airfield.start_state(args.start))
         backend = make_backend(args.model, wind, args.seed)
-        vehicle = Vehicle(backend, initial, setpoint, listen=args.listen or [DEFAULT_LISTEN], speedup=args.speedup)
+        vehicle = Vehicle(backend, initial, setpoint, listen=args.listen or [DEFAULT_LISTEN], speedup=args.speedup,
+                          signing=signing, params=params)
     except (ConfigError, ValueError) as exc:
         print(f"python -m sim: {exc}.", file=sys.stderr)
         return 2
