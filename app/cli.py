@@ -131,6 +131,8 @@ def build_parser() -> argparse.ArgumentParser:
     where.add_argument("--ray", nargs="?", const="local", metavar="ADDRESS",
                     help="run the episodes as Ray tasks: on ADDRESS, or a local cluster (pip install -e '.[ray]')")
     ev.add_argument("--report", metavar="DIR", help="write the Markdown report (tables, CIs, plots) to DIR")
+    ev.add_argument("--rebuild", metavar="DIR",
+                    help="rebuild DIR's report from its results.json, flying nothing (other options ignored)")
     ev.add_argument("--json", action="store_true", help="print one JSON object as the last line")
 
     bench = sub.add_parser("bench", help="search and STL speed on this machine")
@@ -204,8 +206,10 @@ def cmd_fly(args: argparse.Namespace) -> int:
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
     from app.evaluate import EvaluateOptions
-    from app.evaluate_cmd import run_evaluate
+    from app.evaluate_cmd import rebuild_report, run_evaluate
 
+    if args.rebuild:
+        return rebuild_report(args.rebuild)
     return run_evaluate(EvaluateOptions(
         episodes=args.episodes, cells=args.cells, policies=args.policy, value=args.value, rules=args.rules,
         stl=args.stl, simulations=args.simulations, max_steps=args.max_steps, temperature=args.temperature,

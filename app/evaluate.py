@@ -105,7 +105,8 @@ def wilson_interval(successes: int, n: int) -> tuple[float, float]:
     denom = 1 + Z95**2 / n
     centre = (p + Z95**2 / (2 * n)) / denom
     half = Z95 * math.sqrt(p * (1 - p) / n + Z95**2 / (4 * n * n)) / denom
-    return (max(0.0, centre - half), min(1.0, centre + half))
+    # The interval holds p; at p = 0 or 1 rounding could leave it a hair inside.
+    return (max(0.0, min(centre - half, p)), min(1.0, max(centre + half, p)))
 
 
 def mean_interval(values: Sequence[float]) -> tuple[float, float, float]:

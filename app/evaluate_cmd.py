@@ -10,7 +10,7 @@ from pathlib import Path
 
 from app.evaluate import EvaluateOptions, evaluate, summarise
 from app.output import EXIT_OK, print_json
-from app.report import write_report
+from app.report import read_results, write_report
 from app.setup import ensure_writable
 
 
@@ -42,4 +42,12 @@ def run_evaluate(options: EvaluateOptions) -> int:
     if options.json:
         print_json({"cells": [dataclasses.asdict(r) for r in rows if r.scenario != "total"],
                     "totals": [dataclasses.asdict(r) for r in rows if r.scenario == "total"], "wall_s": wall_s})
+    return EXIT_OK
+
+
+def rebuild_report(directory: str) -> int:
+    """``evaluate --rebuild DIR``: the report of DIR again, from its results.json (nothing is flown)."""
+    options, outcomes, wall_s, command = read_results(directory)
+    path = write_report(directory, options, outcomes, wall_s, command)
+    print(f"report rebuilt from {len(outcomes)} episodes: {path}", file=sys.stderr)
     return EXIT_OK

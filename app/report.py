@@ -4,12 +4,14 @@
 planner beside the paper's numbers, success / STL score per cell, the flight-quality measures (``planner.quality``)
 and the plots: ``DIR/totals.png`` (success and STL score per planner with their 95% Wilson intervals, the paper's
 numbers as marks) and ``DIR/paths_<policy>.png`` (a few flown paths per cell, with and without the STL term, over
-the rule regions). ``DIR/results.json`` keeps every episode's outcome, so the tables can be rebuilt.
+the rule regions). ``DIR/results.json`` keeps every episode's outcome and the command, written before the plots,
+so that ``evaluate --rebuild DIR`` (``read_results``) rebuilds the report without flying again.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import os
 import shlex
@@ -20,10 +22,19 @@ from typing import Any, Final
 
 import numpy as np
 
-from app.evaluate import EpisodeOutcome, EvaluateOptions, cell_result, mean_interval, planner_name, summarise
+from app.evaluate import (
+    EpisodeJob,
+    EpisodeOutcome,
+    EvaluateOptions,
+    cell_result,
+    mean_interval,
+    planner_name,
+    summarise,
+)
 from app.output import json_line
 from core import airfield
-from core.errors import ConfigError
+from core.errors import ConfigError, DataError
+from core.jsonfloat import from_json
 
 #: The paper's Table I totals (success rate, STL score).
 PAPER_TOTALS: Final = {
@@ -32,6 +43,8 @@ PAPER_TOTALS: Final = {
 }
 #: Every constant of the method (c2, scales, region bounds, the value) was tuned on seeds from this one up.
 TUNING_SEEDS_FROM: Final = 1000
+#: The episodes' outcomes in a report's directory (``read_results`` rebuilds the report from them).
+RESULTS_FILE: Final = "results.json"
 #: Paths drawn per cell and planner in the path plots.
 PATHS_PER_CELL: Final = 3
 #: A satisfied landing "flies a pattern" when it flew no 360 and a straight aligned final of at least this (m).
@@ -90,7 +103,7 @@ def _totals_plot(outcomes: Sequence[EpisodeOutcome], path: Path) -> None:
             ("success", [t.success_rate for t in totals], [t.success_ci95 for t in totals], "#2e86c1"),
             ("STL score", [t.stl_score for t in totals], [t.stl_score_ci95 for t in totals], "#c0392b"))):
         off = (k - 0.5) * 0.36
-        err = np.array([[v - c[0], c[1] - v] for v, c in zip(value, ci, strict=True)]).T
+        err = np.clip(np.array([[v - c[0], c[1] - v] for v, c in zip(value, ci, strict=True)]).T, 0.0, None)
         ax.bar(x + off, value, 0.34, yerr=err, capsize=3, color=colour, alpha=0.85, label=label)
         paper = [PAPER_TOTALS.get(p, (math.nan, math.nan))[k] for p in planners]
         ax.scatter(x + off, paper, marker="_", s=420, color="black", zorder=5,
@@ -141,9 +154,56 @@ def _paths_plot(outcomes: Sequence[EpisodeOutcome], policy: str, rules: str | No
     fig.savefig(path, dpi=90)
 
 
+def command_of(options: EvaluateOptions) -> str:
+    """The ``evaluate`` command line that asks for ``options`` (the options that differ from the defaults)."""
+    defaults = EvaluateOptions()
+    flags = {"policies": "--policy", "max_steps": "--max-steps"}
+    words = ["python", "-m", "app", "evaluate"]
+    for f in dataclasses.fields(EvaluateOptions):
+        value = getattr(options, f.name)
+        if value == getattr(defaults, f.name):
+            continue
+        flag = flags.get(f.name, "--" + f.name.replace("_", "-"))
+        if isinstance(value, bool):
+            words += [flag] if value else []
+        else:
+            words += [flag, f"{value:g}" if isinstance(value, float) else str(value)]
+    return shlex.join(words)
+
+
+def read_results(directory: str | os.PathLike[str]) -> tuple[EvaluateOptions, list[EpisodeOutcome], float, str]:
+    """The options, outcomes, wall time and command kept in ``directory``/results.json by ``write_report``
+    (DataError when the file is missing or is not such a file)."""
+    path = Path(directory) / RESULTS_FILE
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+        options = EvaluateOptions(**data["options"])
+        outcomes = [EpisodeOutcome(
+            job=EpisodeJob(**o["job"]), result=str(o["result"]), robustness=_number(o["robustness"]),
+            robustness_by_rule={str(k): _number(v) for k, v in o["robustness_by_rule"].items()},
+            satisfied=bool(o["satisfied"]), steps=int(o["steps"]), wind=str(o["wind"]), quality=dict(o["quality"]),
+            path=list(o["path"])) for o in data["outcomes"]]
+        wall_s = float(data["wall_s"])
+    except OSError as exc:
+        raise DataError(f"{path}: cannot read the results ({exc.strerror or exc})") from None
+    except (ValueError, KeyError, TypeError, AttributeError) as exc:
+        raise DataError(f"{path}: not the results of an evaluate run ({type(exc).__name__}: {exc})") from None
+    if not outcomes:
+        raise DataError(f"{path}: holds no episode")
+    return options, outcomes, wall_s, str(data.get("command") or command_of(options))
+
+
+def _number(value: object) -> float:
+    v = from_json(value)
+    return math.nan if v is None else v
+
+
 def write_report(directory: str | os.PathLike[str], options: EvaluateOptions, outcomes: Sequence[EpisodeOutcome],
-                 wall_s: float) -> Path:
-    """Write the report (see the module docstring) to ``directory``; returns the report's path."""
+                 wall_s: float, command: str | None = None) -> Path:
+    """Write the report (see the module docstring) to ``directory``; returns the report's path. ``command``: the
+    command line that flew the episodes (default: this process's)."""
+    if command is None:
+        command = shlex.join(["python", "-m", "app", *sys.argv[1:]]) if sys.argv[1:] else command_of(options)
     root = Path(directory)
     try:
         root.mkdir(parents=True, exist_ok=True)
@@ -167,7 +227,7 @@ def write_report(directory: str | os.PathLike[str], options: EvaluateOptions, ou
         f"- Domain: in-process {options.sim} aircraft with its autopilot flying each primitive's GUIDED setpoint, "
         f"wind `{options.wind}` drawn from each episode's seed; the planner predicts with its calm kinematic model.",
         f"- {len(outcomes)} episodes in {wall_s / 60:.1f} min of wall time on {os.cpu_count()} cores.",
-        f"- Command: `{shlex.join(['python', '-m', 'app', *sys.argv[1:]]) if sys.argv[1:] else 'evaluate'}`",
+        f"- Command: `{command}`",
         "",
         "## Totals", "",
         "| planner | episodes | success | 95% CI | STL score | 95% CI | paper (success / STL) |",
@@ -200,8 +260,8 @@ def write_report(directory: str | os.PathLike[str], options: EvaluateOptions, ou
                      f"{q['time_to_goal_s']} | {q['path_km']} | {q['pattern_share']} |")
     lines += ["", "## Flown paths", ""]
     # The outcomes first: a failed plot must not lose the episodes.
-    (root / "results.json").write_text(json_line({
-        "options": dataclasses.asdict(options), "wall_s": wall_s,
+    (root / RESULTS_FILE).write_text(json_line({
+        "options": dataclasses.asdict(options), "wall_s": wall_s, "command": command,
         "outcomes": [dataclasses.asdict(o) for o in outcomes]}) + "\n", encoding="utf-8")
     _totals_plot(outcomes, root / "totals.png")
     for policy in dict.fromkeys(o.job.policy for o in outcomes):

@@ -3,11 +3,16 @@ episode named (the project's own errors as they are, anything else as a WorkerEr
 
 from __future__ import annotations
 
+import math
+from pathlib import Path
+
 import pytest
 
-from app.evaluate import EpisodeJob, run_jobs
+from app.cli import main
+from app.evaluate import EpisodeJob, EpisodeOutcome, EvaluateOptions, run_jobs, wilson_interval
 from app.output import EXIT_SIMULATION, exit_code_for
-from core.errors import ConfigError, WorkerError
+from app.report import command_of, read_results, write_report
+from core.errors import ConfigError, DataError, WorkerError
 
 
 def _job(scenario: str, seed: int, **kw: object) -> EpisodeJob:
@@ -35,3 +40,40 @@ def test_any_other_error_in_a_worker_names_the_episode_and_exits_4() -> None:
     with pytest.raises(WorkerError, match=r"episode 2 of 6 \(EpisodeJob\(scenario='R08->N'.*seed=-1") as info:
         run_jobs(jobs, workers=2)
     assert exit_code_for(info.value) == EXIT_SIMULATION
+
+
+def test_the_wilson_interval_holds_the_rate_even_at_zero_and_one() -> None:
+    for n in range(1, 400):
+        for k in (0, n // 3, n):
+            lo, hi = wilson_interval(k, n)
+            assert 0.0 <= lo <= k / n <= hi <= 1.0, (k, n, lo, hi)
+
+
+def _outcome(scenario: str, stl: bool, seed: int, result: str, rho: float) -> EpisodeOutcome:
+    job = EpisodeJob(scenario, "bc", stl, seed, simulations=16, max_steps=3)
+    quality = {"full_turns": 0, "turn_reversals": 1, "straight_final_m": 0.0, "time_to_goal_s": None,
+               "path_length_m": 5000.0}
+    return EpisodeOutcome(job, result, rho, {"landing": rho}, rho > 0, 3, "calm", quality,
+                          [[0.0, 0.0], [100.0, 50.0]])
+
+
+def test_a_report_is_rebuilt_from_its_results_alone(tmp_path: Path) -> None:
+    options = EvaluateOptions(episodes=2, cells="W->R26", policies="bc", simulations=16, max_steps=3,
+                              report=str(tmp_path))
+    outcomes = [_outcome("W->R26", stl, seed, result, rho)
+                for stl in (False, True) for seed, result, rho in ((0, "goal", 12.5), (1, "timeout", -math.inf))]
+    write_report(tmp_path, options, outcomes, 61.0, command="python -m app evaluate --episodes 2")
+    first = (tmp_path / "report.md").read_text()
+    (tmp_path / "report.md").unlink()
+    (tmp_path / "totals.png").unlink()
+    options2, outcomes2, wall_s, command = read_results(tmp_path)
+    assert (options2, wall_s, command) == (options, 61.0, "python -m app evaluate --episodes 2")
+    assert [o.robustness for o in outcomes2] == [12.5, -math.inf, 12.5, -math.inf]
+    assert outcomes2 == outcomes
+    assert main(["evaluate", "--rebuild", str(tmp_path)]) == 0
+    assert (tmp_path / "report.md").read_text() == first and (tmp_path / "totals.png").exists()
+    (tmp_path / "results.json").write_text('{"options": {"episodes": 1}, "outcomes": "x"}')
+    with pytest.raises(DataError, match="not the results of an evaluate run"):
+        read_results(tmp_path)
+    assert command_of(options) == ("python -m app evaluate --episodes 2 --cells 'W->R26' --policy bc "
+                                   f"--simulations 16 --max-steps 3 --report {tmp_path}")
