@@ -73,6 +73,10 @@ LATE_BOUNDARY_S = 0.5
 DEADLINE_MARGIN_S = 0.5
 
 
+class PlannerFailed(Exception):
+    """The planner raised (its search or its setpoint); the message names the error."""
+
+
 @dataclass
 class FlightOutcome(Episode):
     """How a closed-loop flight ended: an episode (``trace`` (T, 6) is the flown 1 Hz history from telemetry)
@@ -155,7 +159,11 @@ class FlightLoop:
     def _send(self, decision: Decision) -> tuple[float, tuple[CommandResult, ...]]:
         assert self.latest is not None
         now = self.latest
-        return now.sim_time_s, self._command(self.planner.setpoint(decision, now.state), {"primitive": decision.action})
+        try:
+            sp = self.planner.setpoint(decision, now.state)
+        except Exception as exc:
+            raise PlannerFailed(f"the planner failed: {type(exc).__name__}: {exc}") from exc
+        return now.sim_time_s, self._command(sp, {"primitive": decision.action})
 
     def _command(self, sp: Setpoint, label: dict[str, object]) -> tuple[CommandResult, ...]:
         """Send ``sp`` and record its three commands (their parameters plus ``label``)."""
@@ -181,7 +189,10 @@ class FlightLoop:
             latest = self.link.latest()
             return latest is not None and latest.sim_time_s >= boundary - DEADLINE_MARGIN_S
 
-        decision = self.planner.decide(flown, in_flight, stop=lambda: self.stopped or cut())
+        try:
+            decision = self.planner.decide(flown, in_flight, stop=lambda: self.stopped or cut())
+        except Exception as exc:
+            raise PlannerFailed(f"the planner failed: {type(exc).__name__}: {exc}") from exc
         wanted = self.planner.config.simulations
         if not self.stopped and boundary is not None and cut() and (
                 wanted is None or decision.result.simulations < wanted):
@@ -191,16 +202,21 @@ class FlightLoop:
         return decision
 
     def _hold(self, reason: str) -> None:
-        """Leave the aircraft flying its current heading, altitude and airspeed, and say why."""
+        """Leave the aircraft flying its current heading, altitude and airspeed, and say why. Nothing here may
+        raise: a failure to send or to record is logged (a vehicle that refuses a part of the hold, e.g. a speed
+        outside its limits, keeps its own hold for that part)."""
         state = self.latest.state if self.latest is not None else None
-        if state is not None:
-            hold = Setpoint(airspeed_m_s=state.airspeed_m_s, alt_m_msl=state.alt_m_msl,
-                            climb_rate_m_s=DEFAULT_CLIMB_RATE_M_S, heading_deg=state.heading_deg)
-            try:
+        try:
+            if state is not None:
+                hold = Setpoint(airspeed_m_s=state.airspeed_m_s, alt_m_msl=state.alt_m_msl,
+                                climb_rate_m_s=DEFAULT_CLIMB_RATE_M_S, heading_deg=state.heading_deg)
                 self._command(hold, {"hold": True})
-            except LinkError as exc:
-                log.warning("could not send the hold setpoint: %s", exc)
-        self._event(EVENT_ERROR, reason)
+        except Exception as exc:  # a state the setpoint cannot take, a lost link, a failing sink
+            log.warning("could not send the hold setpoint: %s", exc)
+        try:
+            self._event(EVENT_ERROR, reason)
+        except Exception as exc:
+            log.warning("could not record the planner's failure: %s", exc)
 
     # -- the flight -----------------------------------------------------------------------------------------
     def _fly(self) -> None:
@@ -259,12 +275,11 @@ class FlightLoop:
                 self._event(EVENT_MODE_CHANGE, self._stop_reason)
         except LinkError as exc:
             stopped = (RESULT_LINK_LOST, str(exc))
-        except Exception as exc:  # a planner bug: hold the aircraft, keep the log, end with its own result
-            log.exception("the planner failed")
-            message = f"the planner failed: {type(exc).__name__}: {exc}"
-            self.say(f"  {message}; the aircraft holds its heading, altitude and speed")
-            self._hold(message)
-            stopped = (RESULT_PLANNER_ERROR, message)
+        except PlannerFailed as exc:  # a planner bug: hold the aircraft, keep the log, end with its own result
+            log.error("%s", exc, exc_info=exc.__cause__)
+            self.say(f"  {exc}; the aircraft holds its heading, altitude and speed")
+            self._hold(str(exc))
+            stopped = (RESULT_PLANNER_ERROR, str(exc))
         if self.history is not None:
             ep = episode_of(scenario, self.history, self.steps, self.planner.rules, stopped=stopped)
             outcome = FlightOutcome(ep.scenario, ep.result, ep.steps, ep.trace, ep.event, ep.robustness, [],

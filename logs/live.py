@@ -19,6 +19,12 @@ log = logging.getLogger(__name__)
 
 DEFAULT_HOST: Final = "127.0.0.1"
 DEFAULT_PORT: Final = 8765
+#: Topics written once at the start of a flight (the runway transform, the rule regions): their last message is
+#: sent again to every client that subscribes later, as the MCAP file has it from the start.
+LATCHED: Final = frozenset({"/tf", "/scene/regions"})
+#: Messages queued per client before the oldest are dropped (the SDK disconnects a client whose control queue of
+#: this size fills): about 10 s of a flight at speed-up 10.
+BACKLOG: Final = 10_000
 
 
 def parse_address(text: str) -> tuple[str, int]:
@@ -38,12 +44,19 @@ def parse_address(text: str) -> tuple[str, int]:
 class LiveView:
     """A Foxglove WebSocket server that mirrors a recorder (see the module docstring)."""
 
-    def __init__(self, server: Any, context: Any, host: str) -> None:
+    def __init__(self, context: Any, host: str) -> None:
         self.host = host
-        self._server = server
+        self._server: Any = None
         self._context = context
         self._channels: dict[str, Any] = {}
+        self._latched: dict[str, tuple[bytes, int]] = {}
         self._failed = False
+
+    def _subscribed(self, topic: str) -> None:
+        """A client subscribed to ``topic``: a latched topic's last message goes out again at once."""
+        kept = self._latched.get(topic)
+        if kept is not None:
+            self.publish(topic, *kept)
 
     @classmethod
     def start(cls, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, name: str = "follow-the-rules") -> LiveView:
@@ -52,12 +65,20 @@ class LiveView:
             import foxglove
         except ImportError as exc:
             raise ConfigError(f"the live Foxglove view needs the foxglove-sdk package ({exc})") from None
-        context = foxglove.Context()
+        from foxglove.websocket import ServerListener
+
+        view = cls(foxglove.Context(), host)
+
+        class _Listener(ServerListener):
+            def on_subscribe(self, client: Any, channel: Any) -> None:
+                view._subscribed(str(channel.topic))
+
         try:
-            server = foxglove.start_server(name=name, host=host, port=port, context=context)
+            view._server = foxglove.start_server(name=name, host=host, port=port, context=view._context,
+                                                 server_listener=_Listener(), message_backlog_size=BACKLOG)
         except Exception as exc:  # the SDK raises its own error types for a busy port or a bad host
             raise ConfigError(f"cannot serve the live Foxglove view on {host}:{port} ({exc})") from None
-        return cls(server, context, host)
+        return view
 
     @property
     def port(self) -> int:
@@ -76,12 +97,17 @@ class LiveView:
         import foxglove
 
         schema = foxglove.Schema(name=schema_name, encoding=schema_encoding, data=bytes(schema_data))
-        self._channels[topic] = foxglove.Channel(topic, schema=schema, message_encoding=message_encoding,
-                                                 context=self._context)
+        try:
+            self._channels[topic] = foxglove.Channel(topic, schema=schema, message_encoding=message_encoding,
+                                                     context=self._context)
+        except Exception as exc:  # the flight and its log come first
+            log.warning("live Foxglove view: cannot advertise %s (%s)", topic, exc)
 
     def publish(self, topic: str, data: bytes, log_time_ns: int) -> None:
         """Send one message of ``topic`` to the subscribed clients; a failure is logged once, never raised (the
         flight and its log come first)."""
+        if topic in LATCHED:
+            self._latched[topic] = (bytes(data), int(log_time_ns))
         channel = self._channels.get(topic)
         if channel is None:
             return

@@ -34,6 +34,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from core import airfield
 from core.angles import wrap_bearing
+from core.errors import ConfigError
 from core.state import DEFAULT_CLIMB_RATE_M_S, AircraftState, Setpoint, Telemetry
 from mav import plane
 from mav.messages import MAVMessage, clamp_int, codec, command_ack, finite, result_name, source, statustext
@@ -175,9 +176,14 @@ class PlaneEndpoint:
             self.mission.clear()
         self._gcs_seen_s = None
         self.gcs_failsafe = False
+        self._refusals_report_due_s = -math.inf  # the clock starts again at 0
 
     def listen(self, urls: Sequence[MavUrl]) -> list[str]:
         """Bind the listen URLs (OSError if one cannot be bound); return the bound URLs."""
+        if self.signing is not None and any(u.kind == "udpin" for u in urls):
+            # A UDP peer's reply address follows whoever sent the last datagram, before anything is verified:
+            # one forged packet would redirect the vehicle's traffic.
+            raise ConfigError("signing needs TCP listen URLs: a UDP peer's address cannot be authenticated")
         if self._listeners is None:
             self._listeners = Listeners(list(urls), (SYSTEM_ID, COMPONENT_ID))
             for url in self._listeners.urls:
@@ -303,7 +309,8 @@ class PlaneEndpoint:
         """Answer one message from ``peer``; messages for other systems are ignored, as ArduPilot does."""
         kind = msg.get_type()
         if kind == "HEARTBEAT" and source(msg)[0] == int(self.params["SYSID_MYGCS"]):
-            self._gcs_seen_s = self._sim_time()
+            if self.signing is None or msg.get_signed():  # with signing, only a signed heartbeat is the station's
+                self._gcs_seen_s = self._sim_time()
             return
         if kind == "SET_MODE":
             request = plane.requested_mode(msg, SYSTEM_ID)
@@ -481,7 +488,11 @@ class PlaneEndpoint:
             return mavlink.MAV_RESULT_UNSUPPORTED
         log.info("reboot (forced while armed): the aircraft restarts at its start")
         self.reboots += 1
-        self._reboot()
+        try:
+            self._reboot()
+        except Exception as exc:  # the backend could not start again (JSBSim cannot trim): the owner stops
+            log.error("reboot failed: %s", exc)
+            return mavlink.MAV_RESULT_FAILED
         return mavlink.MAV_RESULT_ACCEPTED
 
     # -- streams and requests ----------------------------------------------------------------------------------

@@ -250,7 +250,7 @@ class Link:
         s = self._signing
         if s is None or not s.refused_total:
             return ""
-        reasons = ", ".join(f"{n} {reason}" for reason, n in sorted(s.refused.items()))
+        reasons = ", ".join(f"{n} {reason}" for reason, n in sorted(s.refused_counts().items()))
         return (f" ({s.refused_total} frames refused by signing: {reasons}; does the vehicle sign with the same "
                 "key?)")
 

@@ -42,10 +42,11 @@ KEY_BYTES: Final = 32
 EPOCH_UNIX_S: Final = datetime(2015, 1, 1, tzinfo=UTC).timestamp()
 #: How much older than this side's clock the first frame of a new stream may be (timestamp units: 1 minute).
 NEW_STREAM_WINDOW: Final = 60 * 100_000
-#: What a vehicle may answer unsigned when the user allows read-only access: heartbeats, telemetry rates, the
-#: parameter table and the mission download (never a command, a mode change, a parameter or mission write).
+#: What a vehicle may answer unsigned when the user allows read-only access: heartbeats, the parameter table
+#: and the mission download (never a command, a mode change, a stream rate, a parameter or mission write). An
+#: unsigned heartbeat is read, but never keeps the ground-station failsafe away (``mav.endpoint``).
 READ_ONLY_MESSAGES: Final = frozenset({
-    mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_REQUEST_DATA_STREAM,
+    mavlink.MAVLINK_MSG_ID_HEARTBEAT,
     mavlink.MAVLINK_MSG_ID_PARAM_REQUEST_READ, mavlink.MAVLINK_MSG_ID_PARAM_REQUEST_LIST,
     mavlink.MAVLINK_MSG_ID_MISSION_REQUEST_LIST, mavlink.MAVLINK_MSG_ID_MISSION_REQUEST_INT,
     mavlink.MAVLINK_MSG_ID_MISSION_REQUEST, mavlink.MAVLINK_MSG_ID_MISSION_ACK,
@@ -83,8 +84,9 @@ def read_key_file(path: str | os.PathLike[str]) -> bytes:
 
 
 def write_key_file(path: str | os.PathLike[str], key: bytes) -> None:
-    """Write ``key`` as 64 hexadecimal digits to a new file only its owner can read."""
+    """Write ``key`` as 64 hexadecimal digits to ``path``, a file only its owner can read."""
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    os.fchmod(fd, 0o600)  # an existing file keeps its mode through O_CREAT: narrow it
     with os.fdopen(fd, "w", encoding="ascii") as f:
         f.write(key.hex() + "\n")
 
@@ -122,6 +124,7 @@ class Signing:
         self._clock = clock
         self._lock = threading.Lock()
         self._streams: dict[tuple[int, int, int], int] = {}
+        self._newest = 0
         #: Frames refused, by reason (UNSIGNED, BAD_SIGNATURE, REPLAYED).
         self.refused: Counter[str] = Counter()
         #: The last refused frame: (message name, reason, (system, component) or None when unsigned), or None.
@@ -134,10 +137,19 @@ class Signing:
 
     @property
     def refused_total(self) -> int:
-        return sum(self.refused.values())
+        with self._lock:
+            return sum(self.refused.values())
+
+    def refused_counts(self) -> dict[str, int]:
+        """The frames refused so far, by reason (a copy)."""
+        with self._lock:
+            return dict(self.refused)
 
     def now(self) -> int:
-        return timestamp_now(self._clock())
+        """This side's timestamp: its clock, or the newest timestamp accepted if that is ahead (as ArduPilot and
+        pymavlink send, so that a peer whose clock runs ahead still takes our frames as a fresh stream)."""
+        with self._lock:
+            return max(timestamp_now(self._clock()), self._newest)
 
     def arm(self, mav: Any) -> Any:
         """Make the pymavlink codec ``mav`` sign what it packs and check what it parses; returns it."""
@@ -173,9 +185,11 @@ class Signing:
         stream = (int(link_id), int(system), int(component))
         with self._lock:
             last = self._streams.get(stream)
-            fresh = timestamp > last if last is not None else timestamp + NEW_STREAM_WINDOW >= self.now()
+            clock = max(timestamp_now(self._clock()), self._newest)
+            fresh = timestamp > last if last is not None else timestamp + NEW_STREAM_WINDOW >= clock
             if fresh:
                 self._streams[stream] = timestamp
+                self._newest = max(self._newest, timestamp)
         if not fresh:
             self._refuse(mav, REPLAYED, system, component)
             return False

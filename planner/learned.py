@@ -265,8 +265,8 @@ def _mlp(sizes: list[int]) -> nn.Sequential:
 
 #: The largest value of each network size argument a model (or discriminator) may have: far above the defaults
 #: (32 channels, 3-4 levels, kernel 3, 16-32 goal features, 128-256 hidden units), low enough that a checkpoint
-#: cannot make the loader allocate gigabytes before its weights are even compared (hidden 4096: a 4096 x 4096
-#: layer, 64 MB).
+#: bounds each size on its own; MAX_PARAMETERS bounds their product, checked on the meta device before the
+#: network is allocated.
 MAX_NETWORK_ARGS: Final = {"channels": 1024, "levels": 8, "kernel": 16, "goal_dim": 1024, "hidden": 4096}
 
 
@@ -577,6 +577,21 @@ def _network_args(label: str, what: str, kind: type[Any], args: Any) -> Any:
         raise DataError(f"{label}: {exc}") from None
 
 
+#: The most parameters a checkpoint's network may have (80 MB of float32; the shipped ones have under 1 % of it).
+MAX_PARAMETERS: Final = 20_000_000
+
+
+def _probe(label: str, what: str, kind: Any, args: Any) -> nn.Module:
+    """The network ``kind(args)`` built on the meta device (shapes, no memory), to check the checkpoint's size
+    and weights against before anything is allocated; DataError above MAX_PARAMETERS."""
+    with torch.device("meta"):
+        probe = kind(args)
+    n = sum(p.numel() for p in probe.parameters())
+    if n > MAX_PARAMETERS:
+        raise DataError(f"{label}: the {what} would have {n:,} parameters, more than the {MAX_PARAMETERS:,} allowed")
+    return probe
+
+
 def _load_blob(source: Any, label: str) -> Checkpoint:
     blob = _torch_load(source, label)
     if (not isinstance(blob, dict) or type(blob.get("format")) is not int or blob["format"] != CHECKPOINT_FORMAT
@@ -586,14 +601,16 @@ def _load_blob(source: Any, label: str) -> Checkpoint:
     metadata = blob.get("metadata", {})
     if not isinstance(metadata, dict):
         raise DataError(f"{label}: the checkpoint's metadata must be a table, got {type(metadata).__name__}")
-    model = TrajectoryModel(_network_args(label, "model", ModelArgs, blob.get("model_args")))
-    _check_state_dict(label, "model", blob.get("state_dict"), model)
+    model_args = _network_args(label, "model", ModelArgs, blob.get("model_args"))
+    _check_state_dict(label, "model", blob.get("state_dict"), _probe(label, "model", TrajectoryModel, model_args))
+    model = TrajectoryModel(model_args)
     model.load_state_dict(blob["state_dict"])
     disc = None
     if "discriminator_state_dict" in blob or "discriminator_args" in blob:
-        disc = Discriminator(_network_args(label, "discriminator", DiscriminatorArgs,
-                                           blob.get("discriminator_args")))
-        _check_state_dict(label, "discriminator", blob.get("discriminator_state_dict"), disc)
+        disc_args = _network_args(label, "discriminator", DiscriminatorArgs, blob.get("discriminator_args"))
+        _check_state_dict(label, "discriminator", blob.get("discriminator_state_dict"),
+                          _probe(label, "discriminator", Discriminator, disc_args))
+        disc = Discriminator(disc_args)
         disc.load_state_dict(blob["discriminator_state_dict"])
     return Checkpoint(str(blob["algo"]), model.eval(), dict(metadata), disc)
 

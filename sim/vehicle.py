@@ -97,6 +97,8 @@ class Vehicle:
         if not urls:
             raise ConfigError("at least one listen URL is needed")
         self._urls = [parse_url(u, listen=True) for u in urls]
+        if signing is not None and any(u.kind == "udpin" for u in self._urls):
+            raise ConfigError("signing needs TCP listen URLs: a UDP peer's address cannot be authenticated")
         self._backend = backend
         self._initial = initial
         self._initial_setpoint = setpoint
@@ -193,8 +195,14 @@ class Vehicle:
         return self._state
 
     def _reboot(self) -> None:
-        """An accepted reboot (called by the endpoint, in the thread that serves it): restart the simulation."""
-        self.reset(reboot=True)
+        """An accepted reboot (called by the endpoint, in the thread that serves it): restart the simulation. If
+        the backend cannot start again the vehicle stops with that ``error`` (``run`` ends) and it propagates."""
+        try:
+            self.reset(reboot=True)
+        except Exception as exc:
+            self.error = exc
+            self._stop.set()
+            raise
         log.info("rebooted: back at the start, simulation time 0")
 
     def open(self) -> list[str]:
@@ -274,6 +282,8 @@ class Vehicle:
                     self._tick()
                 next_wall = wall0 + (self._ticks - ticks0 + 1) * wall_period
                 self.endpoint.poll(min(max(next_wall - time.monotonic(), 0.0), 0.05))
+            if self.error is not None:  # a failed reboot stopped the loop
+                raise self.error
         finally:
             self.close()
 

@@ -412,3 +412,17 @@ def test_value_functions_by_name() -> None:
     assert isinstance(load_value("progress"), ProgressValue)
     with pytest.raises(ConfigError, match="unknown value function 'votes'"):
         load_value("votes")
+
+
+def test_a_checkpoint_whose_network_would_be_huge_is_refused_before_it_is_built(tmp_path: Path) -> None:
+    # Every size within its own bound, their product ~270 M parameters: refused from the meta-device probe,
+    # without allocating the gigabyte.
+    import planner.learned as learned
+
+    path = tmp_path / "huge.pt"
+    torch.save({"format": learned.CHECKPOINT_FORMAT, "algo": "bc", "metadata": {}, "state_dict": {},
+                "model_args": {"channels": 1024, "levels": 8, "kernel": 16, "goal_dim": 32, "hidden": 256,
+                               "goal_input": False}}, path)
+    with pytest.raises(DataError, match="parameters, more than the 20,000,000 allowed"):
+        learned.load_checkpoint(path)
+    assert load_policy("goalgail", LIB).name  # the shipped ones load

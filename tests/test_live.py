@@ -7,6 +7,7 @@ import importlib.util
 import io
 import json
 import queue
+import signal
 import struct
 import subprocess
 import sys
@@ -77,8 +78,9 @@ def test_a_websocket_client_watches_a_flight_live(tmp_path: Path) -> None:
     from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
     from websockets.sync.client import connect
 
+    # Long enough (40 decisions) that a slow machine's client subscribes while it flies; stopped once seen.
     fly = subprocess.Popen([sys.executable, "-m", "app", "fly", "--sim", "kinematic", "--speedup", "10",
-                            "--policy", "heuristic", "--simulations", "30", "--max-steps", "6",
+                            "--policy", "heuristic", "--simulations", "30", "--max-steps", "40",
                             "--foxglove", "127.0.0.1:0", "--log", str(tmp_path / "f.mcap")],
                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO)
     lines: queue.Queue[str] = queue.Queue()
@@ -120,10 +122,40 @@ def test_a_websocket_client_watches_a_flight_live(tmp_path: Path) -> None:
         assert abs(fix.latitude - 40.77) < 0.1 and abs(fix.longitude + 79.96) < 0.1
         scene = SceneUpdate.FromString(got["/scene/tree"][0])
         assert scene.entities and scene.entities[0].lines
-        fly.wait(timeout=120.0)
+        fly.send_signal(signal.SIGINT)  # Ctrl-C: the flight ends cleanly and its log is closed
+        fly.wait(timeout=60.0)
     finally:
         if fly.poll() is None:
             fly.kill()
             fly.wait(timeout=10.0)
-    assert fly.returncode == 1  # a timeout after 6 decisions, the flight and its log complete
-    assert (tmp_path / "f.mcap").stat().st_size > 0
+    assert fly.returncode == 130
+    from logs.reader import read_flight
+
+    assert not read_flight(tmp_path / "f.mcap").recovered
+
+
+@needs_live
+def test_a_client_that_subscribes_late_still_gets_the_latched_topics() -> None:
+    from websockets.sync.client import connect
+
+    from logs.live import LiveView
+
+    with LiveView.start("127.0.0.1", 0) as view:
+        view.add_channel("/tf", "json", "tf", "jsonschema", b"{}")
+        view.add_channel("/vehicle/state", "json", "state", "jsonschema", b"{}")
+        view.publish("/tf", b'{"frame": "map"}', 5)
+        view.publish("/vehicle/state", b'{"t": 1}', 6)  # not latched: gone for a late client
+        with connect(view.url, subprotocols=["foxglove.sdk.v1"], open_timeout=10.0) as ws:  # type: ignore[list-item]
+            got: list[bytes] = []
+            deadline = time.monotonic() + 10.0
+            while not got:
+                assert time.monotonic() < deadline, "the latched /tf never came"
+                frame = ws.recv(timeout=max(0.1, deadline - time.monotonic()))
+                if isinstance(frame, str):
+                    msg = json.loads(frame)
+                    if msg["op"] == "advertise":
+                        ws.send(json.dumps({"op": "subscribe", "subscriptions": [
+                            {"id": k, "channelId": c["id"]} for k, c in enumerate(msg["channels"])]}))
+                elif frame[0] == 0x01:
+                    got.append(frame[13:])
+            assert got == [b'{"frame": "map"}']

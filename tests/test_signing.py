@@ -334,3 +334,44 @@ def test_mavproxy_with_the_passphrase_commands_the_signed_vehicle(tmp_path: Path
             except subprocess.TimeoutExpired:
                 mavproxy.kill()
         _stop(sim)
+
+
+def test_an_unsigned_heartbeat_never_keeps_the_failsafe_away_and_stream_rates_need_a_signature(
+        vehicle_stub_backend: Any) -> None:
+    initial, setpoint = initial_conditions(airfield.start_state("W"))
+    vehicle = Vehicle(vehicle_stub_backend(), initial, setpoint, listen="tcp:127.0.0.1:0", mode=PlaneMode.GUIDED,
+                      signing=Signing(KEY, allow_unsigned=READ_ONLY_MESSAGES),
+                      params={"FS_GCS_ENABL": 1, "FS_LONG_ACTN": 1, "FS_LONG_TIMEOUT": 5})
+    vehicle.reset()
+    peer = MemoryPeer()
+    vehicle.attach(peer)
+    signed, plain = Signing(KEY, link_id=2).arm(codec(255, 190)), codec(255, 190)
+    beat = mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3)
+    vehicle.feed(peer, pack(signed, beat))
+    for _ in range(8):  # an impostor's unsigned heartbeats, 1 Hz
+        vehicle.feed(peer, pack(plain, beat))
+        vehicle.advance(50)
+    assert vehicle.mode == PlaneMode.RTL, "the failsafe fired although unsigned heartbeats kept coming"
+    stop_all = mavlink.MAVLink_request_data_stream_message(1, 1, mavlink.MAV_DATA_STREAM_ALL, 0, 0)
+    vehicle.feed(peer, pack(plain, stop_all))
+    peer.take()
+    vehicle.advance(50)
+    kinds = {m.get_type() for m in signed.parse_buffer(peer.take()) or []}
+    assert "GLOBAL_POSITION_INT" in kinds, "an unsigned REQUEST_DATA_STREAM stopped the telemetry"
+
+
+def test_the_vehicle_sends_with_the_newest_timestamp_it_took(vehicle_stub_backend: Any) -> None:
+    ahead = Signing(KEY, link_id=4, clock=lambda: time.time() + 120.0)  # a station whose clock runs 2 min ahead
+    vehicle = Signing(KEY)
+    vehicle.arm(codec(1, 1)).parse_buffer(pack(ahead.arm(codec(255, 190)), _mode_command(PlaneMode.GUIDED)))
+    assert vehicle.now() >= timestamp_now(time.time() + 119.0)
+    # ... so the station, which refuses new streams more than a minute behind its clock, takes the vehicle's frames
+    station = Signing(KEY, clock=lambda: time.time() + 120.0)
+    out = pack(vehicle.arm(codec(1, 1)), mavlink.MAVLink_heartbeat_message(1, 3, 0, 0, 4, 3))
+    assert _types(station.arm(codec(255, 190)), out) == ["HEARTBEAT"]
+
+
+def test_signing_refuses_udp_listen_urls(vehicle_stub_backend: Any) -> None:
+    initial, setpoint = initial_conditions(airfield.start_state("W"))
+    with pytest.raises(ConfigError, match="signing needs TCP listen URLs"):
+        Vehicle(vehicle_stub_backend(), initial, setpoint, listen="udpin:127.0.0.1:0", signing=Signing(KEY))

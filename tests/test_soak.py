@@ -131,5 +131,6 @@ def test_a_flood_during_a_flight_changes_neither_outcome_nor_late_boundaries(soa
     assert max(flooded.lags_s) <= LATE_BOUNDARY_S
     assert fl["error"] is None and fl["answers"] == {}, fl
     assert fl["sent"] > 0 and all(fl["sent_by_kind"].get(k, 0) > 0 for k in ("junk", "garbage", "foreign")), fl
-    assert fl["seconds"] >= flooded.wall_s  # the flood ran through the whole flight (it began before the reboot)
+    # the flood ran through the whole flight (it began before the reboot; its report rounds to the millisecond)
+    assert fl["seconds"] >= flooded.wall_s - 1e-3
     assert cmp.same_outcome
