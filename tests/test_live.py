@@ -94,34 +94,41 @@ def test_a_websocket_client_watches_a_flight_live(tmp_path: Path) -> None:
             if line.startswith("Foxglove live view at "):
                 url = line.split()[4]
         channels: dict[int, dict[str, Any]] = {}
-        got: dict[str, list[bytes]] = {"/map/position": [], "/scene/tree": []}
+        # SceneUpdates come on /scene/tree (each decision) and /scene/regions (latched: sent again on subscribing).
+        topics = ("/map/position", "/scene/tree", "/scene/regions")
+        got: dict[str, list[bytes]] = {t: [] for t in topics}
         with connect(url, subprotocols=["foxglove.sdk.v1"], open_timeout=10.0) as ws:  # type: ignore[list-item]
             subscribed = False
-            while not (got["/map/position"] and got["/scene/tree"]):
-                assert time.monotonic() < deadline, (sorted(c["topic"] for c in channels.values()), got.keys())
+            while not (got["/map/position"] and (got["/scene/tree"] or got["/scene/regions"])):
+                assert time.monotonic() < deadline, (sorted(c["topic"] for c in channels.values()),
+                                                     {t: len(v) for t, v in got.items()})
                 frame = ws.recv(timeout=max(0.1, deadline - time.monotonic()))
                 if isinstance(frame, str):
                     msg = json.loads(frame)
                     if msg["op"] == "advertise":
                         channels.update({c["id"]: c for c in msg["channels"]})
                     wanted = {c["topic"]: i for i, c in channels.items()}
-                    if not subscribed and {"/map/position", "/scene/tree"} <= set(wanted):
+                    if not subscribed and set(topics) <= set(wanted):
                         ws.send(json.dumps({"op": "subscribe", "subscriptions": [
-                            {"id": 1, "channelId": wanted["/map/position"]},
-                            {"id": 2, "channelId": wanted["/scene/tree"]}]}))
+                            {"id": k, "channelId": wanted[t]} for k, t in enumerate(topics)]}))
                         subscribed = True
                 elif frame[0] == 0x01:  # message data: opcode, subscription id, receive time, payload
                     (sub_id,) = struct.unpack_from("<I", frame, 1)
-                    got["/map/position" if sub_id == 1 else "/scene/tree"].append(frame[13:])
+                    got[topics[sub_id]].append(frame[13:])
         by_topic = {c["topic"]: c for c in channels.values()}
         assert by_topic["/map/position"]["schemaName"] == "foxglove.LocationFix"
         assert by_topic["/map/position"]["encoding"] == "protobuf"
+        assert {by_topic[t]["schemaName"] for t in ("/scene/tree", "/scene/regions")} == {"foxglove.SceneUpdate"}
         assert by_topic["/vehicle/state"]["encoding"] == "json"  # the JSON topics are advertised too
-        assert {"/planner/decision", "/rules/robustness", "/tf", "/scene/regions"} <= set(by_topic)
+        assert {"/planner/decision", "/rules/robustness", "/tf"} <= set(by_topic)
         fix = LocationFix.FromString(got["/map/position"][0])
         assert abs(fix.latitude - 40.77) < 0.1 and abs(fix.longitude + 79.96) < 0.1
-        scene = SceneUpdate.FromString(got["/scene/tree"][0])
-        assert scene.entities and scene.entities[0].lines
+        for data in got["/scene/tree"][:1]:
+            scene = SceneUpdate.FromString(data)
+            assert scene.entities and scene.entities[0].lines  # the tree as lines
+        for data in got["/scene/regions"][:1]:
+            scene = SceneUpdate.FromString(data)
+            assert scene.entities and any(e.cubes for e in scene.entities)  # the rule regions as boxes
         fly.send_signal(signal.SIGINT)  # Ctrl-C: the flight ends cleanly and its log is closed
         fly.wait(timeout=60.0)
     finally:
