@@ -16,6 +16,7 @@ from app.evaluate import EVALUATE_SIMULATIONS, SIMULATORS, TABLE_POLICIES
 from app.output import EXIT_INTERRUPTED, exit_code_for
 from app.setup import DEFAULT_POLICY, DEFAULT_SIMULATIONS, DEFAULT_VALUE, VALUE_NAMES
 from core.errors import ProjectError
+from mav.signing import add_signing_arguments
 from planner.flight import DEFAULT_MAX_STEPS
 from planner.search import SearchConfig
 
@@ -93,11 +94,7 @@ def build_parser() -> argparse.ArgumentParser:
     fly.add_argument("--gcs", metavar="URL", help="forward to a ground station, e.g. udpout:127.0.0.1:14550")
     fly.add_argument("--foxglove", nargs="?", const="127.0.0.1:8765", metavar="HOST:PORT",
                      help="serve the flight live to Foxglove (WebSocket; default 127.0.0.1:8765, port 0: any free)")
-    key = fly.add_mutually_exclusive_group()
-    key.add_argument("--signing-key", metavar="FILE",
-                     help="MAVLink 2 signing with the key in FILE (32 bytes or 64 hex digits), on every link")
-    key.add_argument("--signing-passphrase", metavar="TEXT",
-                     help="the same with the key of TEXT, as MAVProxy's `signing setup TEXT` makes it")
+    add_signing_arguments(fly)
     fly.add_argument("--json", action="store_true", help="print one JSON object as the last line")
 
     ev = sub.add_parser("evaluate", help="the paper's Table I: episodes per cell, planner and mode, in wind")

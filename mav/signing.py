@@ -103,6 +103,16 @@ def signing_from(key_file: str | os.PathLike[str] | None = None, passphrase: str
     return Signing(key, link_id=link_id, allow_unsigned=allow_unsigned)
 
 
+def add_signing_arguments(parser: Any) -> None:
+    """``--signing-key FILE | --signing-passphrase TEXT`` on an argparse parser (read back with ``signing_from``)."""
+    key = parser.add_mutually_exclusive_group()
+    key.add_argument("--signing-key", metavar="FILE",
+                     help="MAVLink 2 signing with the key in FILE (32 bytes, or 64 hex digits): sign everything sent, "
+                          "refuse unsigned input")
+    key.add_argument("--signing-passphrase", metavar="TEXT",
+                     help="the same with the key made from TEXT as MAVProxy's `signing setup TEXT` makes it")
+
+
 def timestamp_now(unix_s: float | None = None) -> int:
     """The signing timestamp of ``unix_s`` (default now): 10-microsecond units since 2015-01-01 UTC."""
     return int(((time.time() if unix_s is None else unix_s) - EPOCH_UNIX_S) * 100_000)

@@ -104,13 +104,11 @@ def _parser() -> _Parser:
                    help="seed of the wind draw, the gusts / turbulence and the tracking error")
     p.add_argument("--wind", default="calm", metavar="SPEC",
                    help="calm, random or SPEED_KT@DIR_DEG[Ggust] (e.g. 12@250G18; default calm)")
-    key = p.add_mutually_exclusive_group()
-    key.add_argument("--signing-key", metavar="FILE",
-                     help="sign MAVLink 2 with the key in FILE (32 bytes, or 64 hex digits) and refuse unsigned input")
-    key.add_argument("--signing-passphrase", metavar="TEXT",
-                     help="the same with the key made from TEXT as MAVProxy's `signing setup TEXT` makes it")
+    from mav.signing import add_signing_arguments
+
+    add_signing_arguments(p)
     p.add_argument("--allow-unsigned-readonly", action="store_true",
-                   help="with signing: still answer unsigned heartbeats, stream-rate, parameter and mission reads")
+                   help="with signing: still answer unsigned parameter and mission reads (never a command)")
     p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                    help="set a vehicle parameter at start (repeatable), e.g. FS_GCS_ENABL=1 FS_LONG_ACTN=1")
     p.add_argument("-v", "--verbose", action="store_true", help="log what the vehicle does (stderr)")
