@@ -18,6 +18,7 @@ from app.setup import DEFAULT_POLICY, DEFAULT_SIMULATIONS, DEFAULT_VALUE, VALUE_
 from core.errors import ProjectError
 from mav.signing import add_signing_arguments
 from planner.flight import DEFAULT_MAX_STEPS
+from planner.primitives import LIBRARY_CHOICES
 from planner.search import SearchConfig
 
 log = logging.getLogger("app")
@@ -88,8 +89,16 @@ def build_parser() -> argparse.ArgumentParser:
                      help="the started simulator's wind, drawn from --seed (default random: up to 10 kt, gusts)")
     fly.add_argument("--temperature", type=float, choices=(0.0, 1.0), default=0.0,
                      help="0: fly the most visited primitive (default); 1: sample by visits (the paper)")
-    fly.add_argument("--max-steps", type=_positive_int, default=DEFAULT_MAX_STEPS,
-                     help=f"decisions before timeout (default {DEFAULT_MAX_STEPS})")
+    fly.add_argument("--max-steps", type=_positive_int, default=None,
+                     help=f"decisions before timeout (default {DEFAULT_MAX_STEPS}, more for a slower airframe's "
+                          "primitives)")
+    fly.add_argument("--no-reposition", action="store_true",
+                     help="fly from where the vehicle is: no take-off, no flight to the start first")
+    fly.add_argument("--no-land", action="store_true",
+                     help="end at the landing goal: do not hand a connected vehicle to ArduPlane's landing")
+    fly.add_argument("--primitives", choices=LIBRARY_CHOICES, default="auto",
+                     help="auto: the Cessna 172 primitives if the vehicle's envelope (its AIRSPEED_*, ROLL_LIMIT_DEG, "
+                          "TECS_* parameters) admits them, else ones fitted to it (default); c172; airframe")
     fly.add_argument("--log", metavar="PATH", help="MCAP file to record to (default runs/<time>_<scenario>.mcap)")
     fly.add_argument("--gcs", metavar="URL", help="forward to a ground station, e.g. udpout:127.0.0.1:14550")
     fly.add_argument("--foxglove", nargs="?", const="127.0.0.1:8765", metavar="HOST:PORT",
@@ -195,6 +204,7 @@ def cmd_fly(args: argparse.Namespace) -> int:
     return fly(FlyOptions(sim=args.sim, connect=args.connect, start=args.start, goal=args.goal, policy=args.policy,
                           rules=args.rules, value=args.value, stl=not args.no_stl, simulations=args.simulations,
                           budget=args.budget, speedup=args.speedup, max_steps=args.max_steps, seed=args.seed,
+                          primitives=args.primitives, reposition=not args.no_reposition, land=not args.no_land,
                           log=args.log, gcs=args.gcs, json=args.json, wind=args.wind,
                           signing_key=args.signing_key, signing_passphrase=args.signing_passphrase,
                           foxglove=args.foxglove,

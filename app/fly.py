@@ -6,18 +6,25 @@ import dataclasses
 import math
 import sys
 import tempfile
+from collections.abc import Callable, Sequence
 from contextlib import ExitStack
 from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
 from typing import Any, Final
 
+import numpy as np
+
 from app.gcs import GroundStation, check_url
 from app.loop import FlightLoop, FlightOutcome
 from app.output import EXIT_LINK, EXIT_NOT_REACHED, EXIT_OK, print_json
+from app.phases import PhaseFailed, Phases
 from app.setup import DEFAULT_POLICY, DEFAULT_SIMULATIONS, DEFAULT_VALUE, build_setup, ensure_writable, scenario_from
 from app.simproc import SimulatorProcess
+from core import airfield
+from core.airframe import CESSNA_172, ENVELOPE_PARAMS, Airframe
 from core.errors import ConfigError, LinkError
+from core.kinematic import STATE_DIM
 from core.wind import WindSpec
 from logs.live import LiveView, parse_address
 from logs.recorder import Recorder, default_log_path
@@ -26,17 +33,24 @@ from mav.link import Link
 from mav.signing import Signing, signing_from, write_key_file
 from planner.flight import (
     DEFAULT_MAX_STEPS,
+    EVENT_END,
     RESULT_GOAL,
+    RESULT_LANDED,
     RESULT_LINK_LOST,
+    RESULT_PHASE_FAILED,
     RESULT_TAKEN_OVER,
     RESULT_TIMEOUT,
     RESULT_WRONG_GOAL,
+    EventRecord,
     FlightSink,
 )
+from planner.primitives import LIBRARY_CHOICES, PrimitiveLibrary, library_for, scaled_steps
 from sim.inprocess import MODELS
 
 RUNS_DIR: Final = "runs"
 CONNECT_TIMEOUT_S: Final = 10.0
+#: Wall seconds to read the vehicle's envelope parameters.
+PARAMS_TIMEOUT_S: Final = 5.0
 SIMULATORS: Final = MODELS
 
 
@@ -67,7 +81,7 @@ class FlyOptions:
     simulations: int | None = None
     budget: float | None = None
     speedup: float = 1.0
-    max_steps: int = DEFAULT_MAX_STEPS
+    max_steps: int | None = None
     seed: int = 0
     log: str | None = None
     gcs: str | None = None
@@ -77,6 +91,9 @@ class FlyOptions:
     signing_key: str | None = None
     signing_passphrase: str | None = None
     foxglove: str | None = None
+    primitives: str = "auto"
+    reposition: bool = True
+    land: bool = True
 
     def __post_init__(self) -> None:
         WindSpec.parse(self.wind)  # a bad --wind is a usage error, found before anything starts
@@ -88,7 +105,9 @@ class FlyOptions:
             raise ConfigError("give --simulations or --budget, not both")
         if not (math.isfinite(self.speedup) and self.speedup > 0):
             raise ConfigError(f"--speedup must be a positive number, got {self.speedup!r}")
-        if self.max_steps < 1:
+        if self.primitives not in LIBRARY_CHOICES:
+            raise ConfigError(f"--primitives must be one of {', '.join(LIBRARY_CHOICES)}, got {self.primitives!r}")
+        if self.max_steps is not None and self.max_steps < 1:
             raise ConfigError(f"--max-steps must be at least 1, got {self.max_steps}")
         if self.gcs:
             check_url(self.gcs)  # a bad --gcs URL is a usage error, found before anything starts
@@ -105,6 +124,8 @@ def describe(out: FlightOutcome) -> str:
     goal = out.scenario.goal
     if out.result == RESULT_GOAL:
         head = f"reached {goal} after {out.steps} decisions ({out.sim_time_s:.0f} s of flight)"
+    elif out.result == RESULT_LANDED:
+        head = f"reached {goal} after {out.steps} decisions ({out.sim_time_s:.0f} s of flight) and landed"
     elif out.result == RESULT_TIMEOUT:
         head = f"did not reach {goal} within {out.steps} decisions ({out.sim_time_s:.0f} s)"
     elif out.result == RESULT_WRONG_GOAL:
@@ -115,6 +136,8 @@ def describe(out: FlightOutcome) -> str:
         head = f"lost the link to the vehicle after {out.steps} decisions ({out.message})"
     else:
         head = f"flight ended ({out.result.replace('_', ' ')}) after {out.steps} decisions"
+        if out.message:
+            head += f": {out.message}"
     rules = ", ".join(f"{k} {v:.1f} m ({'satisfied' if v > 0 else 'violated'})" for k, v in out.robustness.items())
     return f"{out.scenario}: {head}; rules: {rules or 'none apply'}"
 
@@ -132,7 +155,39 @@ def outcome_json(out: FlightOutcome, log_path: str | None) -> dict[str, Any]:
         "satisfied": out.satisfied,
         "late_boundaries": out.late_boundaries,
         "log": log_path,
+        **({"reason": out.message} if out.message else {}),
     }
+
+
+def fit_to_vehicle(link: Link, choice: str, say: Callable[[str], None]) -> tuple[Airframe, PrimitiveLibrary]:
+    """Read the vehicle's envelope (``core.airframe.ENVELOPE_PARAMS``) and pick the primitive library for it
+    (``planner.primitives.library_for``); ConfigError (one sentence) when it cannot be flown or, unless the
+    Cessna library was asked for, when the vehicle does not report its envelope."""
+    params = link.read_params(ENVELOPE_PARAMS, timeout_s=PARAMS_TIMEOUT_S)
+    try:
+        airframe = Airframe.from_params(params)
+    except ConfigError:
+        if choice != "c172":
+            raise
+        say(f"the vehicle at {link.name} does not report its envelope: flying the Cessna 172 primitives unchecked")
+        return CESSNA_172, library_for(CESSNA_172, "c172")
+    library = library_for(airframe, choice)
+    if library.variant != "paper":
+        speeds = sorted({float(v) for v in library.airspeed_m_s})
+        say(f"primitives fitted to the vehicle: {speeds[0]:.1f} and {speeds[1]:.1f} m/s, "
+            f"+-{float(library.vs_m_s.max()):.2f} m/s (AIRSPEED_MIN {airframe.airspeed_min_m_s:g}, "
+            f"AIRSPEED_CRUISE {airframe.airspeed_cruise_m_s:g}, AIRSPEED_MAX {airframe.airspeed_max_m_s:g} m/s)")
+    return airframe, library
+
+
+def phase_failed(scenario: airfield.Scenario, reason: str, sinks: Sequence[FlightSink]) -> FlightOutcome:
+    """The outcome of a flight whose start could not be reached; its end is recorded."""
+    record = EventRecord(0.0, EVENT_END, f"flight ended: {RESULT_PHASE_FAILED}",
+                         {"result": RESULT_PHASE_FAILED, "event": "none", "steps": 0, "robustness": {},
+                          "satisfied": False, "late_boundaries": 0})
+    for sink in sinks:
+        sink.on_event(record)
+    return FlightOutcome(scenario, RESULT_PHASE_FAILED, 0, np.zeros((0, STATE_DIM)), "none", message=reason)
 
 
 def fly(options: FlyOptions) -> int:
@@ -175,6 +230,12 @@ def fly(options: FlyOptions) -> int:
               Recorder(log_path, mirror=live) as rec,
               ExitStack() as stack):
             link.wait_heartbeat(timeout_s=CONNECT_TIMEOUT_S)
+            airframe, library = fit_to_vehicle(link, options.primitives, say)
+            if library is not setup.library:
+                setup = build_setup(scenario, options.policy, options.rules, options.stl, simulations=simulations,
+                                    budget_s=options.budget, value=options.value,
+                                    temperature=options.temperature, library=library)
+            max_steps = options.max_steps or scaled_steps(DEFAULT_MAX_STEPS, library)
             sinks: list[FlightSink] = [RecorderSink(rec)]
             station = None
             if options.gcs:
@@ -187,18 +248,44 @@ def fly(options: FlyOptions) -> int:
                 "scenario": str(scenario), "sim": "connect" if options.connect else options.sim, "url": url,
                 "policy": setup.policy.name, "value": setup.value.name, "rules": setup.ruleset.source,
                 "rule_formulas": {r.name: r.text for r in setup.rules.rules}, "seed": options.seed,
-                "speedup": options.speedup, "max_steps": options.max_steps,
+                "speedup": options.speedup, "max_steps": max_steps,
                 "wind": "vehicle's own" if options.connect else options.wind,
                 "search": dataclasses.asdict(setup.config), "primitives": setup.library.variant,
+                "airframe": airframe.as_dict(),
+                "primitive_airspeeds_m_s": sorted({round(float(v), 3) for v in setup.library.airspeed_m_s}),
+                "primitive_vertical_speed_m_s": round(float(setup.library.vs_m_s.max()), 3),
                 "signing": signing is not None,
             })
             rec.enable_foxglove(setup.ruleset.regions, [r.text for r in setup.rules.rules])
             say(f"flying {scenario}: policy {setup.policy.name}, "
                 f"{'with' if setup.config.c2 > 0 else 'without'} the STL term, log {log_path}")
-            loop = FlightLoop(link, setup.planner(options.seed), options.max_steps, sinks, say=say)
+            phases = Phases(link, scenario, sinks, say)
+            landing = options.land and scenario.goal in airfield.RUNWAY_GOALS
+            if landing and not options.connect:
+                say("the project's simulators do not fly ArduPlane's landing: the flight ends at the landing goal")
+                landing = False
+
+            def land() -> tuple[str, str]:
+                try:
+                    phases.land()
+                except PhaseFailed as exc:
+                    say(f"  landing: {exc}")
+                    return RESULT_GOAL, f"the landing after the goal failed: {exc}"
+                return RESULT_LANDED, ""
+
+            loop = FlightLoop(link, setup.planner(options.seed), max_steps, sinks, say=say,
+                              on_goal=land if landing else None)
             if station is not None:
                 station.bind(loop.request_stop)
-            outcome = loop.run()
+            try:
+                if options.reposition:
+                    phases.prepare()
+            except PhaseFailed as exc:
+                outcome = phase_failed(scenario, str(exc), sinks)
+            else:
+                outcome = loop.run()
+            if station is not None and station.signing_report():
+                say(station.signing_report())
     except LinkError as exc:
         if options.json:
             print_json({"result": RESULT_LINK_LOST, "start": scenario.start, "goal": scenario.goal, "steps": 0,

@@ -126,6 +126,11 @@ class GroundStation:
     def close(self) -> None:
         self.bridge.close()
 
+    def signing_report(self) -> str:
+        """"" unless signing refused frames from the station; then what and a hint, for the user."""
+        refusals = self.bridge.station_link.signing_refusals()
+        return f"ground station: {refusals}; does the station sign with the same key?" if refusals else ""
+
     def __enter__(self) -> GroundStation:
         return self
 

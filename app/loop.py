@@ -16,6 +16,12 @@ because of planning. An exception in the planner sends a hold setpoint (the curr
 airspeed) and ends the flight with result ``planner_error`` and the error recorded (event ``error``): the aircraft
 is never left without a setpoint and the log is kept.
 
+A setpoint command the vehicle refuses (DENIED, FAILED, ...) or does not acknowledge is sent once more (the whole
+setpoint, at once); refused again, the flight ends with result ``command_failed`` and a reason naming the command,
+its result and its parameters (event ``command_failed`` for each refusal). The first decision's setpoint is
+checked like every other, before the search for the second begins, so a vehicle that cannot fly the library
+stops the flight at its first boundary.
+
 Every receive has a timeout; a lost link (no telemetry for 3 s of wall time, or a closed connection) ends the
 flight with result ``link_lost``. Everything the flight does goes to its sinks (``planner.flight.FlightSink``:
 the recorder, a ground station).
@@ -36,9 +42,10 @@ from core.errors import LinkError
 from core.kinematic import STATE_DIM
 from core.state import DEFAULT_CLIMB_RATE_M_S, Setpoint, Telemetry
 from mav.link import CommandResult, Link
-from mav.plane import PlaneMode
+from mav.plane import ALTITUDE_RATE_AS_ALLOWED, PlaneMode, with_altitude_lead
 from planner.decision import Decision, InFlight, Planner
 from planner.flight import (
+    EVENT_COMMAND_FAILED,
     EVENT_DEADLINE,
     EVENT_END,
     EVENT_ERROR,
@@ -46,6 +53,7 @@ from planner.flight import (
     EVENT_LINK_LOST,
     EVENT_MODE_CHANGE,
     EVENT_START,
+    RESULT_COMMAND_FAILED,
     RESULT_GOAL,
     RESULT_LINK_LOST,
     RESULT_PLANNER_ERROR,
@@ -77,6 +85,10 @@ class PlannerFailed(Exception):
     """The planner raised (its search or its setpoint); the message names the error."""
 
 
+class CommandFailed(Exception):
+    """The vehicle refused (or never acknowledged) a setpoint command twice; the message names it."""
+
+
 @dataclass
 class FlightOutcome(Episode):
     """How a closed-loop flight ended: an episode (``trace`` (T, 6) is the flown 1 Hz history from telemetry)
@@ -86,16 +98,27 @@ class FlightOutcome(Episode):
 
 
 def setpoint_params(sp: Setpoint) -> list[dict[str, float]]:
-    """What each of the three setpoint commands carries (speed, altitude, heading), units in the keys."""
-    return [{"airspeed_m_s": sp.airspeed_m_s}, {"alt_m_msl": sp.alt_m_msl, "rate_m_s": sp.climb_rate_m_s},
+    """What each of the three setpoint commands carries on the wire (speed, altitude, heading), units in the keys."""
+    return [{"airspeed_m_s": sp.airspeed_m_s}, {"alt_m_msl": sp.alt_m_msl, "rate_m_s": ALTITUDE_RATE_AS_ALLOWED},
             {"heading_deg": sp.heading_deg, "max_centripetal_m_s2": sp.max_centripetal_m_s2}]
+
+
+def refusal_reason(result: CommandResult, params: dict[str, float]) -> str:
+    """One sentence on a refused setpoint command: which, how it was answered, with what it carried."""
+    carried = ", ".join(f"{k} {v:.1f}" for k, v in params.items())
+    answer = "did not acknowledge" if not result.acknowledged else f"answered {result.result} to"
+    return f"the vehicle {answer} {result.command} ({carried}) twice"
 
 
 class FlightLoop:
     """Flies ``planner.scenario`` through ``link``; ``say`` prints one line per decision."""
 
     def __init__(self, link: Link, planner: Planner, max_steps: int, sinks: Sequence[FlightSink] = (),
-                 say: Callable[[str], None] = lambda _m: None, wall_clock: Callable[[], float] = time.time) -> None:
+                 say: Callable[[str], None] = lambda _m: None, wall_clock: Callable[[], float] = time.time,
+                 on_goal: Callable[[], tuple[str, str]] | None = None) -> None:
+        """``on_goal``: called once the goal is reached, before the flight's end is recorded; returns the
+        flight's (result, message) from then on (e.g. ``landed`` after the autopilot's landing)."""
+        self.on_goal = on_goal
         self.link = link
         self.planner = planner
         self.max_steps = max_steps
@@ -157,13 +180,24 @@ class FlightLoop:
 
     # -- commands -------------------------------------------------------------------------------------------
     def _send(self, decision: Decision) -> tuple[float, tuple[CommandResult, ...]]:
+        """Send the decision's setpoint; once more if a command was refused or not acknowledged; CommandFailed
+        if it was again."""
         assert self.latest is not None
         now = self.latest
         try:
-            sp = self.planner.setpoint(decision, now.state)
+            sp = with_altitude_lead(self.planner.setpoint(decision, now.state), now.state.alt_m_msl)
         except Exception as exc:
             raise PlannerFailed(f"the planner failed: {type(exc).__name__}: {exc}") from exc
-        return now.sim_time_s, self._command(sp, {"primitive": decision.action})
+        for attempt in (1, 2):
+            results = self._command(sp, {"primitive": decision.action, "attempt": attempt})
+            refused = [(r, p) for r, p in zip(results, setpoint_params(sp), strict=True) if not r.ok]
+            for r, params in refused:
+                self._event(EVENT_COMMAND_FAILED, f"{r.command} {r.result} (attempt {attempt})",
+                            {"command": r.command, "result": r.result, "attempt": attempt, **params})
+            if not refused:
+                return now.sim_time_s, results
+        r, params = refused[0]
+        raise CommandFailed(refusal_reason(r, params))
 
     def _command(self, sp: Setpoint, label: dict[str, object]) -> tuple[CommandResult, ...]:
         """Send ``sp`` and record its three commands (their parameters plus ``label``)."""
@@ -227,17 +261,20 @@ class FlightLoop:
         link.request_streams(STREAM_RATE_HZ)
         if self.stopped:  # a ground station took control before the flight began
             return
-        res_mode = link.set_mode(GUIDED, timeout_s=MODE_TIMEOUT_S)
-        if not res_mode.ok:
-            raise LinkError(f"the vehicle refused GUIDED mode ({res_mode.result})")
         first = link.wait_state(timeout_s=STATE_TIMEOUT_S)
         link.drain_states()
         self.history = FlownHistory(first.state.vector(), first.sim_time_s)
         self._ingest([first])
         self._event(EVENT_START, f"flying {scenario}",
                     {"scenario": str(scenario), "start": scenario.start, "goal": scenario.goal})
-        # Decision 0 is made on the spot; every later one while the previous primitive flies.
+        # Decision 0 is made on the spot, while the vehicle flies on in its mode (a take-off climbing straight
+        # ahead, say: GUIDED without a setpoint would circle); every later one while the previous primitive flies.
         decision = self._decide(self.history.samples, None, None)
+        if self.stopped:
+            return
+        res_mode = link.set_mode(GUIDED, timeout_s=MODE_TIMEOUT_S)
+        if not res_mode.ok:
+            raise LinkError(f"the vehicle refused GUIDED mode ({res_mode.result})")
         # The vehicle flew on while decision 0 was planned: take in that telemetry, so that boundary 0 and the
         # setpoint's stamp are the moment it is really sent (not the first sample's time).
         self._ingest(link.drain_states())
@@ -275,6 +312,9 @@ class FlightLoop:
                 self._event(EVENT_MODE_CHANGE, self._stop_reason)
         except LinkError as exc:
             stopped = (RESULT_LINK_LOST, str(exc))
+        except CommandFailed as exc:  # the vehicle will not fly what we ask: stop commanding, say why
+            self.say(f"  {exc}: the planner stops commanding")
+            stopped = (RESULT_COMMAND_FAILED, str(exc))
         except PlannerFailed as exc:  # a planner bug: hold the aircraft, keep the log, end with its own result
             log.error("%s", exc, exc_info=exc.__cause__)
             self.say(f"  {exc}; the aircraft holds its heading, altitude and speed")
@@ -289,6 +329,8 @@ class FlightLoop:
             outcome = FlightOutcome(scenario, stopped[0], 0, np.zeros((0, STATE_DIM)), "none", message=stopped[1])
         if outcome.result == RESULT_GOAL:
             self._event(EVENT_GOAL, f"reached {scenario.goal}")
+            if self.on_goal is not None:
+                outcome.result, outcome.message = self.on_goal()
         if outcome.result == RESULT_LINK_LOST:
             self._event(EVENT_LINK_LOST, outcome.message)
         self._event(EVENT_END, f"flight ended: {outcome.result}", {

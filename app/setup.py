@@ -97,8 +97,9 @@ def scenario_from(start: str | None, goal: str | None) -> airfield.Scenario:
 def build_setup(scenario: airfield.Scenario, policy: str = DEFAULT_POLICY, rules_path: str | None = None,
                 stl: bool = True, simulations: int | None = DEFAULT_SIMULATIONS, budget_s: float | None = None,
                 temperature: float = 0.0, c1: float = SearchConfig.c1, c2: float = SearchConfig.c2,
-                value: str = DEFAULT_VALUE) -> PlannerSetup:
-    library = build_library()
+                value: str = DEFAULT_VALUE, library: PrimitiveLibrary | None = None) -> PlannerSetup:
+    """Everything the planner needs for ``scenario``; ``library`` the primitives (default: the paper's)."""
+    library = library or build_library()
     ruleset = load_rules(rules_path)
     rules = ruleset.compile_scenario(scenario)
     config = SearchConfig(simulations=simulations, budget_s=budget_s, c1=c1, c2=c2 if stl else 0.0,

@@ -25,14 +25,15 @@ class SimulatorProcess:
     """``python -m sim --model MODEL --listen tcp:127.0.0.1:0 ...`` as a child process; ``url`` is the bound
     address it reports. ``wind`` is passed as ``--wind`` (calm, random or SPEED_KT@DIR_DEG[Ggust]; None leaves
     the simulator's default, calm); the simulator draws it from ``seed``. A context manager: leaving it stops the
-    process (SIGTERM, then SIGKILL)."""
+    process (SIGTERM, then SIGKILL); a process of ours that dies without stopping it (SIGKILL) takes it along
+    (``--parent``: the simulator stops within a second of being orphaned)."""
 
     def __init__(self, model: str, start: str, speedup: float = 1.0, seed: int | None = None,
                  extra_args: Sequence[str] = (), start_timeout_s: float = START_TIMEOUT_S,
                  wind: str | None = None) -> None:
         self.model = model
         cmd = [sys.executable, "-m", "sim", "--model", model, "--listen", "tcp:127.0.0.1:0", "--start", start,
-               "--speedup", repr(float(speedup))]
+               "--speedup", repr(float(speedup)), "--parent", str(os.getpid())]
         if seed is not None:
             cmd += ["--seed", str(seed)]
         if wind is not None:

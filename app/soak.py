@@ -51,6 +51,7 @@ from core.state import Telemetry
 from mav.link import Link
 from planner.flight import (
     EVENT_DEADLINE,
+    RESULT_COMMAND_FAILED,
     RESULT_LINK_LOST,
     RESULT_PLANNER_ERROR,
     RESULT_TAKEN_OVER,
@@ -67,7 +68,7 @@ SETTLE_S: Final = 2.0
 FLOOD_START_TIMEOUT_S: Final = 30.0
 FLOOD_STOP_TIMEOUT_S: Final = 10.0
 #: Flights that ended like this did not fly their decisions: the soak reports them as failures.
-FAILED_RESULTS: Final = (RESULT_LINK_LOST, RESULT_PLANNER_ERROR, RESULT_TAKEN_OVER)
+FAILED_RESULTS: Final = (RESULT_LINK_LOST, RESULT_PLANNER_ERROR, RESULT_TAKEN_OVER, RESULT_COMMAND_FAILED)
 
 
 @dataclass(frozen=True)

@@ -36,6 +36,9 @@ IntArray = NDArray[np.int64]
 
 FIELD_ELEVATION_FT: Final = 1248.0
 FIELD_ELEVATION_M: Final = FIELD_ELEVATION_FT * FT_TO_M
+#: No altitude setpoint goes below this height above the field (m; 100 ft): descents end there. ArduPlane takes
+#: targets below the field; the landing itself is the autopilot's.
+MIN_TARGET_HEIGHT_M: Final = 100.0 * FT_TO_M
 #: Traffic pattern altitude: 1000 ft above the field.
 PATTERN_ALTITUDE_FT_MSL: Final = 2248.0
 PATTERN_ALTITUDE_M_MSL: Final = PATTERN_ALTITUDE_FT_MSL * FT_TO_M

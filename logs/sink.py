@@ -54,8 +54,14 @@ class RecorderSink:
 
     def __init__(self, recorder: Recorder) -> None:
         self.recorder = recorder
+        self._last_state_s = -math.inf
 
     def on_state(self, sample: Telemetry) -> None:
+        """Record a telemetry sample once: one handed over twice (by the phases before a flight and the flight
+        itself, say) or older than the newest recorded is left out, so /vehicle/state stays in time order."""
+        if sample.sim_time_s <= self._last_state_s:
+            return
+        self._last_state_s = sample.sim_time_s
         self.recorder.state(state_record(sample))
 
     def on_decision(self, record: DecisionRecord) -> None:

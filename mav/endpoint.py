@@ -9,7 +9,9 @@
 - HOME_POSITION (runway 08 threshold at field elevation) and AUTOPILOT_VERSION on request, the parameter table
   (``mav.params``) and the mission store (``mav.mission``).
 - ArduPlane's GUIDED setpoint commands 43000-43002 and mode changes, each answered with a COMMAND_ACK:
-  ACCEPTED, DENIED (out of range, not finite), FAILED (not in GUIDED; disarming in flight), UNSUPPORTED.
+  ACCEPTED, DENIED (invalid, not finite), FAILED (not in GUIDED; an airspeed outside AIRSPEED_MIN..MAX;
+  disarming in flight), UNSUPPORTED, as the ArduPlane SITL answers them (a COMMAND_LONG's altitude is above home;
+  an altitude change takes any target but 0 and -1, its rate 0 meaning TECS_CLMB_MAX / TECS_SINK_MAX).
   Every mode change starts by holding the current heading, altitude and airspeed; GUIDED setpoints follow.
 - MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN as ArduPilot answers it (GCS_MAVLINK::handle_preflight_reboot): the vehicle is
   always armed, so without ArduPilot's force value in param6 (``plane.FORCE_REBOOT_MAGIC``, 20190226) it is
@@ -50,6 +52,8 @@ SYSTEM_ID: Final = 1
 COMPONENT_ID: Final = 1
 #: Highest altitude a setpoint may ask for (m MSL); the lowest is the field elevation.
 MAX_ALTITUDE_M_MSL: Final = 5000.0
+#: The smallest heading-change acceleration limit (m/s^2): ArduPlane raises smaller ones (0 included) to it.
+MIN_HEADING_ACCEL_M_S2: Final = 0.05
 #: Refused frames (signing) are reported at most this often (simulation s).
 SIGNING_REPORT_S: Final = 1.0
 #: The ArduPlane modes the simulated vehicle flies (others are DENIED).
@@ -122,7 +126,7 @@ class PlaneEndpoint:
         self._encoder = codec(SYSTEM_ID, COMPONENT_ID)
         if signing is not None:
             signing.arm(self._encoder)
-        #: Simulation time of the last HEARTBEAT from the ground station's system (SYSID_MYGCS); None: none yet.
+        #: Simulation time of the last HEARTBEAT from the ground station's system (MAV_GCS_SYSID); None: none yet.
         self._gcs_seen_s: float | None = None
         self.gcs_failsafe = False
         self._refusals_reported = 0
@@ -239,7 +243,7 @@ class PlaneEndpoint:
 
     def _check_gcs_failsafe(self, t: float) -> None:
         """ArduPlane's GCS heartbeat failsafe: with FS_GCS_ENABL 1 or 2 (3: in AUTO only), once a ground station
-        was heard, FS_LONG_TIMEOUT s of silence from SYSID_MYGCS starts the long failsafe: GUIDED and AUTO switch to
+        was heard, FS_LONG_TIMEOUT s of silence from MAV_GCS_SYSID starts the long failsafe: GUIDED and AUTO switch to
         RTL when FS_LONG_ACTN is 1 (0 flies on), the manual modes, LOITER and TAKEOFF to RTL either way, RTL stays;
         a heartbeat within the timeout clears it (the mode stays). Both are announced as STATUSTEXT."""
         enabled = int(self.params["FS_GCS_ENABL"])
@@ -308,7 +312,7 @@ class PlaneEndpoint:
     def handle(self, peer: Peer, msg: MAVMessage) -> None:
         """Answer one message from ``peer``; messages for other systems are ignored, as ArduPilot does."""
         kind = msg.get_type()
-        if kind == "HEARTBEAT" and source(msg)[0] == int(self.params["SYSID_MYGCS"]):
+        if kind == "HEARTBEAT" and source(msg)[0] == int(self.params["MAV_GCS_SYSID"]):
             if self.signing is None or msg.get_signed():  # with signing, only a signed heartbeat is the station's
                 self._gcs_seen_s = self._sim_time()
             return
@@ -417,8 +421,8 @@ class PlaneEndpoint:
         low, high = self._limits()
         if not finite(cmd.p1, cmd.p2, cmd.p3) or cmd.p1 != mavlink.SPEED_TYPE_AIRSPEED:
             return mavlink.MAV_RESULT_DENIED
-        if not low <= cmd.p2 <= high:
-            return mavlink.MAV_RESULT_DENIED
+        if not low <= cmd.p2 <= high:  # outside AIRSPEED_MIN..AIRSPEED_MAX: FAILED, as ArduPlane answers
+            return mavlink.MAV_RESULT_FAILED
         return self._apply_setpoint(airspeed_m_s=cmd.p2)
 
     def _cmd_change_altitude(self, cmd: Command) -> int:
@@ -430,12 +434,18 @@ class PlaneEndpoint:
             offset = self.home[2]
         else:
             return mavlink.MAV_RESULT_DENIED
-        if not finite(cmd.p3, cmd.p7) or cmd.p3 <= 0:
+        # As ArduPlane: 0 and -1 are refused (a default, a dangerous value), any other target is taken; the rate
+        # is |p3|, 0 meaning as fast as the climb or sink limit allows.
+        if not finite(cmd.p3, cmd.p7) or cmd.p7 in (0.0, -1.0):
             return mavlink.MAV_RESULT_DENIED
         alt = cmd.p7 + offset
-        if not airfield.FIELD_ELEVATION_M <= alt <= MAX_ALTITUDE_M_MSL:
+        if not -MAX_ALTITUDE_M_MSL <= alt <= MAX_ALTITUDE_M_MSL:
             return mavlink.MAV_RESULT_DENIED
-        return self._apply_setpoint(alt_m_msl=alt, climb_rate_m_s=cmd.p3)
+        rate = abs(cmd.p3)
+        if rate == 0.0:
+            climbing = self._state is None or alt >= self._state.alt_m_msl
+            rate = self.params["TECS_CLMB_MAX" if climbing else "TECS_SINK_MAX"]
+        return self._apply_setpoint(alt_m_msl=alt, climb_rate_m_s=rate)
 
     def _cmd_change_heading(self, cmd: Command) -> int:
         if self.mode != PlaneMode.GUIDED:
@@ -444,9 +454,10 @@ class PlaneEndpoint:
             return mavlink.MAV_RESULT_DENIED
         if cmd.p1 not in (mavlink.HEADING_TYPE_COURSE_OVER_GROUND, mavlink.HEADING_TYPE_HEADING):
             return mavlink.MAV_RESULT_DENIED
-        if not (0.0 <= cmd.p2 < 360.0) or cmd.p3 <= 0:
+        if not 0.0 <= cmd.p2 < 360.0:
             return mavlink.MAV_RESULT_DENIED
-        return self._apply_setpoint(heading_deg=cmd.p2, max_centripetal_m_s2=cmd.p3)
+        # ArduPlane takes any limit, raised to MIN_HEADING_ACCEL_M_S2
+        return self._apply_setpoint(heading_deg=cmd.p2, max_centripetal_m_s2=max(cmd.p3, MIN_HEADING_ACCEL_M_S2))
 
     # -- modes -------------------------------------------------------------------------------------------------
 

@@ -11,7 +11,9 @@ Mission Planner use 255/190, and a forwarded ground station's COMMAND_ACKs must 
 Threading model: ``Link.open`` starts ONE daemon thread ("mavlink-link") that owns receiving: it reads the
 transport (waits of at most 0.1 s), decodes every message, updates the latest ``Telemetry`` and the queue of
 samples, matches COMMAND_ACKs to waiting commands, calls the ``on_message`` callbacks, and sends our HEARTBEAT
-(MAV_TYPE_GCS) at ``heartbeat_hz`` (1 Hz wall time). Every public method is thread-safe: shared data sits under
+(MAV_TYPE_GCS) at ``heartbeat_hz`` (1 Hz) of wall time and of the vehicle's clock (its time_boot_ms), whichever
+runs faster: a simulator at speed-up K hears us every simulated second, as a GCS failsafe that counts in its own
+time expects (FS_LONG_TIMEOUT). Every public method is thread-safe: shared data sits under
 one lock, sends are serialised by a second lock, and command transactions (``set_mode``, ``request_streams``,
 ``send_setpoint``) run one at a time. Every wait has a timeout in WALL seconds.
 
@@ -32,7 +34,7 @@ import logging
 import math
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, Final, TypeAlias
 
@@ -40,7 +42,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from core.errors import LinkError
 from core.state import Setpoint, Telemetry
-from mav import plane
+from mav import mission, plane
 from mav.messages import ACCEPTED_RESULT, TIMEOUT_RESULT, MAVMessage, codec, command_name, result_name, source
 from mav.signing import Signing
 from mav.transport import Transport, open_transport, parse_url
@@ -126,6 +128,12 @@ class Link:
         self.name = transport.name
         self.link_timeout_s = float(link_timeout_s)
         self._heartbeat_period_s = 1.0 / heartbeat_hz if heartbeat_hz > 0 else math.inf
+        #: The vehicle's clock (ms) as last heard, and as it was at our last heartbeat (None: not heard yet).
+        self._vehicle_ms: int | None = None
+        self._heartbeat_vehicle_ms: int | None = None
+        #: Parameter values the vehicle sent (PARAM_VALUE), by name.
+        self._params: dict[str, float] = {}
+        self._landed_state: int | None = None
         # Two codec objects: the link thread parses with one, senders pack with the other under _send_lock.
         self._signing = signing
         self._ids = (source_system, source_component)
@@ -246,13 +254,18 @@ class Link:
                 self._cond.wait(min(remaining, POLL_S))
             return self._vehicle
 
-    def _signing_hint(self) -> str:
+    def signing_refusals(self) -> str:
+        """How many frames signing refused here, and why ("" when none or unsigned): "3 frames refused by signing:
+        2 bad signature, 1 unsigned"."""
         s = self._signing
         if s is None or not s.refused_total:
             return ""
         reasons = ", ".join(f"{n} {reason}" for reason, n in sorted(s.refused_counts().items()))
-        return (f" ({s.refused_total} frames refused by signing: {reasons}; does the vehicle sign with the same "
-                "key?)")
+        return f"{s.refused_total} frames refused by signing: {reasons}"
+
+    def _signing_hint(self) -> str:
+        refusals = self.signing_refusals()
+        return f" ({refusals}; does the vehicle sign with the same key?)" if refusals else ""
 
     def latest(self) -> Telemetry | None:
         """The newest state (None before the first); no liveness check (see ``check_alive``)."""
@@ -305,6 +318,12 @@ class Link:
         """
         with self._cond:
             self._callbacks.append(callback)
+
+    def remove_message_callback(self, callback: MessageCallback) -> None:
+        """Stop calling ``callback`` (no error when it was not registered)."""
+        with self._cond:
+            if callback in self._callbacks:
+                self._callbacks.remove(callback)
 
     @property
     def encoder(self) -> Any:
@@ -377,6 +396,90 @@ class Link:
             msg = plane.message_interval_command(vehicle, name, rate_hz)
             results.extend(self._transact([msg], max(deadline - time.monotonic(), 0.0)))
         return results
+
+    def command(self, msg: MAVMessage, timeout_s: float = DEFAULT_SETPOINT_TIMEOUT_S) -> CommandResult:
+        """Send one COMMAND_LONG / COMMAND_INT (resent until acknowledged) and return its result; a missing ack
+        is a timeout result."""
+        (result,) = self._transact([msg], timeout_s)
+        return result
+
+    def landed_state(self) -> int | None:
+        """The vehicle's last EXTENDED_SYS_STATE.landed_state (MAV_LANDED_STATE; None before any)."""
+        with self._cond:
+            return self._landed_state
+
+    def request_message_rate(self, msg_id: int, rate_hz: float, timeout_s: float = DEFAULT_SETPOINT_TIMEOUT_S
+                             ) -> CommandResult:
+        """MAV_CMD_SET_MESSAGE_INTERVAL for message ``msg_id`` at ``rate_hz`` (vehicle time)."""
+        target = self._require_vehicle()
+        return self.command(plane.command_long(target, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, float(msg_id),
+                                               float(round(1e6 / rate_hz))), timeout_s)
+
+    def upload_mission(self, items: Sequence[Any], timeout_s: float = 10.0) -> int:
+        """Upload ``items`` (``mav.mission.MissionItem``, seq 0 = home) with the mission protocol: MISSION_COUNT,
+        then each item the vehicle asks for (MISSION_REQUEST or _INT) as MISSION_ITEM_INT, until its MISSION_ACK;
+        returns the ack's MAV_MISSION_RESULT. LinkError when the vehicle does not finish within ``timeout_s``
+        wall seconds (the count is re-sent while it asks for nothing)."""
+        target = self._require_vehicle()
+        requests: collections.deque[Any] = collections.deque()
+        done = threading.Event()
+        ack: list[int] = []
+
+        def listen(msg: MAVMessage) -> None:
+            if source(msg) != target:
+                return
+            kind = msg.get_type()
+            if kind in ("MISSION_REQUEST", "MISSION_REQUEST_INT"):
+                requests.append(int(msg.seq))
+            elif kind == "MISSION_ACK":
+                ack.append(int(msg.type))
+                done.set()
+
+        self.on_message(listen)
+        try:
+            deadline = time.monotonic() + timeout_s
+            count = mavlink.MAVLink_mission_count_message(target[0], target[1], len(items), mission.MISSION)
+            self.send(count)
+            last_activity = time.monotonic()
+            while not done.is_set():
+                now = time.monotonic()
+                if now > deadline:
+                    raise LinkError(f"the vehicle at {self.name} did not take the {len(items)}-item mission within "
+                                    f"{timeout_s:g} s")
+                while requests:
+                    seq = requests.popleft()
+                    if 0 <= seq < len(items):
+                        self.send(mission.item_message(items[seq], target))
+                    last_activity = now
+                if now - last_activity > 2 * RESEND_INTERVAL_S:
+                    self.send(count)
+                    last_activity = now
+                done.wait(0.02)
+        finally:
+            self.remove_message_callback(listen)
+        return ack[0]
+
+    def read_params(self, names: Sequence[str], timeout_s: float = 5.0) -> dict[str, float]:
+        """The vehicle's values of parameters ``names`` (PARAM_REQUEST_READ by name, re-asked every
+        RESEND_INTERVAL_S): every one it answered within ``timeout_s`` wall seconds; a name it does not have
+        is simply absent (ArduPilot does not answer unknown names)."""
+        vehicle = self._require_vehicle()
+        wanted = [str(n).upper() for n in names]
+        deadline = time.monotonic() + timeout_s
+        while True:
+            with self._cond:
+                missing = [n for n in wanted if n not in self._params]
+            if not missing or time.monotonic() >= deadline:
+                break
+            for name in missing:
+                self.send(plane.param_read_request(vehicle, name))
+            resend_at = min(time.monotonic() + RESEND_INTERVAL_S, deadline)
+            with self._cond:
+                while any(n not in self._params for n in missing) and time.monotonic() < resend_at:
+                    self._raise_if_failed()
+                    self._cond.wait(max(resend_at - time.monotonic(), 0.0))
+        with self._cond:
+            return {n: self._params[n] for n in wanted if n in self._params}
 
     def send_setpoint(self, setpoint: Setpoint, timeout_s: float = DEFAULT_SETPOINT_TIMEOUT_S
                       ) -> tuple[CommandResult, CommandResult, CommandResult]:
@@ -468,8 +571,9 @@ class Link:
         try:
             while not self._stop.is_set():
                 now = time.monotonic()
-                if now >= next_heartbeat:
+                if now >= next_heartbeat or self._heartbeat_due_by_vehicle_clock():
                     self._send_heartbeat()
+                    self._heartbeat_vehicle_ms = self._vehicle_ms
                     next_heartbeat = max(next_heartbeat + self._heartbeat_period_s, now)
                 data = self._transport.recv(min(POLL_S, max(next_heartbeat - time.monotonic(), 0.0)))
                 if data:
@@ -487,6 +591,17 @@ class Link:
             if self._error is None:
                 self._error = error
             self._cond.notify_all()
+
+    def _heartbeat_due_by_vehicle_clock(self) -> bool:
+        """A heartbeat period of the vehicle's clock has passed since our last heartbeat (link thread only)."""
+        now_ms, then_ms = self._vehicle_ms, self._heartbeat_vehicle_ms
+        if now_ms is None or not math.isfinite(self._heartbeat_period_s):
+            return False
+        if then_ms is None:  # the first time we hear the clock: count from here
+            self._heartbeat_vehicle_ms = now_ms
+            return False
+        # a clock that went back (the vehicle rebooted) starts the count afresh
+        return now_ms < then_ms or now_ms - then_ms >= self._heartbeat_period_s * 1000.0
 
     def _send_heartbeat(self) -> None:
         self.send(plane.gcs_heartbeat())
@@ -520,6 +635,9 @@ class Link:
             if sender == self._vehicle:
                 if msg._header.incompat_flags & mavlink.MAVLINK_IFLAG_SIGNED:
                     self._vehicle_signs = True
+                boot_ms = getattr(msg, "time_boot_ms", None)
+                if isinstance(boot_ms, int):
+                    self._vehicle_ms = boot_ms
                 state = self._decoder.feed(msg)
                 if state is not None:
                     if len(self._queue) == self._queue.maxlen:
@@ -530,6 +648,10 @@ class Link:
                     self._latest = state
                 if kind == "COMMAND_ACK":
                     self._take_ack(msg)
+                elif kind == "PARAM_VALUE":
+                    self._params[plane.param_name(msg)] = float(msg.param_value)
+                elif kind == "EXTENDED_SYS_STATE":
+                    self._landed_state = int(msg.landed_state)
             self._cond.notify_all()
             callbacks = list(self._callbacks)
         for callback in callbacks:

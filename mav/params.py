@@ -2,7 +2,7 @@
 PARAM_SET answered as ArduPilot answers them (PARAM_VALUE with the value in force, unknown names unanswered).
 
 ``default_params`` is the simulated ArduPlane's table: ArduPlane's names where ArduPlane has the parameter
-(AIRSPEED_MIN / _MAX / _CRUISE in m/s, ROLL_LIMIT_DEG, SYSID_THISMAV, SYSID_MYGCS, the GCS failsafe's FS_GCS_ENABL,
+(AIRSPEED_MIN / _MAX / _CRUISE in m/s, ROLL_LIMIT_DEG, SYSID_THISMAV, MAV_GCS_SYSID, the GCS failsafe's FS_GCS_ENABL,
 FS_LONG_TIMEOUT and FS_LONG_ACTN) plus SIM_SPEEDUP.
 """
 
@@ -16,8 +16,8 @@ from typing import Final
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from core.airframe import CESSNA_172
 from core.errors import ConfigError
-from core.units import KT_TO_M_S
 from mav.messages import MAVMessage
 
 log = logging.getLogger(__name__)
@@ -39,15 +39,20 @@ class Param:
 
 
 def default_params(system_id: int, speedup: float) -> list[Param]:
-    """The simulated vehicle's table. AIRSPEED_MIN / AIRSPEED_MAX (m/s) bound MAV_CMD_GUIDED_CHANGE_SPEED;
-    SYSID_THISMAV, ROLL_LIMIT_DEG and SIM_SPEEDUP describe the vehicle and are read-only."""
+    """The simulated vehicle's table: the Cessna 172's envelope (``core.airframe.CESSNA_172``) under ArduPlane's
+    names. AIRSPEED_MIN / AIRSPEED_MAX (m/s) bound MAV_CMD_GUIDED_CHANGE_SPEED; SYSID_THISMAV, ROLL_LIMIT_DEG and
+    SIM_SPEEDUP describe the vehicle and are read-only."""
+    c172 = CESSNA_172
     return [
         Param("SYSID_THISMAV", float(system_id), INT16, 1, 255, writable=False),
-        Param("SYSID_MYGCS", 255.0, INT16, 1, 255),
-        Param("AIRSPEED_MIN", 20.0, REAL32, 5.0, 100.0),
-        Param("AIRSPEED_MAX", 80.0, REAL32, 5.0, 100.0),
-        Param("AIRSPEED_CRUISE", 90.0 * KT_TO_M_S, REAL32, 5.0, 100.0),
-        Param("ROLL_LIMIT_DEG", 30.0, REAL32, 0.0, 90.0, writable=False),
+        Param("MAV_GCS_SYSID", 255.0, INT16, 1, 255),
+        Param("AIRSPEED_MIN", c172.airspeed_min_m_s, REAL32, 5.0, 100.0),
+        Param("AIRSPEED_MAX", c172.airspeed_max_m_s, REAL32, 5.0, 100.0),
+        Param("AIRSPEED_CRUISE", c172.airspeed_cruise_m_s, REAL32, 5.0, 100.0),
+        Param("ROLL_LIMIT_DEG", c172.roll_limit_deg, REAL32, 0.0, 90.0, writable=False),
+        # The rates an altitude change "as fast as allowed" (rate 0) is flown at, climbing and descending.
+        Param("TECS_CLMB_MAX", c172.climb_max_m_s, REAL32, 0.1, 20.0),
+        Param("TECS_SINK_MAX", c172.sink_max_m_s, REAL32, 0.1, 20.0),
         Param("SIM_SPEEDUP", float(speedup), REAL32, 0.0, math.inf, writable=False),
         # The ground-station heartbeat failsafe, as ArduPlane's (``mav.endpoint``): off by default, as there.
         Param("FS_GCS_ENABL", 0.0, INT16, 0, 3),

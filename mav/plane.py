@@ -315,10 +315,34 @@ SETPOINT_COMMANDS: Final = (mavlink.MAV_CMD_GUIDED_CHANGE_SPEED, mavlink.MAV_CMD
                             mavlink.MAV_CMD_GUIDED_CHANGE_HEADING)
 
 
+#: The rate (param3) of every MAV_CMD_GUIDED_CHANGE_ALTITUDE we send: 0, "as fast as the autopilot allows".
+#: ArduPlane moves its altitude target toward the commanded one by at most rate x dt per update, from the
+#: current altitude each time (ArduPlane/mode_guided.cpp, update_target_altitude), so a climb commanded at the
+#: primitive's 2.54 m/s is flown at a few cm/s; with 0 it flies to the primitive's end altitude within its TECS
+#: limits (TECS_CLMB_MAX / TECS_SINK_MAX), and the project's vehicle does the same.
+ALTITUDE_RATE_AS_ALLOWED: Final = 0.0
+#: How far beyond a climb's or descent's end altitude the target is put (m): an autopilot flying "as fast as
+#: allowed" closes the last metres to its target slowly (ArduPlane's TECS with its 5 s time constant), so without
+#: a lead it ends a 50.8 m step 1-3 m short, e.g. just above the 500 ft top of a runway goal.
+ALTITUDE_LEAD_M: Final = 3.0
+
+
+def with_altitude_lead(sp: Setpoint, current_alt_m: float) -> Setpoint:
+    """``sp`` with its altitude target ALTITUDE_LEAD_M beyond its end altitude in the direction of the change (a
+    level setpoint unchanged; never below airfield.MIN_TARGET_HEIGHT_M above the field)."""
+    change = sp.alt_m_msl - current_alt_m
+    if abs(change) < 1.0:
+        return sp
+    floor = airfield.FIELD_ELEVATION_M + airfield.MIN_TARGET_HEIGHT_M
+    target = sp.alt_m_msl + math.copysign(ALTITUDE_LEAD_M, change)
+    return sp.replace(alt_m_msl=max(target, min(floor, sp.alt_m_msl)))
+
+
 def setpoint_commands(target: tuple[int, int], sp: Setpoint) -> list[MAVMessage]:
     """The COMMAND_INTs that fly ``sp`` in GUIDED: MAV_CMD_GUIDED_CHANGE_SPEED (p1 airspeed, p2 m/s),
-    _ALTITUDE (frame MAV_FRAME_GLOBAL: MSL, p3 climb rate m/s, z target m) and _HEADING (p1 heading, p2 degrees
-    true in [0, 360), p3 maximum centripetal acceleration m/s^2), addressed to ``target`` (system, component)."""
+    _ALTITUDE (frame MAV_FRAME_GLOBAL: MSL, z the target m, p3 ALTITUDE_RATE_AS_ALLOWED) and _HEADING (p1
+    heading, p2 degrees true in [0, 360), p3 maximum centripetal acceleration m/s^2), addressed to ``target``
+    (system, component). ``sp.climb_rate_m_s`` is not sent (see ALTITUDE_RATE_AS_ALLOWED)."""
     heading = wrap_bearing(sp.heading_deg)
     if float(np.float32(heading)) >= 360.0:  # 359.99999... rounds to 360 in the float32 field
         heading = 0.0
@@ -328,11 +352,34 @@ def setpoint_commands(target: tuple[int, int], sp: Setpoint) -> list[MAVMessage]
     return [
         mavlink.MAVLink_command_int_message(ts, tc, frame, speed, 0, 0, float(mavlink.SPEED_TYPE_AIRSPEED),
                                             float(sp.airspeed_m_s), 0.0, 0.0, 0, 0, 0.0),
-        mavlink.MAVLink_command_int_message(ts, tc, frame, altitude, 0, 0, 0.0, 0.0, float(sp.climb_rate_m_s), 0.0,
+        mavlink.MAVLink_command_int_message(ts, tc, frame, altitude, 0, 0, 0.0, 0.0, ALTITUDE_RATE_AS_ALLOWED, 0.0,
                                             0, 0, float(sp.alt_m_msl)),
         mavlink.MAVLink_command_int_message(ts, tc, frame, turn, 0, 0, float(mavlink.HEADING_TYPE_HEADING), heading,
                                             float(sp.max_centripetal_m_s2), 0.0, 0, 0, 0.0),
     ]
+
+
+def param_read_request(target: tuple[int, int], name: str) -> MAVMessage:
+    """PARAM_REQUEST_READ of parameter ``name`` (at most 16 ASCII characters) from ``target``."""
+    return mavlink.MAVLink_param_request_read_message(target[0], target[1], name.encode("ascii")[:16], -1)
+
+
+def param_name(msg: MAVMessage) -> str:
+    """The parameter name of a PARAM_VALUE (pymavlink gives str or bytes, NUL padding possible)."""
+    raw = msg.param_id
+    text = raw.decode("ascii", "replace") if isinstance(raw, bytes | bytearray) else str(raw)
+    return text.split("\0", 1)[0]
+
+
+#: MAV_CMD_DO_SET_MISSION_CURRENT (param1: the item to fly next).
+DO_SET_MISSION_CURRENT: Final = 224
+
+
+def command_int(target: tuple[int, int], command: int, frame: int, p1: float = 0.0, p2: float = 0.0,
+                p3: float = 0.0, p4: float = 0.0, x: int = 0, y: int = 0, z: float = 0.0) -> MAVMessage:
+    """A COMMAND_INT of ``command`` in ``frame`` (x, y degE7 for global frames, z m) to ``target``."""
+    return mavlink.MAVLink_command_int_message(target[0], target[1], frame, command, 0, 0, float(p1), float(p2),
+                                               float(p3), float(p4), int(x), int(y), float(z))
 
 
 def command_long(target: tuple[int, int], command: int, *params: float) -> MAVMessage:
@@ -379,7 +426,8 @@ def message_interval_command(target: tuple[int, int], name: str, rate_hz: float)
 @dataclass(frozen=True)
 class Command:
     """A received COMMAND_LONG or COMMAND_INT brought to one shape: ``params`` p1..p7, where a COMMAND_INT's x, y
-    are p5, p6 and its z p7; ``frame`` is MAV_FRAME_GLOBAL for a COMMAND_LONG."""
+    are p5, p6 and its z p7; ``frame`` is MAV_FRAME_GLOBAL_RELATIVE_ALT for a COMMAND_LONG (ArduPilot converts a
+    COMMAND_LONG to a COMMAND_INT in that frame: its altitudes are above home)."""
 
     command: int
     frame: int
@@ -390,8 +438,9 @@ class Command:
         if msg.get_type() == "COMMAND_INT":
             return cls(msg.command, msg.frame, (msg.param1, msg.param2, msg.param3, msg.param4, float(msg.x),
                                                 float(msg.y), msg.z))
-        return cls(msg.command, mavlink.MAV_FRAME_GLOBAL, (msg.param1, msg.param2, msg.param3, msg.param4,
-                                                           msg.param5, msg.param6, msg.param7))
+        return cls(msg.command, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT, (msg.param1, msg.param2, msg.param3,
+                                                                        msg.param4, msg.param5, msg.param6,
+                                                                        msg.param7))
 
     @property
     def p1(self) -> float:

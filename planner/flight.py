@@ -37,8 +37,15 @@ RESULT_LINK_LOST: Final = "link_lost"
 RESULT_TAKEN_OVER: Final = "taken_over"
 #: The planner failed (an exception in the search): the aircraft was left holding its heading, altitude, speed.
 RESULT_PLANNER_ERROR: Final = "planner_error"
+#: The vehicle refused a setpoint command (DENIED, FAILED, ...) or never acknowledged it, twice in a row.
+RESULT_COMMAND_FAILED: Final = "command_failed"
+#: The landing goal was reached and the autopilot's own landing took the aircraft to touchdown (``fly``).
+RESULT_LANDED: Final = "landed"
+#: Getting to the start (take-off, repositioning) failed: the scenario was never flown (``fly``).
+RESULT_PHASE_FAILED: Final = "phase_failed"
 RESULTS: Final = (RESULT_GOAL, RESULT_WRONG_GOAL, RESULT_TIMEOUT, RESULT_OUT_OF_BOUNDS, RESULT_GROUND,
-                  RESULT_LINK_LOST, RESULT_TAKEN_OVER, RESULT_PLANNER_ERROR)
+                  RESULT_LINK_LOST, RESULT_TAKEN_OVER, RESULT_PLANNER_ERROR, RESULT_COMMAND_FAILED, RESULT_LANDED,
+                  RESULT_PHASE_FAILED)
 #: Decisions before an episode times out: 15 minutes of flight, a pattern from an outer start and one go-around.
 DEFAULT_MAX_STEPS: Final = 45
 
@@ -51,8 +58,12 @@ EVENT_MODE_CHANGE: Final = "mode_change"
 EVENT_ERROR: Final = "error"
 #: A search cut short at the primitive boundary (the decision is what it had found by then).
 EVENT_DEADLINE: Final = "deadline"
+#: A setpoint command refused or unacknowledged (``detail``: command, result, attempt, parameters).
+EVENT_COMMAND_FAILED: Final = "command_failed"
+#: A phase around the planner's flight (``app.phases``; ``detail.phase``: takeoff, reposition, landing, ...).
+EVENT_PHASE: Final = "phase"
 EVENT_KINDS: Final = (EVENT_START, EVENT_GOAL, EVENT_END, EVENT_LINK_LOST, EVENT_MODE_CHANGE, EVENT_ERROR,
-                      EVENT_DEADLINE)
+                      EVENT_DEADLINE, EVENT_COMMAND_FAILED, EVENT_PHASE)
 
 
 def result_of_event(code: int, wanted: int) -> str:
@@ -225,7 +236,7 @@ class Episode:
 
     @property
     def success(self) -> bool:
-        return self.result == RESULT_GOAL
+        return self.result in (RESULT_GOAL, RESULT_LANDED)
 
     @property
     def combined_robustness(self) -> float:

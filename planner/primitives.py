@@ -29,7 +29,8 @@ from typing import Final, SupportsIndex
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from core.airfield import course_to_bearing_deg
+from core.airfield import FIELD_ELEVATION_M, MIN_TARGET_HEIGHT_M, course_to_bearing_deg
+from core.airframe import Airframe
 from core.angles import wrap_course_rad
 from core.errors import ConfigError
 from core.kinematic import (
@@ -210,10 +211,11 @@ def primitive_setpoint(
     """The GUIDED-mode setpoint that flies a motion primitive from ``state``.
 
     Airspeed ``airspeed_m_s``; target altitude current + vs * duration (the current one when vs = 0), reached
-    at |vs| (500 ft/min when level); target heading = the current heading + ``heading_change_rad`` (CCW
-    positive, i.e. a positive change is a left turn); maximum centripetal acceleration v2D * |change| / duration,
-    which makes the turn rate the primitive's (0 change gives the default, so small disturbances are
-    corrected at a gentle rate).
+    at |vs| (500 ft/min when level), but never below MIN_TARGET_HEIGHT_M above the field (nor below the current
+    altitude when that is lower: an aircraft just off the runway is not told to descend); target heading = the
+    current heading + ``heading_change_rad`` (CCW positive, i.e. a positive change is a left turn); maximum
+    centripetal acceleration v2D * |change| / duration, which makes the turn rate the primitive's (0 change gives
+    the default, so small disturbances are corrected at a gentle rate).
     """
     if not (math.isfinite(duration_s) and duration_s > 0):
         raise ValueError(f"duration_s must be finite and positive, got {duration_s!r}")
@@ -221,18 +223,21 @@ def primitive_setpoint(
     rate = abs(heading_change_rad) / duration_s
     heading = float(course_to_bearing_deg(state.heading_rad + heading_change_rad))
     extra = {} if rate == 0.0 else {"max_centripetal_m_s2": v2d * rate}
+    floor = min(FIELD_ELEVATION_M + MIN_TARGET_HEIGHT_M, state.alt_m_msl)
     return Setpoint(
         airspeed_m_s=airspeed_m_s,
-        alt_m_msl=state.alt_m_msl + vs_m_s * duration_s,
+        alt_m_msl=max(state.alt_m_msl + vs_m_s * duration_s, floor),
         climb_rate_m_s=abs(vs_m_s) if vs_m_s != 0.0 else DEFAULT_CLIMB_RATE_M_S,
         heading_deg=heading,
         **extra,
     )
 
 
-def _build(variant: str, turn_labels: tuple[str, ...], bank_or_turn: str) -> PrimitiveLibrary:
+def _build(variant: str, turn_labels: tuple[str, ...], bank_or_turn: str,
+           speeds_kt: tuple[float, ...] = AIRSPEEDS_KT, vertical_speeds_fpm: tuple[float, ...] = VERTICAL_SPEEDS_FPM
+           ) -> PrimitiveLibrary:
     speed_kt, vs_fpm, turn_i = np.meshgrid(
-        np.asarray(AIRSPEEDS_KT), np.asarray(VERTICAL_SPEEDS_FPM), np.arange(N_TURNS), indexing="ij"
+        np.asarray(speeds_kt), np.asarray(vertical_speeds_fpm), np.arange(N_TURNS), indexing="ij"
     )
     speed_kt, vs_fpm, turn_i = speed_kt.ravel(), vs_fpm.ravel(), turn_i.ravel()  # speed-major order
     v = speed_kt * KT_TO_M_S
@@ -267,8 +272,7 @@ def _build(variant: str, turn_labels: tuple[str, ...], bank_or_turn: str) -> Pri
 @functools.cache
 def paper_library() -> PrimitiveLibrary:
     """The paper's library: {70, 90} kt x {0, +-500} ft/min x heading change {0, +-45, +-90} deg in 20 s."""
-    labels = tuple(f"{lab}{abs(d):.0f}" for lab, d in zip(_TURN_LABELS, PAPER_HEADING_CHANGES_DEG, strict=True))
-    return _build("paper", labels, "turn")
+    return _build("paper", _paper_labels(), "turn")
 
 
 @functools.cache
@@ -276,6 +280,87 @@ def authors_library() -> PrimitiveLibrary:
     """The authors' code's library: the same speeds and vertical speeds, bank {0, +-7, +-15} deg."""
     labels = tuple(f"{lab}{abs(d):.0f}bank" for lab, d in zip(_TURN_LABELS, AUTHORS_BANK_ANGLES_DEG, strict=True))
     return _build("authors", labels, "bank")
+
+
+def _paper_labels() -> tuple[str, ...]:
+    return tuple(f"{lab}{abs(d):.0f}" for lab, d in zip(_TURN_LABELS, PAPER_HEADING_CHANGES_DEG, strict=True))
+
+
+# --- fitted to an airframe ----------------------------------------------------------------------------------
+
+#: The slow speed is this fraction of the fast one (70/90 kt in the paper), and at least STALL_MARGIN x min.
+SLOW_TO_FAST: Final = AIRSPEEDS_KT[0] / AIRSPEEDS_KT[1]
+STALL_MARGIN: Final = 1.25
+#: Share of AIRSPEED_MAX, of the TECS limits and of ROLL_LIMIT_DEG a primitive may use.
+ENVELOPE_SHARE: Final = 0.9
+#: Two speeds closer than this are not two speeds.
+MIN_SPEED_GAP_M_S: Final = 2.0
+
+
+def c172_fits(airframe: Airframe) -> str:
+    """"" when the paper's Cessna library is inside ``airframe``'s envelope, else why not (one clause)."""
+    lib = paper_library()
+    worst_bank = float(np.degrees(np.abs(lib.bank_rad).max()))
+    v_lo, v_hi = float(lib.airspeed_m_s.min()), float(lib.airspeed_m_s.max())
+    vs = float(np.abs(lib.vs_m_s).max())
+    if v_hi > airframe.airspeed_max_m_s:
+        return f"{AIRSPEEDS_KT[1]:.0f} kt ({v_hi:.1f} m/s) is above its AIRSPEED_MAX {airframe.airspeed_max_m_s:g} m/s"
+    if v_lo < airframe.airspeed_min_m_s:
+        return f"{AIRSPEEDS_KT[0]:.0f} kt ({v_lo:.1f} m/s) is below its AIRSPEED_MIN {airframe.airspeed_min_m_s:g} m/s"
+    if vs > airframe.climb_max_m_s or vs > airframe.sink_max_m_s:
+        return (f"500 ft/min ({vs:.2f} m/s) exceeds its TECS_CLMB_MAX {airframe.climb_max_m_s:g} or TECS_SINK_MAX "
+                f"{airframe.sink_max_m_s:g} m/s")
+    if worst_bank > airframe.roll_limit_deg:
+        return f"a 90-degree turn needs {worst_bank:.0f} degrees of bank, above its ROLL_LIMIT_DEG"
+    return ""
+
+
+def airframe_library(airframe: Airframe) -> PrimitiveLibrary:
+    """The paper's 30-primitive structure at speeds and rates ``airframe`` can fly: the fast speed its cruise
+    (at most ENVELOPE_SHARE of AIRSPEED_MAX), the slow one SLOW_TO_FAST of it (at least STALL_MARGIN x
+    AIRSPEED_MIN), climb and descent at 500 ft/min or ENVELOPE_SHARE of the TECS limits if lower, turns of 45 and
+    90 degrees over 20 s. ConfigError (one sentence) when the envelope leaves no room for it."""
+    fast = min(airframe.airspeed_cruise_m_s, ENVELOPE_SHARE * airframe.airspeed_max_m_s)
+    slow = max(SLOW_TO_FAST * fast, STALL_MARGIN * airframe.airspeed_min_m_s)
+    if fast - slow < MIN_SPEED_GAP_M_S:
+        raise ConfigError(
+            f"{airframe.name}'s airspeed range (AIRSPEED_MIN {airframe.airspeed_min_m_s:g}, AIRSPEED_CRUISE "
+            f"{airframe.airspeed_cruise_m_s:g}, AIRSPEED_MAX {airframe.airspeed_max_m_s:g} m/s) leaves no room for "
+            f"two primitive speeds {MIN_SPEED_GAP_M_S:g} m/s apart above {STALL_MARGIN:g} x AIRSPEED_MIN")
+    vs_m_s = min(VERTICAL_SPEEDS_FPM[1] * FPM_TO_M_S,
+                 ENVELOPE_SHARE * airframe.climb_max_m_s, ENVELOPE_SHARE * airframe.sink_max_m_s)
+    vs_fpm = vs_m_s / FPM_TO_M_S
+    speeds_kt = (slow / KT_TO_M_S, fast / KT_TO_M_S)
+    lib = _build(f"paper@{airframe.name}", _paper_labels(), "turn", speeds_kt, (0.0, vs_fpm, -vs_fpm))
+    bank = float(np.degrees(np.abs(lib.bank_rad).max()))
+    if bank > ENVELOPE_SHARE * airframe.roll_limit_deg:
+        raise ConfigError(f"{airframe.name} cannot turn 90 degrees in {DURATION_S} s at {fast:.1f} m/s: that needs "
+                          f"{bank:.0f} degrees of bank, its ROLL_LIMIT_DEG is {airframe.roll_limit_deg:g}")
+    return lib
+
+
+#: ``library_for`` choices: the Cessna library, the one fitted to the airframe, or the first that can be flown.
+LIBRARY_CHOICES: Final = ("auto", "c172", "airframe")
+
+
+def library_for(airframe: Airframe, choice: str = "auto") -> PrimitiveLibrary:
+    """The library to fly ``airframe`` with: "c172" the paper's (ConfigError if the airframe cannot fly it),
+    "airframe" ``airframe_library``, "auto" the paper's when it fits, else the fitted one."""
+    if choice not in LIBRARY_CHOICES:
+        raise ConfigError(f"unknown primitive library choice {choice!r}; valid: {', '.join(LIBRARY_CHOICES)}")
+    why = c172_fits(airframe)
+    if choice == "c172" and why:
+        raise ConfigError(f"the Cessna 172 primitives cannot be flown by {airframe.name}: {why}")
+    if choice == "airframe" or why:
+        return airframe_library(airframe)
+    return paper_library()
+
+
+def scaled_steps(steps: int, library: PrimitiveLibrary) -> int:
+    """``steps`` decisions of the paper's library, as many for ``library`` as cover the same distance: scaled by
+    the ratio of the two libraries' mean airspeeds."""
+    ratio = float(paper_library().airspeed_m_s.mean() / library.airspeed_m_s.mean())
+    return max(1, int(math.ceil(steps * ratio - 1e-9)))
 
 
 def build_library(variant: str = DEFAULT_VARIANT) -> PrimitiveLibrary:

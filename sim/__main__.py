@@ -3,6 +3,7 @@
     python -m sim --model {kinematic,jsbsim} --listen URL [--start NAME] [--speedup K] [--seed N]
                   [--wind calm|random|SPEED_KT@DIR_DEG[Ggust]]
                   [--signing-key FILE | --signing-passphrase TEXT [--allow-unsigned-readonly]]
+                  [--param NAME=VALUE]... [--parent PID]
 
 ``--wind`` (default calm; ``core.wind.WindSpec``) is drawn once from ``--seed`` (``WindSpec.draw``): a mean wind
 and its gusts. The kinematic model flies it with its Gauss-Markov gusts and the autopilot tracking error
@@ -14,7 +15,10 @@ the same as in-process evaluation flies.
 ``--signing-key`` / ``--signing-passphrase`` turn on MAVLink 2 signing (``mav.signing``): the vehicle signs
 everything and refuses commands, mode changes and every other input not signed with the key (or replayed),
 counting and reporting them as STATUSTEXT; ``--allow-unsigned-readonly`` still answers unsigned read-only
-requests (heartbeats, stream rates, parameter and mission reads).
+requests (heartbeats, parameter and mission reads).
+
+``--parent PID``: stop (as on SIGTERM) once PID is no longer this process's parent. ``app.simproc`` passes its
+own pid, so a ``fly`` killed with SIGKILL leaves no simulator flying on.
 
 Prints the wind drawn on stderr (one line, ``wind ...``) and then ``listening URL`` on stdout (one line per
 listen URL, flushed) once it is serving, so a parent that asked for port 0 can read the port. Exit status: 0
@@ -27,9 +31,12 @@ from __future__ import annotations
 import argparse
 import logging
 import math
+import os
 import signal
 import sys
-from collections.abc import Sequence
+import threading
+import time
+from collections.abc import Callable, Sequence
 from types import FrameType
 from typing import NoReturn
 
@@ -85,6 +92,25 @@ def _params(items: Sequence[str]) -> dict[str, float]:
     return out
 
 
+#: Wall seconds between two looks at whether the parent given with --parent is still alive.
+PARENT_POLL_S = 0.5
+
+
+def _stop_with_parent(pid: int, stop: Callable[[], None]) -> None:
+    """Call ``stop`` once process ``pid`` is no longer our parent (it died and we were handed to another)."""
+
+    def watch() -> None:
+        while os.getppid() == pid:
+            time.sleep(PARENT_POLL_S)
+        stop()
+        try:  # the parent held the read end of our stderr: this may be a broken pipe now
+            print(f"python -m sim: parent process {pid} is gone: stopping", file=sys.stderr, flush=True)
+        except OSError:
+            pass
+
+    threading.Thread(target=watch, daemon=True, name="parent-watch").start()
+
+
 def _parser() -> _Parser:
     p = _Parser(prog="python -m sim", description="Serve a simulated aircraft over MAVLink as an ArduPlane.")
     p.add_argument("--model", required=True, choices=MODELS, help="aircraft model")
@@ -111,6 +137,9 @@ def _parser() -> _Parser:
                    help="with signing: still answer unsigned parameter and mission reads (never a command)")
     p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                    help="set a vehicle parameter at start (repeatable), e.g. FS_GCS_ENABL=1 FS_LONG_ACTN=1")
+    p.add_argument("--parent", type=_seed, default=None, metavar="PID",
+                   help="stop when process PID stops being this one's parent (it died): how fly and the tests "
+                        "keep no simulator behind")
     p.add_argument("-v", "--verbose", action="store_true", help="log what the vehicle does (stderr)")
     return p
 
@@ -154,6 +183,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
+    if args.parent is not None:
+        _stop_with_parent(args.parent, vehicle.request_stop)
     seeded = "unseeded" if args.seed is None else f"seed {args.seed}"
     print(f"python -m sim: wind {wind} (--wind {args.wind}, {seeded})", file=sys.stderr, flush=True)
     try:

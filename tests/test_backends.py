@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable
 
@@ -9,11 +10,18 @@ import numpy as np
 import pytest
 
 from core import kinematic
-from core.airfield import PATTERN_ALTITUDE_M_MSL, bearing_deg_to_course, course_to_bearing_deg
+from core.airfield import (
+    FIELD_ELEVATION_M,
+    MIN_TARGET_HEIGHT_M,
+    PATTERN_ALTITUDE_M_MSL,
+    bearing_deg_to_course,
+    course_to_bearing_deg,
+)
 from core.angles import wrap_pi
 from core.errors import SimulationError
 from core.state import AircraftState, Setpoint
 from core.units import KT_TO_M_S
+from mav.plane import ALTITUDE_LEAD_M, with_altitude_lead
 from planner.primitives import paper_library, primitive_setpoint
 from sim.autopilot import AutopilotLimits, bank_command, vs_command
 from sim.backend import AircraftBackend
@@ -169,6 +177,17 @@ def test_primitive_setpoint_follows_the_formula() -> None:
     assert level.alt_m_msl == s.alt_m_msl and level.climb_rate_m_s == pytest.approx(2.54)
 
 
+@pytest.mark.parametrize("height_m", [10.0, 30.0, 60.0, 200.0])
+def test_no_descent_is_commanded_below_the_safe_height(height_m: float) -> None:
+    s = dataclasses.replace(level_start(V70), alt_m_msl=FIELD_ELEVATION_M + height_m)
+    floor = FIELD_ELEVATION_M + MIN_TARGET_HEIGHT_M
+    down = primitive_setpoint(s, V70, -2.54, 0.0)
+    # a descent ends at the safe height, or at once when already below it; a climb is untouched
+    assert down.alt_m_msl == pytest.approx(max(s.alt_m_msl - 2.54 * 20.0, min(floor, s.alt_m_msl)))
+    assert down.alt_m_msl >= min(floor, s.alt_m_msl)
+    assert primitive_setpoint(s, V70, 2.54, 0.0).alt_m_msl == pytest.approx(s.alt_m_msl + 2.54 * 20.0)
+
+
 # --- the kinematic backend's autopilot ---------------------------------------------------------------------------
 
 
@@ -278,3 +297,19 @@ def test_kinematic_rejects_bad_configuration() -> None:
         KinematicBackend(substep_s=0.0)
     with pytest.raises(ValueError):
         KinematicBackend().reset(level_start().replace(airspeed_m_s=0.0), hold(level_start()))
+
+
+def test_a_climb_or_descent_is_commanded_a_little_beyond_its_end() -> None:
+    sp = primitive_setpoint(level_start(V70), V70, 2.54, 0.0)
+    here = level_start(V70).alt_m_msl
+    assert with_altitude_lead(sp, here).alt_m_msl == pytest.approx(sp.alt_m_msl + ALTITUDE_LEAD_M)
+    down = primitive_setpoint(level_start(V70), V70, -2.54, 0.0)
+    assert with_altitude_lead(down, here).alt_m_msl == pytest.approx(down.alt_m_msl - ALTITUDE_LEAD_M)
+    level = primitive_setpoint(level_start(V70), V70, 0.0, 0.0)
+    assert with_altitude_lead(level, here) == level
+    # never below the safe height: a descent to it stays there
+    floor = FIELD_ELEVATION_M + MIN_TARGET_HEIGHT_M
+    low = dataclasses.replace(level_start(V70), alt_m_msl=floor + 20.0)
+    to_floor = primitive_setpoint(low, V70, -2.54, 0.0)
+    assert to_floor.alt_m_msl == pytest.approx(floor)
+    assert with_altitude_lead(to_floor, low.alt_m_msl).alt_m_msl == pytest.approx(floor)

@@ -8,6 +8,7 @@ schema in ``logs.topics``.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -117,11 +118,16 @@ def _port_closed(port: int) -> bool:
 
 
 def _pid_gone(pid: int) -> bool:
+    """The process has exited (an orphan whose new parent has not reaped it yet, a zombie, counts as exited)."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
         return True
-    return False
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return stat.rsplit(")", 1)[1].split()[0] == "Z"
 
 
 def _validate(log: FlightLog) -> None:
@@ -236,6 +242,33 @@ def _check_default_timeout(tmp_path: Path, sim: str, steps: int) -> None:
 
 
 @pytest.mark.slow
+def test_a_killed_fly_takes_its_simulator_along(tmp_path: Path) -> None:
+    """SIGKILL of fly alone (not its process group): the simulator it started sees itself orphaned and stops."""
+    # --json: the progress lines go to stderr
+    proc = _start([sys.executable, "-m", "app", "fly", "--sim", "kinematic", "--speedup", "5", "--max-steps", "50",
+                   "--policy", "heuristic", "--json", "--log", str(tmp_path / "f.mcap")], tmp_path)
+    pid = None
+    try:
+        assert proc.stderr is not None
+        deadline = time.monotonic() + 60.0
+        while pid is None and time.monotonic() < deadline:
+            line = proc.stderr.readline()
+            assert line, "fly ended before it started its simulator"
+            found = SIM_LINE.search(line)
+            if found:
+                pid = int(found.group(1))
+        assert pid is not None, "fly did not report its simulator within 60 s"
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=5.0)
+        deadline = time.monotonic() + 5.0
+        while not _pid_gone(pid) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert _pid_gone(pid), f"simulator pid {pid} still running 5 s after its fly was killed"
+    finally:
+        _kill_group(proc)
+
+
+@pytest.mark.slow
 def test_fly_kinematic_times_out_and_records_everything(tmp_path: Path) -> None:
     _check_default_timeout(tmp_path, "kinematic", 3)
 
@@ -278,12 +311,12 @@ def test_fly_setpoints_follow_the_boundaries(tmp_path: Path) -> None:
 # --- link failures --------------------------------------------------------------------------------------------
 
 
-@pytest.fixture
-def fly_simulator(tmp_path: Path) -> Iterator[tuple[subprocess.Popen[str], str]]:
-    """``python -m sim --model kinematic --listen tcp:127.0.0.1:0 --speedup 10`` and the URL it serves;
+@contextlib.contextmanager
+def _simulator(tmp_path: Path, *args: str) -> Iterator[tuple[subprocess.Popen[str], str]]:
+    """``python -m sim --model kinematic --listen tcp:127.0.0.1:0 --speedup 10 ARGS`` and the URL it serves;
     killed by process group afterwards."""
     proc = _start([sys.executable, "-m", "sim", "--model", "kinematic", "--listen", "tcp:127.0.0.1:0",
-                   "--speedup", "10"], tmp_path)
+                   "--speedup", "10", *args], tmp_path)
     lines: queue.Queue[str | None] = queue.Queue()
 
     def pump() -> None:
@@ -299,6 +332,12 @@ def fly_simulator(tmp_path: Path) -> Iterator[tuple[subprocess.Popen[str], str]]
         yield proc, line.split(None, 1)[1].strip()
     finally:
         _kill_group(proc)
+
+
+@pytest.fixture
+def fly_simulator(tmp_path: Path) -> Iterator[tuple[subprocess.Popen[str], str]]:
+    with _simulator(tmp_path) as served:
+        yield served
 
 
 def _wait_for_decision(log_path: Path, proc: subprocess.Popen[str], timeout_s: float) -> int:
@@ -393,3 +432,28 @@ def test_fly_to_a_closed_port_exits_3_with_one_sentence(tmp_path: Path, monkeypa
     assert len(lines) == 1 and lines[0].startswith("error: ") and str(port) in lines[0], err
     assert "connection refused" in lines[0]
     assert not (tmp_path / "none.mcap").exists()
+
+
+@pytest.mark.slow
+def test_fly_fits_its_primitives_to_a_small_airframe_and_refuses_the_cessna_ones(tmp_path: Path) -> None:
+    """A vehicle with ArduPilot's default SITL plane envelope: 70/90 kt are above its AIRSPEED_MAX."""
+    envelope = ("--param", "AIRSPEED_MIN=10", "--param", "AIRSPEED_CRUISE=22", "--param", "AIRSPEED_MAX=30")
+    with _simulator(tmp_path, *envelope) as (_, url):
+        refused = _fly(tmp_path, "--connect", url, "--primitives", "c172", "--json", "--log", str(tmp_path / "r.mcap"))
+        assert refused.returncode == 2, refused.stderr
+        assert ("the Cessna 172 primitives cannot be flown by the vehicle: 90 kt (46.3 m/s) is above its "
+                "AIRSPEED_MAX 30 m/s") in refused.stderr
+        assert "Traceback" not in refused.stderr
+        log_path = tmp_path / "fitted.mcap"
+        run = _fly(tmp_path, "--connect", url, "--policy", "heuristic", "--simulations", "50", "--max-steps", "2",
+                   "--json", "--log", str(log_path))
+    assert run.result["result"] == "timeout" and run.result["steps"] == 2, run.stderr
+    assert "primitives fitted to the vehicle: 17.1 and 22.0 m/s" in run.stderr
+    log = read_flight(log_path)
+    cfg = log.config
+    assert cfg["primitives"] == "paper@the vehicle" and cfg["airframe.airspeed_max_m_s"] == "30.0"
+    assert cfg["max_steps"] == "2"
+    speeds = {round(c["params"]["airspeed_m_s"], 3) for c in log.payloads(topics.LINK_COMMAND.name)
+              if c["command"] == "MAV_CMD_GUIDED_CHANGE_SPEED"}
+    assert speeds and speeds <= {round(22.0 * 70.0 / 90.0, 3), 22.0}, speeds
+    assert all(c["result"] == "ACCEPTED" for c in log.payloads(topics.LINK_COMMAND.name))

@@ -835,3 +835,41 @@ def test_station_mode_loiter_stops_the_planner_within_a_second(tmp_path: Path, m
     # no setpoint after the station's command
     sent = [m for m in flight.messages["/link/command"] if m.publish_time_ns / 1e9 > commands[0]._timestamp]
     assert sent == []
+
+
+@pytest.mark.slow
+@needs_mavproxy
+@pytest.mark.parametrize("station_key", ["staple42", "wrong-key"])
+def test_a_signed_flight_takes_the_signing_stations_command_and_refuses_a_wrong_key(
+        tmp_path: Path, mavproxy: Any, station_key: str) -> None:
+    """``fly --signing-passphrase P --gcs URL``: MAVProxy with ``signing key P`` sees the vehicle and takes control
+    with ``mode LOITER``; a station with another key gets nothing it can verify and its mode change is refused."""
+    station, port, tlog = mavproxy(f"set param_ftp 0;signing key {station_key}", interactive=True)
+    mcap = tmp_path / "flight.mcap"
+    fly = _app("fly", "--start", "SW", "--goal", "R26", "--speedup", "10", "--max-steps", "6", "--simulations",
+               "50", "--log", str(mcap), "--gcs", f"udpout:127.0.0.1:{port}", "--signing-passphrase", "staple42",
+               "--json", cwd=tmp_path)
+    try:
+        fly.wait_for("step  2")
+        station.send("mode LOITER")
+        code = fly.wait()
+    finally:
+        fly.stop()
+    station.stop()
+    out = json.loads(fly.lines[-1])
+    flight = read_flight(mcap)
+    kinds = [m.data["kind"] for m in flight.messages["/flight/event"]]
+    if station_key == "staple42":
+        assert code == 1 and out["result"] == "taken_over" and out["steps"] < 6, fly.output[-3000:]
+        assert "planner stopped: ground station switched to LOITER" in fly.output
+        assert "mode_change" in kinds
+        # MAVProxy verified our frames: it decoded the vehicle's GUIDED heartbeat and the decisions
+        assert "Mode GUIDED" in station.output
+        beats = _from(_tlog(tlog), "HEARTBEAT")
+        assert beats and all(b._header.incompat_flags & mavlink.MAVLINK_IFLAG_SIGNED for b in beats)
+        assert "refused by signing" not in fly.output
+    else:
+        # the station's command never reached the vehicle; the flight ran its course
+        assert code == 1 and out["result"] == "timeout" and out["steps"] == 6, fly.output[-3000:]
+        assert "mode_change" not in kinds
+        assert "ground station: " in fly.output and "frames refused by signing" in fly.output, fly.output[-3000:]

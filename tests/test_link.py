@@ -229,7 +229,7 @@ def test_commands_in_memory() -> None:
         assert [m.command for m in ints[:3]] == [43000, 43001, 43002]  # pipelined: all three at once
         sp, al, hd = ints[:3]
         assert (sp.param1, sp.param2) == (mavlink.SPEED_TYPE_AIRSPEED, 36.0)
-        assert (al.frame, al.z, al.param3) == (mavlink.MAV_FRAME_GLOBAL, 700.0, pytest.approx(2.54))
+        assert (al.frame, al.z, al.param3) == (mavlink.MAV_FRAME_GLOBAL, 700.0, 0.0)  # rate 0: as fast as allowed
         assert (hd.param1, hd.param2, hd.param3) == (mavlink.HEADING_TYPE_HEADING, 0.0, pytest.approx(3.6))
         assert all((m.target_system, m.target_component) == (1, 1) for m in ints)
         assert all((m.get_srcSystem(), m.get_srcComponent()) == (255, 195) for m in ints)
@@ -333,6 +333,16 @@ def test_link_timeout_in_memory() -> None:
 # --- loopback against sim.vehicle (kinematic model) --------------------------------------------------------------
 
 
+def test_parameters_are_read_by_name_and_unknown_ones_are_absent(vehicle_serve: Serve, link_open: OpenLink) -> None:
+    vehicle = _kinematic_vehicle(vehicle_serve, start="W", params={"AIRSPEED_MAX": 30.0})
+    link = link_open(vehicle.url)
+    link.wait_heartbeat(2.0)
+    started = time.monotonic()
+    got = link.read_params(["airspeed_max", "TECS_CLMB_MAX", "NO_SUCH_PARAM"], timeout_s=1.0)
+    assert got == {"AIRSPEED_MAX": 30.0, "TECS_CLMB_MAX": 3.0}
+    assert time.monotonic() - started < 3.0  # the unknown name costs the timeout, no more
+
+
 def test_heartbeat_and_state_at_kbtp(vehicle_serve: Serve, link_open: OpenLink) -> None:
     vehicle = _kinematic_vehicle(vehicle_serve, start="W")
     link = link_open(vehicle.url)
@@ -393,12 +403,13 @@ def test_setpoints_need_guided(vehicle_serve: Serve, link_open: OpenLink) -> Non
     ]  # fmt: skip
     assert all(r.ok and r.latency_s < 0.5 for r in results), results
     sp = vehicle.setpoint
+    # the climb is asked "as fast as allowed" (rate 0), which the vehicle flies at its TECS_CLMB_MAX
     assert (sp.airspeed_m_s, sp.alt_m_msl, sp.climb_rate_m_s, sp.heading_deg, sp.max_centripetal_m_s2) == (
-        40.0, 800.0, 2.0, 45.0, 2.0,
+        40.0, 800.0, 3.0, 45.0, 2.0,
     )  # fmt: skip
-    assert vehicle.setpoint == wanted
+    assert vehicle.setpoint == wanted.replace(climb_rate_m_s=3.0)
     # Out of the vehicle's range: a refusal is a result, not an error.
-    assert link.send_setpoint(wanted.replace(airspeed_m_s=150.0))[0].result == "DENIED"
+    assert link.send_setpoint(wanted.replace(airspeed_m_s=150.0))[0].result == "FAILED"
 
 
 def test_ninety_degree_turn_takes_twenty_seconds(vehicle_serve: Serve, link_open: OpenLink) -> None:
@@ -522,3 +533,26 @@ def _wait_until(condition: Callable[[], bool], what: str, timeout_s: float = 5.0
         if time.monotonic() > deadline:
             pytest.fail(f"not within {timeout_s:g} s: {what}")
         time.sleep(0.01)
+
+
+def test_heartbeats_keep_pace_with_a_fast_vehicle_clock() -> None:
+    """A simulator at speed-up 20 hears a 1 Hz heartbeat every simulated second, not every 20; a reboot (its clock
+    going back) does not stop them."""
+    v = _MemoryVehicle(lambda m: mavlink.MAV_RESULT_ACCEPTED)
+    link = Link(v, heartbeat_hz=1.0)
+    link.start()
+    try:
+        c = v.codec
+        v.push(c.enc.heartbeat_encode(1, 3, ARMED, GUIDED, 4, 3))
+        link.wait_heartbeat(1.0)
+        for start_ms in (100_000, 0):  # then a reboot
+            n0 = len(v.of_type("HEARTBEAT"))
+            t0 = time.monotonic()
+            for k in range(1, 101):  # 10 s of vehicle time at 10 Hz in about 0.5 s of wall time
+                v.push(c.enc.attitude_encode(start_ms + 100 * k, 0, 0, 0, 0, 0, 0))
+                time.sleep(0.005)
+            _wait_until(lambda n0=n0: len(v.of_type("HEARTBEAT")) >= n0 + 9, "a heartbeat per second of vehicle time")
+            wall = time.monotonic() - t0
+            assert len(v.of_type("HEARTBEAT")) - n0 <= 11 + wall  # one per vehicle second (and one per wall second)
+    finally:
+        link.close()

@@ -12,9 +12,17 @@ import pytest
 from app.loop import DEADLINE_MARGIN_S, FlightLoop
 from app.setup import build_setup
 from core import airfield
-from mav.link import Link
+from mav.link import TIMEOUT_RESULT, CommandResult, Link
 from planner.decision import Decision, Planner
-from planner.flight import EVENT_DEADLINE, EVENT_END, EVENT_ERROR, RESULT_PLANNER_ERROR, EventRecord
+from planner.flight import (
+    EVENT_COMMAND_FAILED,
+    EVENT_DEADLINE,
+    EVENT_END,
+    EVENT_ERROR,
+    RESULT_COMMAND_FAILED,
+    RESULT_PLANNER_ERROR,
+    EventRecord,
+)
 
 SPEEDUP = 20.0
 
@@ -64,8 +72,10 @@ class _Planner:
         return decision
 
 
-def _loop(vehicle_serve: Any, planner: _Planner, steps: int) -> tuple[FlightLoop, _Events, Link, Any]:
-    vehicle = vehicle_serve("W", speedup=SPEEDUP)
+def _loop(vehicle_serve: Any, planner: _Planner, steps: int, **vehicle_kwargs: Any
+          ) -> tuple[FlightLoop, _Events, Link, Any]:
+    vehicle_kwargs.setdefault("speedup", SPEEDUP)
+    vehicle = vehicle_serve("W", **vehicle_kwargs)
     link = Link.open(vehicle.urls[0], timeout_s=5.0)
     link.wait_heartbeat(timeout_s=5.0)
     events = _Events()
@@ -78,14 +88,16 @@ def _planner(simulations: int) -> Planner:
 
 
 def test_a_search_that_would_overrun_the_boundary_is_cut_and_nothing_is_late(vehicle_serve: Any) -> None:
-    # 400 simulations in batches of 8 at 60 ms a batch take 3 s of wall time; a primitive lasts 1 s at speed-up 20.
-    planner = _Planner(_planner(400), batch_s=0.06)
-    loop, events, link, _ = _loop(vehicle_serve, planner, 3)
+    # 600 simulations in batches of 8 at 40 ms a batch take 3 s of wall time; a primitive lasts 2 s at speed-up
+    # 10. The search looks at its deadline between batches, so a batch must be shorter than the margin (0.5 s of
+    # simulation = 50 ms of wall time here) for the cut to land before the boundary.
+    planner = _Planner(_planner(600), batch_s=0.04)
+    loop, events, link, _ = _loop(vehicle_serve, planner, 3, speedup=10.0)
     with link:
         outcome = loop.run()
     assert outcome.steps == 3 and outcome.late_boundaries == 0
-    assert planner.simulations[0] == 400  # decision 0 is made before the flight starts: no boundary to meet
-    assert all(0 < n < 400 for n in planner.simulations[1:]), planner.simulations
+    assert planner.simulations[0] == 600  # decision 0 is made before the flight starts: no boundary to meet
+    assert all(0 < n < 600 for n in planner.simulations[1:]), planner.simulations
     cut = [e for e in events.events if e.kind == EVENT_DEADLINE]
     assert [e.detail["step"] for e in cut] == [2, 3]
     assert [e.detail["simulations"] for e in cut] == planner.simulations[1:]
@@ -110,3 +122,45 @@ def test_a_failing_planner_leaves_the_aircraft_holding_and_ends_the_flight_clean
     assert hold.alt_m_msl == pytest.approx(state.state.alt_m_msl, abs=15.0)
     assert hold.airspeed_m_s == pytest.approx(state.state.airspeed_m_s, abs=1.0)
     assert len(events.commands) == 3 * 2 + 3  # two decisions' setpoints, then the hold
+
+
+def test_a_refused_setpoint_is_sent_once_more_then_the_flight_ends_naming_the_command(vehicle_serve: Any) -> None:
+    # ArduPilot's default SITL plane: AIRSPEED_MAX 30 m/s, below the Cessna library's 70 and 90 kt.
+    planner = _Planner(_planner(20))
+    loop, events, link, vehicle = _loop(vehicle_serve, planner, 5, params={"AIRSPEED_MAX": 30.0})
+    with link:
+        outcome = loop.run()
+    assert outcome.result == RESULT_COMMAND_FAILED and outcome.steps == 0
+    assert outcome.message.startswith("the vehicle answered FAILED to MAV_CMD_GUIDED_CHANGE_SPEED (airspeed_m_s ")
+    assert outcome.message.endswith(") twice")
+    refusals = [e for e in events.events if e.kind == EVENT_COMMAND_FAILED]
+    assert [(e.detail["command"], e.detail["attempt"]) for e in refusals] == [
+        ("MAV_CMD_GUIDED_CHANGE_SPEED", 1), ("MAV_CMD_GUIDED_CHANGE_SPEED", 2)]
+    assert all(e.detail["airspeed_m_s"] > 30.0 for e in refusals)
+    # the whole setpoint twice, then nothing; no search beyond the first decision
+    assert [c.params["attempt"] for c in events.commands] == [1, 1, 1, 2, 2, 2]
+    assert planner.simulations == [20]
+    assert events.events[-1].kind == EVENT_END and events.events[-1].detail["result"] == RESULT_COMMAND_FAILED
+
+
+def test_a_setpoint_refused_once_is_flown_after_its_second_sending(vehicle_serve: Any) -> None:
+    planner = _Planner(_planner(20))
+    loop, events, link, vehicle = _loop(vehicle_serve, planner, 2)
+    real = link.send_setpoint
+    calls: list[int] = []
+
+    def refuse_the_first(sp: Any, *args: Any, **kwargs: Any) -> Any:
+        calls.append(1)
+        speed, altitude, heading = real(sp, *args, **kwargs)
+        if len(calls) == 1:  # as if the first speed command was lost: no ack
+            speed = CommandResult(speed.command, TIMEOUT_RESULT, 1.0)
+        return speed, altitude, heading
+
+    link.send_setpoint = refuse_the_first  # type: ignore[method-assign]
+    with link:
+        outcome = loop.run()
+    assert outcome.steps == 2 and outcome.result != RESULT_COMMAND_FAILED
+    assert len(calls) == 3  # decision 1 twice, decision 2 once
+    (refusal,) = [e for e in events.events if e.kind == EVENT_COMMAND_FAILED]
+    assert (refusal.detail["command"], refusal.detail["result"], refusal.detail["attempt"]) == (
+        "MAV_CMD_GUIDED_CHANGE_SPEED", TIMEOUT_RESULT, 1)

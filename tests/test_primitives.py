@@ -10,6 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
+from core.airframe import CESSNA_172, Airframe
 from core.angles import wrap_course_rad
 from core.errors import ConfigError
 from core.kinematic import CHI, VS, V, X, Y, Z, propagate
@@ -255,3 +256,60 @@ def test_a_smaller_library_rolls_out_the_same() -> None:
     )
     s = np.array([[0.0, 0.0, 500.0, 0.5, 40.0, 0.0]])
     np.testing.assert_array_equal(sub.rollout(s), PAPER.rollout(s)[:, :3])
+
+
+# --- fitted to an airframe ----------------------------------------------------------------------------------
+
+#: ArduPilot's default SITL plane (Tools/autotest/models/plane.parm), TECS limits at ArduPlane's defaults.
+SITL_PLANE = {"AIRSPEED_MIN": 10.0, "AIRSPEED_CRUISE": 22.0, "AIRSPEED_MAX": 30.0, "ROLL_LIMIT_DEG": 65.0}
+
+
+def test_the_cessna_library_is_kept_for_the_cessna_and_a_small_plane_gets_one_fitted_to_it() -> None:
+    assert pr.library_for(CESSNA_172) is pr.paper_library()
+    assert pr.c172_fits(CESSNA_172) == ""
+    small = Airframe.from_params(SITL_PLANE, "the SITL plane")
+    assert (small.climb_max_m_s, small.sink_max_m_s) == (5.0, 5.0)  # ArduPlane's defaults when not reported
+    assert pr.c172_fits(small) == "90 kt (46.3 m/s) is above its AIRSPEED_MAX 30 m/s"
+    lib = pr.library_for(small)
+    paper = pr.paper_library()
+    assert lib.variant == "paper@the SITL plane" and lib.n_actions == paper.n_actions
+    # the same structure, index for index: two speeds, level/climb/descent, straight/45/90 over 20 s
+    np.testing.assert_allclose(lib.heading_change_rad, paper.heading_change_rad)
+    np.testing.assert_allclose(np.sign(lib.vs_m_s), np.sign(paper.vs_m_s))
+    assert [n.split("/", 1)[1] for n in lib.names] == [n.split("/", 1)[1] for n in paper.names]
+    fast, slow = 22.0, 22.0 * 70.0 / 90.0
+    np.testing.assert_allclose(lib.airspeed_m_s, np.repeat([slow, fast], 15))
+    assert lib.names[0].startswith("33kt/") and lib.names[15].startswith("43kt/")
+    assert np.all(np.abs(lib.vs_m_s) <= 500.0 * FPM_TO_M_S + 1e-12)
+    assert np.degrees(np.abs(lib.bank_rad).max()) <= 0.9 * 65.0
+    # inside the envelope, with the stall margin
+    assert lib.airspeed_m_s.min() >= 1.25 * small.airspeed_min_m_s and lib.airspeed_m_s.max() <= 30.0
+    # its primitives are as the kinematic model flies them
+    np.testing.assert_allclose(lib.rel_samples, propagate(_origins(lib), lib.controls, pr.N_SAMPLES, 1.0))
+    assert pr.scaled_steps(45, lib) == math.ceil(45 * paper.airspeed_m_s.mean() / lib.airspeed_m_s.mean())
+    assert pr.scaled_steps(45, paper) == 45
+
+
+def _origins(lib: pr.PrimitiveLibrary) -> np.ndarray:
+    origin = np.zeros((lib.n_actions, 6))
+    origin[:, V], origin[:, VS] = lib.airspeed_m_s, lib.vs_m_s
+    return origin
+
+
+def test_slow_climbers_get_gentler_climbs_and_an_envelope_without_room_is_refused() -> None:
+    lazy = Airframe.from_params({**SITL_PLANE, "TECS_CLMB_MAX": 1.5, "TECS_SINK_MAX": 4.0})
+    lib = pr.airframe_library(lazy)
+    np.testing.assert_allclose(np.abs(lib.vs_m_s).max(), 0.9 * 1.5)
+    assert lib.names[5] == f"33kt/+{0.9 * 1.5 / FPM_TO_M_S:.0f}fpm/S0"
+    with pytest.raises(ConfigError, match="leaves no room for two primitive speeds"):
+        pr.airframe_library(Airframe.from_params({**SITL_PLANE, "AIRSPEED_MIN": 17.0}))
+    with pytest.raises(ConfigError, match="needs 10 degrees of bank, its ROLL_LIMIT_DEG is 8"):
+        pr.airframe_library(Airframe.from_params({**SITL_PLANE, "ROLL_LIMIT_DEG": 8.0}))
+    with pytest.raises(ConfigError, match="cannot be flown by the vehicle: 90 kt"):
+        pr.library_for(Airframe.from_params(SITL_PLANE), "c172")
+    with pytest.raises(ConfigError, match="did not report AIRSPEED_MAX"):
+        Airframe.from_params({k: v for k, v in SITL_PLANE.items() if k != "AIRSPEED_MAX"})
+    with pytest.raises(ConfigError, match="is not below AIRSPEED_MAX"):
+        Airframe.from_params({**SITL_PLANE, "AIRSPEED_MIN": 30.0})
+    with pytest.raises(ConfigError, match="finite positive"):
+        Airframe.from_params({**SITL_PLANE, "ROLL_LIMIT_DEG": math.nan})

@@ -383,6 +383,20 @@ def test_leaving_guided_holds_current_state(vehicle_serve: Serve, vehicle_connec
     assert all(abs(hud.heading - hold.heading_deg) <= 1.0 for hud in huds), [h.heading for h in huds]
 
 
+def test_an_altitude_change_at_rate_0_is_flown_at_the_climb_or_sink_limit(
+        vehicle_serve: Serve, vehicle_connect: Connect) -> None:
+    vehicle = vehicle_serve(params={"TECS_CLMB_MAX": 2.0, "TECS_SINK_MAX": 4.0})
+    client = vehicle_connect(vehicle.url)
+    assert client.command_long(SET_MODE, CUSTOM, PlaneMode.GUIDED).result == ACCEPTED
+    here = airfield.PATTERN_ALTITUDE_M_MSL  # the W start's altitude
+    assert client.command_int(ALTITUDE, 0, 0, 0.0, z=here + 50.0).result == ACCEPTED
+    assert vehicle.backend.commands[-1].climb_rate_m_s == 2.0
+    assert client.command_int(ALTITUDE, 0, 0, 0.0, z=here - 50.0).result == ACCEPTED
+    assert vehicle.backend.commands[-1].climb_rate_m_s == 4.0
+    assert client.command_int(ALTITUDE, 0, 0, -1.5, z=here - 50.0).result == ACCEPTED
+    assert vehicle.backend.commands[-1].climb_rate_m_s == 1.5
+
+
 def test_setpoint_acks(vehicle_serve: Serve, vehicle_connect: Connect) -> None:
     vehicle = vehicle_serve()
     client = vehicle_connect(vehicle.url)
@@ -399,33 +413,37 @@ def test_setpoint_acks(vehicle_serve: Serve, vehicle_connect: Connect) -> None:
     cases: list[tuple[str, Any, int]] = [
         ("speed ok", lambda: client.command_long(SPEED, 0, 30.0), ACCEPTED),
         ("speed ok int", lambda: client.command_int(SPEED, 0, 40.0), ACCEPTED),
-        ("speed high", lambda: client.command_long(SPEED, 0, 80.5), DENIED),
-        ("speed low", lambda: client.command_long(SPEED, 0, 19.9), DENIED),
+        ("speed high", lambda: client.command_long(SPEED, 0, 80.5), FAILED),  # as ArduPlane answers
+        ("speed low", lambda: client.command_long(SPEED, 0, 19.9), FAILED),
         ("speed nan", lambda: client.command_long(SPEED, 0, NAN), DENIED),
         ("groundspeed", lambda: client.command_long(SPEED, 1, 30.0), DENIED),
         ("alt ok", lambda: client.command_int(ALTITUDE, 0, 0, 2.0, z=800.0), ACCEPTED),
         ("alt ok long p7", lambda: client.command_long(ALTITUDE, 0, 0, 3.0, 0, 0, 0, 900.0), ACCEPTED),
+        # as ArduPlane: any target but 0 and -1 (below the field too), the rate's magnitude, 0 = as fast as allowed
+        ("alt below field", lambda: client.command_int(ALTITUDE, 0, 0, 2.0, z=field - 1.0), ACCEPTED),
+        ("alt rate 0", lambda: client.command_int(ALTITUDE, 0, 0, 0.0, z=800.0), ACCEPTED),
+        ("alt rate negative", lambda: client.command_int(ALTITUDE, 0, 0, -2.0, z=800.0), ACCEPTED),
+        ("alt zero", lambda: client.command_int(ALTITUDE, 0, 0, 2.0, z=0.0), DENIED),
+        ("alt minus one", lambda: client.command_int(ALTITUDE, 0, 0, 2.0, z=-1.0), DENIED),
         (
             "alt relative",
             lambda: client.command_int(ALTITUDE, 0, 0, 2.0, frame=mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, z=300.0),
             ACCEPTED,
         ),
-        ("alt below field", lambda: client.command_int(ALTITUDE, 0, 0, 2.0, z=field - 1.0), DENIED),
         ("alt too high", lambda: client.command_int(ALTITUDE, 0, 0, 2.0, z=5001.0), DENIED),
         ("alt nan", lambda: client.command_int(ALTITUDE, 0, 0, 2.0, z=NAN), DENIED),
-        ("alt rate 0", lambda: client.command_int(ALTITUDE, 0, 0, 0.0, z=800.0), DENIED),
         (
             "alt local frame",
             lambda: client.command_int(ALTITUDE, 0, 0, 2.0, frame=mavlink.MAV_FRAME_LOCAL_NED, z=800.0),
             DENIED,
         ),
         ("heading ok", lambda: client.command_long(HEADING, 1, 359.9, 2.0), ACCEPTED),
+        ("heading accel 0", lambda: client.command_long(HEADING, 1, 90.0, 0.0), ACCEPTED),  # ArduPlane: 0.05
         ("heading ok int", lambda: client.command_int(HEADING, 1, 0.0, 1.5), ACCEPTED),
         ("heading 360", lambda: client.command_long(HEADING, 1, 360.0, 2.0), DENIED),
         ("heading negative", lambda: client.command_long(HEADING, 1, -1.0, 2.0), DENIED),
         ("heading nan", lambda: client.command_long(HEADING, 1, NAN, 2.0), DENIED),
         ("heading inf accel", lambda: client.command_long(HEADING, 1, 90.0, math.inf), DENIED),
-        ("heading accel 0", lambda: client.command_long(HEADING, 1, 90.0, 0.0), DENIED),
         ("heading type 2", lambda: client.command_long(HEADING, 2, 90.0, 2.0), DENIED),
         ("unknown command", lambda: client.command_long(mavlink.MAV_CMD_DO_FLIGHTTERMINATION, 1), UNSUPPORTED),
         ("unknown int", lambda: client.command_int(31999), UNSUPPORTED),
@@ -498,7 +516,7 @@ def test_param_protocol(vehicle_serve: Serve, vehicle_connect: Connect) -> None:
     m = client.recv_match("PARAM_VALUE")
     assert m is not None and (m.param_id, m.param_value) == ("AIRSPEED_MAX", 60.0)
     assert client.command_long(SET_MODE, CUSTOM, PlaneMode.GUIDED).result == ACCEPTED
-    assert client.command_long(SPEED, 0, 70.0).result == DENIED
+    assert client.command_long(SPEED, 0, 70.0).result == FAILED
     assert client.command_long(SPEED, 0, 55.0).result == ACCEPTED
     # Refused sets answer with the value in force.
     client.clear()

@@ -1,0 +1,266 @@
+"""ArduPilot's own ArduPlane SITL: the same command script against it and the project's vehicle (acknowledgements and
+flown response), and ``fly --connect`` from the runway to the goal.
+
+The SITL binary is the one named by $ARDUPLANE_SITL (else ``arduplane`` on PATH); without it these tests are
+skipped, saying so. Each SITL runs in a private working directory (it writes eeprom.bin and logs there) on
+127.0.0.1 with a free port range (``-I N``: ports 5760 + 10 N ...), with logging off, and is stopped by its process
+id.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from app.phases import Phases
+from core import airfield
+from core.state import Telemetry
+from mav import plane
+from mav.link import Link
+from planner.flight import EventRecord
+
+REPO = Path(__file__).resolve().parent.parent
+#: KBTP runway 08 threshold, field elevation, runway heading (ArduPlane's --home).
+HOME_08 = f"{airfield.THRESHOLD_08_LAT_DEG},{airfield.THRESHOLD_08_LON_DEG},{airfield.FIELD_ELEVATION_M:.0f},72"
+SPEEDUP = 10
+
+
+def _binary() -> str | None:
+    named = os.environ.get("ARDUPLANE_SITL")
+    if named:
+        return named if Path(named).is_file() and os.access(named, os.X_OK) else None
+    return shutil.which("arduplane")
+
+
+needs_sitl = pytest.mark.skipif(_binary() is None, reason="no ArduPlane SITL binary ($ARDUPLANE_SITL or arduplane "
+                                                          "on PATH)")
+
+
+def _free_instance() -> int:
+    """An -I offset whose four TCP ports (5760 + 10 I + 0..3) are free on 127.0.0.1."""
+    for instance in range(11, 200):
+        base = 5760 + 10 * instance
+        try:
+            for port in range(base, base + 4):
+                with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+                    s.bind(("127.0.0.1", port))
+        except OSError:
+            continue
+        return instance
+    pytest.fail("no free port range for the SITL")
+
+
+@pytest.fixture
+def arduplane(tmp_path: Path) -> Iterator[Callable[[str], str]]:
+    """Factory: start the SITL at home ``HOME`` (lat,lon,alt,heading); returns its MAVLink URL."""
+    procs: list[subprocess.Popen[bytes]] = []
+
+    def start(home: str = HOME_08) -> str:
+        binary = _binary()
+        assert binary is not None
+        run = tmp_path / f"sitl{len(procs)}"
+        run.mkdir()
+        (run / "extra.parm").write_text("LOG_BITMASK 0\n")
+        defaults = Path(binary).parent / "plane.parm"
+        instance = _free_instance()
+        files = f"{defaults},{run / 'extra.parm'}" if defaults.exists() else str(run / "extra.parm")
+        procs.append(subprocess.Popen(
+            [binary, "-w", "--model", "plane", "--speedup", str(SPEEDUP), "-I", str(instance), "--home", home,
+             "--defaults", files], cwd=run, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL, start_new_session=True))
+        return f"tcp:127.0.0.1:{5760 + 10 * instance}"
+
+    yield start
+    for proc in procs:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGTERM)
+            try:
+                proc.wait(timeout=10.0)
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait(timeout=10.0)
+
+
+@pytest.fixture
+def own_vehicle(tmp_path: Path) -> Iterator[str]:
+    """``python -m sim`` (kinematic, the W start, in the air) on a free port; its URL."""
+    proc = subprocess.Popen([sys.executable, "-m", "sim", "--model", "kinematic", "--listen", "tcp:127.0.0.1:0",
+                             "--speedup", str(SPEEDUP), "--start", "W", "--wind", "calm"],
+                            cwd=REPO, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+                            text=True)
+    try:
+        assert proc.stdout is not None
+        line = proc.stdout.readline()
+        assert line.startswith("listening "), line
+        yield line.split()[1]
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10.0)
+
+
+# --- the conformance script --------------------------------------------------------------------------------
+
+
+class _Sinks:
+    def __init__(self) -> None:
+        self.events: list[EventRecord] = []
+
+    def on_state(self, sample: Telemetry) -> None:
+        pass
+
+    def on_event(self, record: EventRecord) -> None:
+        self.events.append(record)
+
+    def on_decision(self, record: Any) -> None:
+        pass
+
+    def on_command(self, record: Any) -> None:
+        pass
+
+
+def _after(link: Link, seconds: float) -> Telemetry:
+    """The state ``seconds`` of vehicle time from now."""
+    now = link.wait_state(timeout_s=5.0)
+    state = link.wait_state(min_sim_time_s=now.sim_time_s + seconds, timeout_s=seconds / SPEEDUP + 10.0)
+    link.drain_states()
+    return state
+
+
+def _heading_error(state: Telemetry, bearing: float) -> float:
+    return abs((float(airfield.course_to_bearing_deg(state.state.course_rad)) - bearing + 180.0) % 360.0 - 180.0)
+
+
+def _script(link: Link) -> dict[str, Any]:
+    """The same commands for any vehicle in GUIDED, in flight: their results and the flown response."""
+    target = link.vehicle
+    assert target is not None
+    env = link.read_params(["AIRSPEED_MIN", "AIRSPEED_CRUISE", "AIRSPEED_MAX"], timeout_s=5.0)
+    lo, cruise, hi = env["AIRSPEED_MIN"], env["AIRSPEED_CRUISE"], env["AIRSPEED_MAX"]
+    speed, altitude, heading = plane.SETPOINT_COMMANDS
+    glob, rel = mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT
+    here = link.wait_state(timeout_s=5.0).state
+
+    def cmd(command: int, frame: int, p1: float, p2: float, p3: float, z: float = 0.0) -> str:
+        return link.command(plane.command_int(target, command, frame, p1, p2, p3, z=z)).result
+
+    out: dict[str, Any] = {"acks": {}}
+    acks = out["acks"]
+    acks["speed above AIRSPEED_MAX"] = cmd(speed, glob, 0, hi + 5.0, 0)
+    acks["speed below AIRSPEED_MIN"] = cmd(speed, glob, 0, lo - 2.0, 0)
+    acks["groundspeed"] = cmd(speed, glob, 1, cruise, 0)
+    acks["heading 360"] = cmd(heading, glob, 1, 360.0, 10.0)
+    acks["heading -10"] = cmd(heading, glob, 1, -10.0, 10.0)
+    acks["heading type 3"] = cmd(heading, glob, 3, 90.0, 10.0)
+    acks["altitude 0"] = cmd(altitude, glob, 0, 0, 0, z=0.0)
+    acks["altitude -1"] = cmd(altitude, glob, 0, 0, 0, z=-1.0)
+    acks["altitude local frame"] = cmd(altitude, mavlink.MAV_FRAME_LOCAL_NED, 0, 0, 0, z=here.alt_m_msl)
+    acks["altitude below home"] = cmd(altitude, rel, 0, 0, 0, z=-50.0)
+    acks["altitude back"] = cmd(altitude, glob, 0, 0, 0, z=here.alt_m_msl)
+    acks["speed cruise"] = cmd(speed, glob, 0, cruise, 0)
+    # flown: 90 degrees of heading, 50 m of climb at rate 0 ("as fast as allowed")
+    start = link.wait_state(timeout_s=5.0)
+    bearing = (float(airfield.course_to_bearing_deg(start.state.course_rad)) + 90.0) % 360.0
+    acks["heading +90"] = cmd(heading, glob, 0, bearing, 10.0)
+    acks["climb 50 m at rate 0"] = cmd(altitude, glob, 0, 0, 0, z=start.state.alt_m_msl + 50.0)
+    after = _after(link, 30.0)
+    out["heading error after 30 s"] = _heading_error(after, bearing)
+    out["climb after 30 s"] = after.state.alt_m_msl - start.state.alt_m_msl
+    # outside GUIDED every setpoint fails
+    assert link.set_mode("LOITER").ok
+    acks["speed in LOITER"] = cmd(speed, glob, 0, cruise, 0)
+    acks["heading in LOITER"] = cmd(heading, glob, 1, 90.0, 10.0)
+    acks["altitude in LOITER"] = cmd(altitude, glob, 0, 0, 0, z=here.alt_m_msl)
+    return out
+
+
+def _guided_in_the_air(link: Link) -> None:
+    """Take the SITL off (AUTO, NAV_TAKEOFF), then GUIDED."""
+    phases = Phases(link, airfield.Scenario("R08", "N"), [_Sinks()], say=lambda _m: None)
+    phases._wall_deadline = time.monotonic() + 300.0  # noqa: SLF001 - the take-off piece on its own
+    phases._take_off(until_height_m=100.0)  # noqa: SLF001
+    assert link.set_mode("GUIDED").ok
+
+
+@pytest.mark.slow
+@needs_sitl
+def test_the_same_commands_get_the_same_answers_and_are_flown_alike(arduplane: Any, own_vehicle: str) -> None:
+    results = {}
+    for name, url in (("arduplane", arduplane()), ("project", own_vehicle)):
+        with Link.open(url, timeout_s=30.0) as link:
+            link.wait_heartbeat(timeout_s=30.0)
+            link.request_streams(10.0)
+            if name == "arduplane":
+                _guided_in_the_air(link)
+            else:
+                assert link.set_mode("GUIDED").ok
+            results[name] = _script(link)
+    ours, theirs = results["project"], results["arduplane"]
+    print(json.dumps(results, indent=1))
+    assert ours["acks"] == theirs["acks"]
+    assert theirs["acks"]["speed above AIRSPEED_MAX"] == "FAILED" and theirs["acks"]["groundspeed"] == "DENIED"
+    for flown in (ours, theirs):
+        assert flown["heading error after 30 s"] < 10.0, flown
+        assert 40.0 <= flown["climb after 30 s"] <= 60.0, flown
+
+
+# --- fly --connect ------------------------------------------------------------------------------------------
+
+
+def _fly(*args: str, timeout_s: float) -> tuple[dict[str, Any], str]:
+    proc = subprocess.run([sys.executable, "-m", "app", "fly", *args, "--json"], cwd=REPO, capture_output=True,
+                          text=True, timeout=timeout_s)
+    assert "Traceback" not in proc.stderr, proc.stderr[-3000:]
+    return json.loads(proc.stdout.strip().splitlines()[-1]), proc.stderr
+
+
+@pytest.mark.slow
+@needs_sitl
+def test_a_departure_from_the_runway_takes_off_and_reaches_its_sector(arduplane: Any, tmp_path: Path) -> None:
+    url = arduplane()
+    log = tmp_path / "departure.mcap"
+    out, err = _fly("--connect", url, "--start", "R08", "--goal", "N", "--simulations", "200", "--log", str(log),
+                    timeout_s=900.0)
+    assert out["result"] == "goal", err[-3000:]
+    assert "takeoff: arming and taking off in AUTO" in err
+    assert "primitives fitted to the vehicle: 17.1 and 22.0 m/s" in err
+    from logs.reader import read_flight
+
+    flight = read_flight(log)
+    phases = [e["detail"]["phase"] for e in flight.payloads("/flight/event") if e["kind"] == "phase"]
+    assert phases == ["takeoff"]
+    assert flight.config["primitives"] == "paper@the vehicle"
+    commands = flight.payloads("/link/command")
+    assert commands and all(c["result"] == "ACCEPTED" for c in commands)
+
+
+@pytest.mark.slow
+@needs_sitl
+def test_the_landing_phase_takes_the_aircraft_to_touchdown_on_the_runway_and_disarms(arduplane: Any) -> None:
+    """After a landing goal ``fly`` hands the aircraft to ArduPlane's landing: here straight after a take-off."""
+    sinks = _Sinks()
+    with Link.open(arduplane(), timeout_s=30.0) as link:
+        link.wait_heartbeat(timeout_s=30.0)
+        link.request_streams(10.0)
+        _guided_in_the_air(link)
+        phases = Phases(link, airfield.Scenario("SW", "R26"), [sinks], say=print)
+        phases.land()
+        final = link.wait_state(timeout_s=5.0)
+    kinds = [e.detail["phase"] for e in sinks.events]
+    assert kinds[-2:] == ["landing", "landed"]
+    s = final.state
+    assert not final.armed and link.landed_state() == 1  # MAV_LANDED_STATE_ON_GROUND
+    # on runway 26 (x from 0 at the 08 threshold to RUNWAY_LENGTH_M at the 26 one), near the centre line
+    assert -50.0 <= s.x_m <= airfield.RUNWAY_LENGTH_M + 50.0 and abs(s.y_m) < 30.0, (s.x_m, s.y_m)
+    assert abs(s.alt_m_msl - airfield.FIELD_ELEVATION_M) < 5.0
