@@ -863,8 +863,8 @@ def test_a_signed_flight_takes_the_signing_stations_command_and_refuses_a_wrong_
         assert code == 1 and out["result"] == "taken_over" and out["steps"] < 6, fly.output[-3000:]
         assert "planner stopped: ground station switched to LOITER" in fly.output
         assert "mode_change" in kinds
-        # MAVProxy verified our frames: it decoded the vehicle's GUIDED heartbeat and the decisions
-        assert "Mode GUIDED" in station.output
+        # MAVProxy verified our frames: it shows the STATUSTEXTs the planner adds (signed as a stream of its own)
+        assert "AP: planner: flight ended: taken_over" in station.output
         beats = _from(_tlog(tlog), "HEARTBEAT")
         assert beats and all(b._header.incompat_flags & mavlink.MAVLINK_IFLAG_SIGNED for b in beats)
         assert "refused by signing" not in fly.output
