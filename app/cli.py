@@ -16,6 +16,7 @@ from app.evaluate import EVALUATE_SIMULATIONS, SIMULATORS, TABLE_POLICIES
 from app.output import EXIT_INTERRUPTED, exit_code_for
 from app.setup import DEFAULT_POLICY, DEFAULT_SIMULATIONS, DEFAULT_VALUE, VALUE_NAMES
 from core.errors import ProjectError
+from core.wind import WindSpec
 from mav.signing import add_signing_arguments
 from planner.flight import DEFAULT_MAX_STEPS
 from planner.primitives import LIBRARY_CHOICES
@@ -76,8 +77,10 @@ def build_parser() -> argparse.ArgumentParser:
     fly.add_argument("--sim", choices=("kinematic", "jsbsim"), default="kinematic",
                      help="simulator to start (default kinematic)")
     fly.add_argument("--connect", metavar="URL", help="fly a vehicle that is already running at this MAVLink URL")
-    fly.add_argument("--start", help="start: N NE E SE S SW W NW (outer) or R08 R26 (runway); default SW")
-    fly.add_argument("--goal", help="goal: R08 R26 (landing) or N ... NW (departure sector); default R26")
+    fly.add_argument("--start", help="start: N NE E SE S SW W NW (outer) or R08 R26 (runway), R the runway into "
+                                      "the wind; default SW")
+    fly.add_argument("--goal", help="goal: R08 R26 (landing), R the runway into the wind, or N ... NW (departure "
+                                     "sector); default R26")
     _add_planner_options(fly)
     budget = fly.add_mutually_exclusive_group()
     budget.add_argument("--simulations", type=_positive_int,
@@ -85,8 +88,12 @@ def build_parser() -> argparse.ArgumentParser:
     budget.add_argument("--budget", type=_positive_float, metavar="SECONDS",
                         help="wall-clock planning budget per decision instead of a simulation count")
     fly.add_argument("--speedup", type=_positive_float, default=1.0, help="simulation speed-up (default 1)")
-    fly.add_argument("--wind", default="random", metavar="calm|random|KT@DEG[Ggust]",
-                     help="the started simulator's wind, drawn from --seed (default random: up to 10 kt, gusts)")
+    wind = fly.add_mutually_exclusive_group()
+    wind.add_argument("--wind", default=None, metavar="calm|random|KT@DEG[Ggust]",
+                      help="the wind, drawn from --seed (default random: up to 10 kt, gusts); a fixed one is "
+                           "reported to the planner")
+    wind.add_argument("--metar", metavar="REPORT",
+                      help='the wind of a METAR report, e.g. "KBTP 151953Z 25012G18KT 10SM CLR 05/M03 A3012"')
     fly.add_argument("--temperature", type=float, choices=(0.0, 1.0), default=0.0,
                      help="0: fly the most visited primitive (default); 1: sample by visits (the paper)")
     fly.add_argument("--max-steps", type=_positive_int, default=None,
@@ -129,8 +136,11 @@ def build_parser() -> argparse.ArgumentParser:
                     help=f"weight of the STL term, with the term (default {SearchConfig.c2:g})")
     ev.add_argument("--sim", choices=SIMULATORS, default="kinematic",
                     help="the in-process aircraft: the kinematic model or JSBSim's Cessna 172 (default kinematic)")
-    ev.add_argument("--wind", default="random", metavar="calm|random|KT@DEG[Ggust]",
-                    help="wind per episode, drawn from its seed (default random: up to 10 kt, with gusts)")
+    ev.add_argument("--wind", default="random", metavar="SPEC[,SPEC...]|compass:KT",
+                    help="wind per episode, drawn from its seed (default random: up to 10 kt, with gusts); several "
+                         "(calm,10@0,10@90) or compass:10 (10 kt from each of 8 directions) make a wind axis; a "
+                         "fixed wind is told to the planner")
+    ev.add_argument("--metar", metavar="REPORT", help="the wind of a METAR report (instead of --wind)")
     ev.add_argument("--seed", type=_nonneg_int, default=0, help="first seed (episode k uses seed + k)")
     where = ev.add_mutually_exclusive_group()
     where.add_argument("--workers", type=_positive_int, default=2, help="parallel processes (default 2)")
@@ -205,7 +215,7 @@ def cmd_fly(args: argparse.Namespace) -> int:
                           rules=args.rules, value=args.value, stl=not args.no_stl, simulations=args.simulations,
                           budget=args.budget, speedup=args.speedup, max_steps=args.max_steps, seed=args.seed,
                           primitives=args.primitives, reposition=not args.no_reposition, land=not args.no_land,
-                          log=args.log, gcs=args.gcs, json=args.json, wind=args.wind,
+                          log=args.log, gcs=args.gcs, json=args.json, wind=args.wind, metar=args.metar,
                           signing_key=args.signing_key, signing_passphrase=args.signing_passphrase,
                           foxglove=args.foxglove,
                           temperature=args.temperature))
@@ -220,7 +230,9 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return run_evaluate(EvaluateOptions(
         episodes=args.episodes, cells=args.cells, policies=args.policy, value=args.value, rules=args.rules,
         stl=args.stl, simulations=args.simulations, max_steps=args.max_steps, temperature=args.temperature,
-        c1=args.c1, c2=args.c2, sim=args.sim, wind=args.wind, seed=args.seed, workers=args.workers, ray=args.ray,
+        c1=args.c1, c2=args.c2, sim=args.sim,
+        wind=str(WindSpec.from_metar(args.metar)) if args.metar is not None else args.wind, seed=args.seed,
+        workers=args.workers, ray=args.ray,
         report=args.report, json=args.json))
 
 

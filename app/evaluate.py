@@ -20,7 +20,7 @@ import numpy as np
 from app.setup import DEFAULT_VALUE, build_setup
 from core import airfield
 from core.errors import ConfigError, ProjectError, WorkerError
-from core.wind import WindSpec
+from core.wind import RUNWAY_IN_USE, WindSpec, runway_into
 from planner.episode import fly_episode
 from planner.flight import DEFAULT_MAX_STEPS, RESULT_GOAL
 from planner.quality import flight_quality
@@ -60,6 +60,8 @@ class EpisodeJob:
     temperature: float = 0.0
     c1: float = SearchConfig.c1
     c2: float = SearchConfig.c2
+    #: The cell as asked ("SW->R": the runway in use) when ``scenario`` is what it resolved to; "" otherwise.
+    cell: str = ""
 
 
 @dataclass(frozen=True)
@@ -87,9 +89,10 @@ def run_job(job: EpisodeJob) -> EpisodeOutcome:
     """Fly one episode (see the module docstring); deterministic for the job."""
 
     scenario = airfield.Scenario.parse(job.scenario)
+    spec = WindSpec.parse(job.wind)
+    wind = spec.draw(job.seed)
     setup = build_setup(scenario, job.policy, job.rules, job.stl, simulations=job.simulations, value=job.value,
-                        temperature=job.temperature, c1=job.c1, c2=job.c2)
-    wind = WindSpec.parse(job.wind).draw(job.seed)
+                        temperature=job.temperature, c1=job.c1, c2=job.c2, wind=wind if spec.reported else None)
     ep = fly_episode(setup.planner(job.seed), max_steps=job.max_steps,
                      aircraft=make_aircraft(job.sim, wind, job.seed))
     return EpisodeOutcome(job, ep.result, ep.combined_robustness, ep.robustness, ep.satisfied, ep.steps, str(wind),
@@ -122,22 +125,56 @@ def mean_interval(values: Sequence[float]) -> tuple[float, float, float]:
     return (m, m - half, m + half)
 
 
-def parse_cells(text: str | None) -> list[airfield.Scenario]:
-    """Cells from "W->R26,R08->N" or the groups "landing", "takeoff", "all" (the paper's table)."""
+#: The wind a cell is checked with when it is parsed.
+CALM_SPEC: Final = WindSpec("calm")
+
+
+def parse_cells(text: str | None) -> list[str]:
+    """Cells ("START->GOAL") from "W->R26,R08->N,SW->R" or the groups "landing", "takeoff", "all" (the paper's
+    table); a start or goal ``R`` is the runway in use, chosen per episode from its wind (``resolve_cell``)."""
     if text is None or text == "all":
-        return list(airfield.LANDING_SCENARIOS + airfield.TAKEOFF_SCENARIOS)
-    out: list[airfield.Scenario] = []
+        return [str(sc) for sc in airfield.LANDING_SCENARIOS + airfield.TAKEOFF_SCENARIOS]
+    out: list[str] = []
     for part in text.split(","):
         part = part.strip()
         if part == "landing":
-            out += airfield.LANDING_SCENARIOS
+            out += [str(sc) for sc in airfield.LANDING_SCENARIOS]
         elif part == "takeoff":
-            out += airfield.TAKEOFF_SCENARIOS
+            out += [str(sc) for sc in airfield.TAKEOFF_SCENARIOS]
         elif part:
-            out.append(airfield.Scenario.parse(part))
+            resolve_cell(part, CALM_SPEC, 0)  # validates the names
+            out.append(part)
     if not out:
         raise ConfigError("--cells names no scenario")
     return out
+
+
+def resolve_cell(cell: str, wind: WindSpec, seed: int) -> str:
+    """``cell`` with a start or goal ``R`` replaced by the runway into the wind the episode of ``seed`` flies
+    (``core.wind.runway_into``); ConfigError for a malformed cell."""
+    if cell.count("->") != 1:
+        airfield.Scenario.parse(cell)  # the error that shows the format
+    start, goal = (part.strip() for part in cell.split("->"))
+    if RUNWAY_IN_USE in (start, goal):
+        runway = runway_into(wind, wind.draw(seed)).runway
+        start, goal = (runway if n == RUNWAY_IN_USE else n for n in (start, goal))
+    return str(airfield.Scenario(start, goal))
+
+
+def parse_winds(text: str) -> list[str]:
+    """The wind axis: specifications separated by commas ("calm,10@0,10@90"), or "compass:KT" for KT knots from
+    each of the eight compass directions (000, 045, ... 315); each checked (``WindSpec.parse``)."""
+    t = text.strip()
+    if t.lower().startswith("compass:"):
+        speed = t.split(":", 1)[1].strip()
+        specs = [f"{speed}@{d}" for d in range(0, 360, 45)]
+    else:
+        specs = [part.strip() for part in t.split(",") if part.strip()]
+    if not specs:
+        raise ConfigError("--wind names no wind")
+    for spec in specs:
+        WindSpec.parse(spec)
+    return specs
 
 
 def planner_name(policy: str, stl: bool) -> str:
@@ -181,10 +218,15 @@ def summarise(outcomes: Sequence[EpisodeOutcome]) -> list[CellResult]:
     """Per planner (in the order met), its rows per cell and then its total."""
     rows: list[CellResult] = []
     planners = list(dict.fromkeys((o.job.policy, o.job.stl) for o in outcomes))
+    several_winds = len({o.job.wind for o in outcomes}) > 1
+
+    def key(o: EpisodeOutcome) -> str:  # with a wind axis, a cell is a scenario in one wind
+        return f"{o.job.scenario} {o.job.wind}" if several_winds else o.job.scenario
+
     for policy, stl in planners:
         mine = [o for o in outcomes if (o.job.policy, o.job.stl) == (policy, stl)]
-        for sc in dict.fromkeys(o.job.scenario for o in mine):
-            rows.append(cell_result([o for o in mine if o.job.scenario == sc], policy, stl, sc))
+        for sc in dict.fromkeys(key(o) for o in mine):
+            rows.append(cell_result([o for o in mine if key(o) == sc], policy, stl, sc))
         rows.append(cell_result(mine, policy, stl, "total"))
     return rows
 
@@ -230,18 +272,21 @@ class EvaluateOptions:
             raise ConfigError(f"--temperature must be 0 (most visited) or 1 (proportional), got {self.temperature}")
         if not self.policy_list:
             raise ConfigError("--policy names no policy")
-        WindSpec.parse(self.wind)  # a bad --wind is found before any work
+        parse_winds(self.wind)  # a bad --wind is found before any work
+        parse_cells(self.cells)  # and a bad cell
 
     @property
     def policy_list(self) -> list[str]:
         return [p.strip() for p in self.policies.split(",") if p.strip()]
 
     def jobs(self) -> list[EpisodeJob]:
-        """Every episode, planner by planner (without the STL term first), cell by cell, seed by seed."""
-        return [EpisodeJob(str(sc), policy, stl, self.seed + k, self.simulations, self.max_steps, self.rules,
-                           self.value, self.sim, self.wind, self.temperature, self.c1, self.c2)
-                for policy in self.policy_list for stl in STL_MODES[self.stl] for sc in parse_cells(self.cells)
-                for k in range(self.episodes)]
+        """Every episode, planner by planner (without the STL term first), cell by cell, wind by wind, seed by
+        seed; a cell with the runway in use (``R``) becomes the runway its episode's wind picks."""
+        return [EpisodeJob(resolve_cell(cell, WindSpec.parse(wind), self.seed + k), policy, stl, self.seed + k,
+                           self.simulations, self.max_steps, self.rules, self.value, self.sim, wind,
+                           self.temperature, self.c1, self.c2, cell=cell)
+                for policy in self.policy_list for stl in STL_MODES[self.stl] for cell in parse_cells(self.cells)
+                for wind in parse_winds(self.wind) for k in range(self.episodes)]
 
 
 def run_jobs(jobs: Sequence[EpisodeJob], workers: int, ray: str | None = None,

@@ -31,9 +31,9 @@ def run_evaluate(options: EvaluateOptions) -> int:
     wall_s = time.monotonic() - t0
     bar.close()
     rows = summarise(outcomes)
-    print(f"{'planner':<22} {'scenario':<9} {'n':>4} {'success':>8} {'STL score':>10} {'mean rho (m)':>13}")
+    print(f"{'planner':<22} {'scenario':<16} {'n':>4} {'success':>8} {'STL score':>10} {'mean rho (m)':>13}")
     for r in rows:
-        print(f"{r.planner:<22} {r.scenario:<9} {r.episodes:>4} {r.success_rate:>8.2f} {r.stl_score:>10.2f} "
+        print(f"{r.planner:<22} {r.scenario:<16} {r.episodes:>4} {r.success_rate:>8.2f} {r.stl_score:>10.2f} "
               f"{r.mean_robustness:>13.1f}")
     print(f"{len(outcomes)} episodes in {wall_s:.0f} s ({options.sim}, wind {options.wind})", file=sys.stderr)
     if options.report:

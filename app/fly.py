@@ -25,7 +25,7 @@ from core import airfield
 from core.airframe import CESSNA_172, ENVELOPE_PARAMS, Airframe
 from core.errors import ConfigError, LinkError
 from core.kinematic import STATE_DIM
-from core.wind import WindSpec
+from core.wind import RUNWAY_IN_USE, WindSpec, runway_into
 from logs.live import LiveView, parse_address
 from logs.recorder import Recorder, default_log_path
 from logs.sink import RecorderSink
@@ -86,7 +86,8 @@ class FlyOptions:
     log: str | None = None
     gcs: str | None = None
     json: bool = False
-    wind: str = "random"
+    wind: str | None = None
+    metar: str | None = None
     temperature: float = 0.0
     signing_key: str | None = None
     signing_passphrase: str | None = None
@@ -96,7 +97,9 @@ class FlyOptions:
     land: bool = True
 
     def __post_init__(self) -> None:
-        WindSpec.parse(self.wind)  # a bad --wind is a usage error, found before anything starts
+        if self.metar is not None and self.wind is not None:
+            raise ConfigError("give --metar or --wind, not both")
+        self.wind_spec()  # a bad --wind or --metar is a usage error, found before anything starts
         if self.temperature not in (0.0, 1.0):
             raise ConfigError(f"--temperature must be 0 (most visited) or 1 (proportional), got {self.temperature}")
         if self.sim not in SIMULATORS:
@@ -114,6 +117,12 @@ class FlyOptions:
         self.signing()  # a missing or bad key too
         if self.foxglove is not None:
             parse_address(self.foxglove)
+
+    def wind_spec(self) -> WindSpec:
+        """The wind asked for: the METAR's, --wind's, or ``random``."""
+        if self.metar is not None:
+            return WindSpec.from_metar(self.metar)
+        return WindSpec.parse(self.wind or "random")
 
     def signing(self) -> Signing | None:
         """The signing of ``signing_key`` / ``signing_passphrase`` (None: unsigned)."""
@@ -155,6 +164,8 @@ def outcome_json(out: FlightOutcome, log_path: str | None) -> dict[str, Any]:
         "satisfied": out.satisfied,
         "late_boundaries": out.late_boundaries,
         "log": log_path,
+        # the runway flown: the landing's, else the departure's (None for neither)
+        "runway": next((n for n in (out.scenario.goal, out.scenario.start) if n in airfield.RUNWAY_GOALS), None),
         **({"reason": out.message} if out.message else {}),
     }
 
@@ -192,10 +203,19 @@ def phase_failed(scenario: airfield.Scenario, reason: str, sinks: Sequence[Fligh
 
 def fly(options: FlyOptions) -> int:
     """The ``fly`` command; returns the exit code (LinkError propagates when the link cannot even be made)."""
-    scenario = scenario_from(options.start, options.goal)
+    spec = options.wind_spec()
+    choice = None
+    if RUNWAY_IN_USE in (options.start, options.goal):
+        if options.connect and spec.mode == "random":
+            raise ConfigError(f"a runway '{RUNWAY_IN_USE}' is chosen by the reported wind: with --connect give "
+                              "--metar or --wind SPEED_KT@DIR_DEG")
+        choice = runway_into(spec, spec.draw(options.seed))
+    scenario = scenario_from(choice.runway if options.start == RUNWAY_IN_USE and choice else options.start,
+                             choice.runway if options.goal == RUNWAY_IN_USE and choice else options.goal)
     simulations = None if options.budget else (options.simulations or DEFAULT_SIMULATIONS)
+    told = spec.draw(options.seed) if spec.reported else None  # the planner knows a reported wind's mean
     setup = build_setup(scenario, options.policy, options.rules, options.stl, simulations=simulations,
-                        budget_s=options.budget, value=options.value, temperature=options.temperature)
+                        budget_s=options.budget, value=options.value, temperature=options.temperature, wind=told)
     out_stream = sys.stderr if options.json else sys.stdout
 
     def say(message: str) -> None:
@@ -222,7 +242,7 @@ def fly(options: FlyOptions) -> int:
                 write_key_file(key_file, signing.key)
                 extra = ["--signing-key", str(key_file)]
             sim = SimulatorProcess(options.sim, scenario.start, speedup=options.speedup, seed=options.seed,
-                                   wind=options.wind, extra_args=extra)
+                                   wind=str(spec), extra_args=extra)
             say(f"starting the {options.sim} simulator (speed-up {options.speedup:g})")
             url = sim.start()
             say(f"simulator pid {sim.pid} serving {url}")
@@ -234,7 +254,7 @@ def fly(options: FlyOptions) -> int:
             if library is not setup.library:
                 setup = build_setup(scenario, options.policy, options.rules, options.stl, simulations=simulations,
                                     budget_s=options.budget, value=options.value,
-                                    temperature=options.temperature, library=library)
+                                    temperature=options.temperature, library=library, wind=told)
             max_steps = options.max_steps or scaled_steps(DEFAULT_MAX_STEPS, library)
             sinks: list[FlightSink] = [RecorderSink(rec)]
             station = None
@@ -249,7 +269,9 @@ def fly(options: FlyOptions) -> int:
                 "policy": setup.policy.name, "value": setup.value.name, "rules": setup.ruleset.source,
                 "rule_formulas": {r.name: r.text for r in setup.rules.rules}, "seed": options.seed,
                 "speedup": options.speedup, "max_steps": max_steps,
-                "wind": "vehicle's own" if options.connect else options.wind,
+                "wind": "vehicle's own" if options.connect and not spec.reported else str(spec),
+                "runway_choice": choice.reason if choice else "",
+                "wind_told_m_s": list(setup.library.wind_m_s),
                 "search": dataclasses.asdict(setup.config), "primitives": setup.library.variant,
                 "airframe": airframe.as_dict(),
                 "primitive_airspeeds_m_s": sorted({round(float(v), 3) for v in setup.library.airspeed_m_s}),
@@ -257,6 +279,8 @@ def fly(options: FlyOptions) -> int:
                 "signing": signing is not None,
             })
             rec.enable_foxglove(setup.ruleset.regions, [r.text for r in setup.rules.rules])
+            if choice is not None:
+                say(f"runway in use: {choice.runway} ({choice.reason})")
             say(f"flying {scenario}: policy {setup.policy.name}, "
                 f"{'with' if setup.config.c2 > 0 else 'without'} the STL term, log {log_path}")
             phases = Phases(link, scenario, sinks, say)

@@ -9,6 +9,7 @@ from pathlib import Path
 
 from core import airfield
 from core.errors import ConfigError
+from core.wind import Wind
 from planner.decision import Planner
 from planner.policy import BlendedValue, GoalValue, Policy, ProgressValue, ValueFunction, make_policy
 from planner.primitives import PrimitiveLibrary, build_library
@@ -97,9 +98,13 @@ def scenario_from(start: str | None, goal: str | None) -> airfield.Scenario:
 def build_setup(scenario: airfield.Scenario, policy: str = DEFAULT_POLICY, rules_path: str | None = None,
                 stl: bool = True, simulations: int | None = DEFAULT_SIMULATIONS, budget_s: float | None = None,
                 temperature: float = 0.0, c1: float = SearchConfig.c1, c2: float = SearchConfig.c2,
-                value: str = DEFAULT_VALUE, library: PrimitiveLibrary | None = None) -> PlannerSetup:
-    """Everything the planner needs for ``scenario``; ``library`` the primitives (default: the paper's)."""
+                value: str = DEFAULT_VALUE, library: PrimitiveLibrary | None = None,
+                wind: Wind | None = None) -> PlannerSetup:
+    """Everything the planner needs for ``scenario``; ``library`` the primitives (default: the paper's);
+    ``wind`` the reported wind the planner predicts its primitives in (its mean, not its gusts; None: calm)."""
     library = library or build_library()
+    if wind is not None and not wind.calm:
+        library = library.with_wind(wind.vector_m_s)
     ruleset = load_rules(rules_path)
     rules = ruleset.compile_scenario(scenario)
     config = SearchConfig(simulations=simulations, budget_s=budget_s, c1=c1, c2=c2 if stl else 0.0,

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 import re
+import warnings
 from dataclasses import dataclass
 from typing import Final
 
@@ -33,6 +34,8 @@ GUST_FRACTION: Final = 0.2
 MAX_WIND_KT: Final = 60.0
 _FIXED: Final = re.compile(r"^\s*(\d+(?:\.\d+)?)\s*@\s*(\d+(?:\.\d+)?)\s*(?:[Gg]\s*(\d+(?:\.\d+)?))?\s*$")
 MODES: Final = ("calm", "random", "fixed")
+#: A METAR's variable wind up to this speed (kt) is flown as calm.
+VARIABLE_CALM_KT: Final = 6.0
 
 
 @dataclass(frozen=True)
@@ -106,6 +109,42 @@ class WindSpec:
             raise ConfigError(f"wind direction must be 0..360 degrees, got {from_deg:g} in {text!r}")
         return cls("fixed", float(m.group(1)), from_deg % 360.0, gust)  # METAR's 360 (north) is 0
 
+    @classmethod
+    def from_metar(cls, text: str) -> WindSpec:
+        """The wind of a METAR report ("KBTP 151953Z 25012G18KT 10SM CLR 05/M03 A3012": 12 kt from 250, gusts to
+        18), parsed with the ``metar`` package. Calm (00000KT) and a variable wind of at most VARIABLE_CALM_KT
+        ("VRB03KT") are calm; a stronger variable wind has no direction to fly and is refused; so is a report
+        without a wind group or one the parser cannot read (ConfigError, one sentence)."""
+        from metar import Metar
+
+        try:
+            with warnings.catch_warnings():  # unparsed groups are warned about: the wind group is what counts
+                warnings.simplefilter("ignore")
+                report = Metar.Metar(" ".join(str(text).split()), strict=False)
+        except Exception as exc:  # the parser raises its own ParserError and plain ValueErrors
+            raise ConfigError(f"--metar: cannot read {text!r}: {str(exc).splitlines()[0]}") from None
+        if report.wind_speed is None:
+            raise ConfigError(f"--metar: the report {text!r} has no wind group (e.g. 25012G18KT)")
+        speed = float(report.wind_speed.value("KT"))
+        gust = float(report.wind_gust.value("KT")) if report.wind_gust is not None else None
+        if report.wind_dir is None:  # VRB
+            if speed <= VARIABLE_CALM_KT and gust is None:
+                return cls("calm")
+            raise ConfigError(f"--metar: a variable wind of {speed:g} kt has no direction to fly; give --wind "
+                              "SPEED_KT@DIR_DEG instead")
+        if speed == 0.0 and gust is None:
+            return cls("calm")
+        from_deg = float(report.wind_dir.value()) % 360.0
+        if speed > MAX_WIND_KT or (gust is not None and gust > MAX_WIND_KT):
+            raise ConfigError(f"--metar: a wind of {speed:g} kt (gusts {gust}) is beyond {MAX_WIND_KT:g} kt")
+        return cls("fixed", speed, from_deg, gust)
+
+    @property
+    def reported(self) -> bool:
+        """A wind a pilot is told (a fixed wind or a METAR's; calm too): the planner predicts with its mean. A
+        ``random`` wind is the weather nobody reported."""
+        return self.mode != "random"
+
     def __str__(self) -> str:
         if self.mode != "fixed":
             return self.mode
@@ -122,3 +161,62 @@ class WindSpec:
         rng = np.random.default_rng([0x57494E44, 0 if seed is None else int(seed)])  # "WIND"
         speed = float(rng.uniform(0.0, RANDOM_MAX_KT)) * KT_TO_M_S
         return Wind(speed, float(rng.uniform(0.0, 360.0)), GUST_FRACTION * speed)
+
+
+# --- the runway in use ---------------------------------------------------------------------------------------
+
+#: The start or goal name that means "the runway in use" (``runway_into`` picks it from the wind).
+RUNWAY_IN_USE: Final = "R"
+#: Headwind components closer than this (kt) are a tie: the calm-wind runway is then used.
+RUNWAY_TIE_KT: Final = 1.0
+#: Runway of a calm wind or a tie (KBTP's runway 26: the project's default landing, and the one of the paper).
+CALM_WIND_RUNWAY: Final = "R26"
+#: A Cessna 172's maximum demonstrated crosswind component (kt): above it the choice is reported as beyond it.
+MAX_CROSSWIND_KT: Final = 15.0
+
+
+@dataclass(frozen=True)
+class RunwayChoice:
+    """The runway in use for a wind: ``runway`` ("R08" / "R26"), its headwind (kt, negative: tailwind) and
+    crosswind (kt, magnitude) components of the mean wind and of the gusts' peak, and why (one sentence)."""
+
+    runway: str
+    headwind_kt: float
+    crosswind_kt: float
+    reason: str
+
+    @property
+    def beyond_crosswind_limit(self) -> bool:
+        return self.crosswind_kt > MAX_CROSSWIND_KT
+
+
+def runway_heading_deg(runway: str) -> float:
+    """True heading of landing / taking off on ``runway`` ("R08": 071.9, "R26": 251.9)."""
+    if runway not in airfield.RUNWAY_GOALS:
+        raise ConfigError(f"unknown runway {runway!r}; runways: {', '.join(airfield.RUNWAY_GOALS)}")
+    return airfield.RUNWAY_BEARING_DEG % 360.0 if runway == "R08" else (airfield.RUNWAY_BEARING_DEG + 180.0) % 360.0
+
+
+def components_kt(speed_kt: float, from_deg: float, runway: str) -> tuple[float, float]:
+    """(headwind, crosswind) components (kt) of a wind of ``speed_kt`` from ``from_deg`` on ``runway``."""
+    angle = math.radians(from_deg - runway_heading_deg(runway))
+    return speed_kt * math.cos(angle), abs(speed_kt * math.sin(angle))
+
+
+def runway_into(spec: WindSpec, wind: Wind) -> RunwayChoice:
+    """The runway with the larger headwind component of ``wind``'s mean (a tie within RUNWAY_TIE_KT, calm
+    included: CALM_WIND_RUNWAY), as a pilot picks it from the reported wind. The crosswind reported is that of the
+    gust speed when ``spec`` gives one (the peak a pilot must handle)."""
+    speed_kt = wind.speed_m_s / KT_TO_M_S
+    head = {r: components_kt(speed_kt, wind.from_deg, r) for r in airfield.RUNWAY_GOALS}
+    (a, (ha, _)), (b, (hb, _)) = head.items()
+    if abs(ha - hb) < RUNWAY_TIE_KT:
+        runway, why = CALM_WIND_RUNWAY, f"the wind ({wind}) favours neither runway: the calm-wind runway"
+    else:
+        runway = a if ha > hb else b
+        why = f"{head[runway][0]:.0f} kt of headwind on it in {wind}"
+    peak = spec.gust_kt if spec.mode == "fixed" and spec.gust_kt is not None else speed_kt
+    cross = components_kt(peak, wind.from_deg, runway)[1]
+    if cross > MAX_CROSSWIND_KT:
+        why += f"; its crosswind of {cross:.0f} kt is beyond a C172's demonstrated {MAX_CROSSWIND_KT:g} kt"
+    return RunwayChoice(runway, head[runway][0], cross, why)

@@ -20,6 +20,7 @@ authors' code (about 38/84 degrees of turn at 70 kt, 30/65 at 90 kt).
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 import operator
@@ -98,8 +99,14 @@ class PrimitiveLibrary:
     controls: FloatArray
     heading_change_rad: FloatArray
     rel_samples: FloatArray
+    #: The wind the planner was told (m/s along x, y, the air's velocity): every rollout drifts with it.
+    wind_m_s: tuple[float, float] = (0.0, 0.0)
 
     def __post_init__(self) -> None:
+        wind = tuple(float(w) for w in self.wind_m_s)
+        if len(wind) != 2 or not all(math.isfinite(w) for w in wind):
+            raise ValueError(f"PrimitiveLibrary.wind_m_s must be two finite numbers, got {self.wind_m_s!r}")
+        object.__setattr__(self, "wind_m_s", wind)
         n = len(self.names)
         expected = {
             "airspeed_m_s": (n,),
@@ -120,6 +127,16 @@ class PrimitiveLibrary:
     @property
     def n_actions(self) -> int:
         return len(self.names)
+
+    def with_wind(self, wind_m_s: ArrayLike) -> PrimitiveLibrary:
+        """The same primitives, predicted in a constant wind (m/s along x, y) unless a rollout is given its own."""
+        w = np.asarray(wind_m_s, dtype=float)
+        return dataclasses.replace(self, wind_m_s=(float(w[0]), float(w[1])))
+
+    def _wind(self, wind: ArrayLike | None) -> ArrayLike | None:
+        if wind is not None:
+            return wind
+        return self.wind_m_s if self.wind_m_s != (0.0, 0.0) else None
 
     @property
     def sample_times_s(self) -> FloatArray:
@@ -147,17 +164,18 @@ class PrimitiveLibrary:
         with CHI wrapped to [-pi, pi). Any leading shape works: (..., 6) -> (..., A, T, 6).
         ``wind``: optional constant wind velocity (m/s, runway frame), (2,) or (B, 2).
         """
-        return self._place(np.asarray(states, dtype=float), self.rel_samples, wind)
+        return self._place(np.asarray(states, dtype=float), self.rel_samples, self._wind(wind))
 
     def rollout_one(self, state: ArrayLike, action: SupportsIndex, wind: ArrayLike | None = None) -> FloatArray:
         """Primitive ``action`` from ``state`` (6,) -> (N_SAMPLES, 6) (or (..., 6) -> (..., N_SAMPLES, 6))."""
         a = operator.index(action)
         if not 0 <= a < self.n_actions:
             raise ValueError(f"action must be in [0, {self.n_actions}), got {action!r}")
-        return self._place(np.asarray(state, dtype=float), self.rel_samples[a : a + 1], wind)[..., 0, :, :]
+        return self._place(np.asarray(state, dtype=float), self.rel_samples[a : a + 1], self._wind(wind))[..., 0, :, :]
 
     def rollout_each(self, states: ArrayLike, actions: ArrayLike) -> FloatArray:
-        """Primitive ``actions[b]`` from ``states[b]``: states (B, 6), actions (B,) -> (B, N_SAMPLES, 6)."""
+        """Primitive ``actions[b]`` from ``states[b]``: states (B, 6), actions (B,) -> (B, N_SAMPLES, 6), in the
+        library's wind."""
         s = np.asarray(states, dtype=float)
         a = np.asarray(actions, dtype=np.int64)
         if s.ndim != 2 or s.shape[1] != STATE_DIM or a.shape != s.shape[:1]:
@@ -174,6 +192,10 @@ class PrimitiveLibrary:
         out[..., CHI] = wrap_course_rad(chi0 + rel[..., CHI])
         out[..., V] = rel[..., V]
         out[..., VS] = rel[..., VS]
+        if self.wind_m_s != (0.0, 0.0):
+            t = self.sample_times_s
+            out[..., X] += self.wind_m_s[0] * t
+            out[..., Y] += self.wind_m_s[1] * t
         return out
 
     def _place(self, s: FloatArray, rel: FloatArray, wind: ArrayLike | None) -> FloatArray:

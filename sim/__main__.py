@@ -1,7 +1,7 @@
 """``python -m sim``: run one simulated aircraft as an ArduPlane-like MAVLink vehicle.
 
     python -m sim --model {kinematic,jsbsim} --listen URL [--start NAME] [--speedup K] [--seed N]
-                  [--wind calm|random|SPEED_KT@DIR_DEG[Ggust]]
+                  [--wind calm|random|SPEED_KT@DIR_DEG[Ggust] | --metar REPORT]
                   [--signing-key FILE | --signing-passphrase TEXT [--allow-unsigned-readonly]]
                   [--param NAME=VALUE]... [--parent PID]
 
@@ -128,8 +128,11 @@ def _parser() -> _Parser:
     p.add_argument("--speedup", type=_speedup, default=1.0, help="simulation seconds per wall second")
     p.add_argument("--seed", type=_seed, default=None,
                    help="seed of the wind draw, the gusts / turbulence and the tracking error")
-    p.add_argument("--wind", default="calm", metavar="SPEC",
-                   help="calm, random or SPEED_KT@DIR_DEG[Ggust] (e.g. 12@250G18; default calm)")
+    wind = p.add_mutually_exclusive_group()
+    wind.add_argument("--wind", default="calm", metavar="SPEC",
+                      help="calm, random or SPEED_KT@DIR_DEG[Ggust] (e.g. 12@250G18; default calm)")
+    wind.add_argument("--metar", metavar="REPORT",
+                      help='the wind of a METAR report, e.g. "KBTP 151953Z 25012G18KT 10SM CLR 05/M03 A3012"')
     from mav.signing import add_signing_arguments
 
     add_signing_arguments(p)
@@ -147,7 +150,8 @@ def _parser() -> _Parser:
 def main(argv: Sequence[str] | None = None) -> int:
     try:
         args = _parser().parse_args(argv)
-        wind = WindSpec.parse(args.wind).draw(args.seed)
+        spec = WindSpec.from_metar(args.metar) if args.metar is not None else WindSpec.parse(args.wind)
+        wind = spec.draw(args.seed)
         from mav.signing import READ_ONLY_MESSAGES, signing_from
 
         if args.allow_unsigned_readonly and args.signing_key is None and args.signing_passphrase is None:
@@ -186,7 +190,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.parent is not None:
         _stop_with_parent(args.parent, vehicle.request_stop)
     seeded = "unseeded" if args.seed is None else f"seed {args.seed}"
-    print(f"python -m sim: wind {wind} (--wind {args.wind}, {seeded})", file=sys.stderr, flush=True)
+    asked = f"--metar {args.metar!r}" if args.metar is not None else f"--wind {args.wind}"
+    print(f"python -m sim: wind {wind} ({asked}, {seeded})", file=sys.stderr, flush=True)
     try:
         urls = vehicle.open()
     except OSError as exc:

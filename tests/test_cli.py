@@ -153,3 +153,45 @@ def test_bench_quick_json_keys() -> None:
                 "rtamt_children_us", "stl_speedup_vs_rtamt"):
         assert key in out
     assert out["mcts_simulations_per_s"] > 0 and out["stl_max_abs_diff_vs_rtamt"] < 1e-9
+
+
+@pytest.mark.slow
+def test_fly_lands_on_the_runway_into_the_metars_wind(tmp_path: Path) -> None:
+    proc = _run("fly", "--json", "--start", "SW", "--goal", "R", "--metar",
+                "KBTP 151953Z 07012G18KT 10SM CLR 05/M03 A3012", "--simulations", "30", "--max-steps", "1",
+                "--policy", "heuristic", "--speedup", "20", "--log", str(tmp_path / "f.mcap"))
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert (out["goal"], out["runway"]) == ("R08", "R08"), proc.stderr[-2000:]
+    assert "runway in use: R08 (12 kt of headwind on it in 12 kt from 070" in proc.stderr
+    from logs.reader import read_flight
+
+    config = read_flight(tmp_path / "f.mcap").config
+    assert config["wind"] == "12@70G18" and config["runway_choice"].startswith("12 kt of headwind")
+    told = json.loads(config["wind_told_m_s"])
+    assert told[0] < -5.0  # the planner was told a wind blowing toward -x (from 070, along the runway)
+
+
+def test_the_runway_in_use_needs_a_reported_wind_and_one_wind_option(tmp_path: Path) -> None:
+    proc = _run("fly", "--connect", "tcp:127.0.0.1:9", "--goal", "R", "--log", str(tmp_path / "f.mcap"))
+    assert proc.returncode == 2 and "chosen by the reported wind" in proc.stderr, proc.stderr
+    proc = _run("fly", "--metar", "KBTP 151953Z 07012KT 10SM", "--wind", "calm")
+    assert proc.returncode == 2 and "not allowed with argument" in proc.stderr, proc.stderr
+    proc = _run("fly", "--metar", "KBTP 151953Z 10SM CLR")
+    assert proc.returncode == 2 and "has no wind group" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_the_simulator_flies_the_wind_of_a_metar() -> None:
+    proc = subprocess.Popen([sys.executable, "-m", "sim", "--model", "kinematic", "--listen", "tcp:127.0.0.1:0",
+                             "--metar", "KBTP 151953Z 25012G18KT 10SM CLR 05/M03 A3012"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stderr is not None and proc.stdout is not None
+        line = proc.stderr.readline()
+        assert line.startswith("python -m sim: wind 12 kt from 250, gusts 2.0 kt rms (--metar"), line
+        assert proc.stdout.readline().startswith("listening tcp:127.0.0.1:")
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10.0)
+    bad = subprocess.run([sys.executable, "-m", "sim", "--model", "kinematic", "--metar", "KBTP 151953Z VRB15KT"],
+                         capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "variable wind of 15 kt has no direction" in bad.stderr

@@ -77,3 +77,41 @@ def test_a_report_is_rebuilt_from_its_results_alone(tmp_path: Path) -> None:
         read_results(tmp_path)
     assert command_of(options) == ("python -m app evaluate --episodes 2 --cells 'W->R26' --policy bc "
                                    f"--simulations 16 --max-steps 3 --report {tmp_path}")
+
+
+def test_a_wind_axis_picks_the_headwind_runway_for_every_episode_of_a_runway_in_use_cell() -> None:
+    from core import airfield
+    from core.wind import WindSpec, components_kt
+
+    options = EvaluateOptions(episodes=2, cells="SW->R,R->N,W->R26", wind="compass:10", policies="heuristic",
+                              stl="on")
+    jobs = options.jobs()
+    assert len(jobs) == 3 * 8 * 2
+    assert {j.wind for j in jobs} == {f"10@{d}" for d in range(0, 360, 45)}
+    for job in jobs:
+        sc = airfield.Scenario.parse(job.scenario)
+        spec = WindSpec.parse(job.wind)
+        runway = sc.goal if job.cell == "SW->R" else sc.start if job.cell == "R->N" else None
+        if runway is None:
+            assert job.scenario == "W->R26"  # a named runway stays itself whatever the wind
+            continue
+        other = "R26" if runway == "R08" else "R08"
+        mine, theirs = (components_kt(10.0, spec.from_deg, r)[0] for r in (runway, other))
+        assert mine >= theirs or abs(mine - theirs) < 1.0, (job, mine, theirs)
+    # the table's rows are a scenario in one wind
+    outcomes = [EpisodeOutcome(j, "goal", 1.0, {"landing": 1.0}, True, 3, j.wind, {}, []) for j in jobs]
+    from app.evaluate import summarise
+
+    labels = {r.scenario for r in summarise(outcomes)}
+    assert "SW->R08 10@90" in labels and "SW->R26 10@270" in labels and "total" in labels
+
+
+@pytest.mark.parametrize(("cells", "wind", "message"), [
+    ("SW->X", "calm", "unknown goal"),
+    ("SW-R", "calm", "START->GOAL"),
+    ("SW->R", "compass:abc", "--wind must be"),
+    ("SW->R", ",", "names no wind"),
+])
+def test_bad_cells_and_wind_axes_are_refused_before_any_work(cells: str, wind: str, message: str) -> None:
+    with pytest.raises(ConfigError, match=message):
+        EvaluateOptions(cells=cells, wind=wind)

@@ -22,7 +22,18 @@ from core import airfield
 from core.errors import ConfigError
 from core.kinematic import horizontal_speed
 from core.state import AircraftState, Setpoint
-from core.wind import CALM, GUST_FRACTION, MAX_WIND_KT, RANDOM_MAX_KT, Wind, WindSpec
+from core.wind import (
+    CALM,
+    GUST_FRACTION,
+    MAX_WIND_KT,
+    RANDOM_MAX_KT,
+    RUNWAY_TIE_KT,
+    Wind,
+    WindSpec,
+    components_kt,
+    runway_heading_deg,
+    runway_into,
+)
 from sim.inprocess import make_backend
 
 #: One international knot in m/s, written out (1852 m / 3600 s) rather than imported.
@@ -302,3 +313,74 @@ def test_random_draws_light_winds_uniformly_as_documented() -> None:
     # And every drawn wind's vector follows the convention.
     for w in draws[:50]:
         np.testing.assert_allclose(w.vector_m_s, expected_vector(w.speed_m_s, w.from_deg), atol=1e-9)
+
+
+# --- METAR and the runway in use -----------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(("report", "expected"), [
+    ("KBTP 151953Z 25012G18KT 10SM CLR 05/M03 A3012", WindSpec("fixed", 12.0, 250.0, 18.0)),
+    ("METAR KBTP 151953Z 07008KT 10SM CLR 05/M03 A3012", WindSpec("fixed", 8.0, 70.0, None)),
+    ("KBTP 151953Z 36010KT 10SM", WindSpec("fixed", 10.0, 0.0, None)),  # 360 is north
+    ("KBTP 151953Z 00000KT 10SM CLR", WindSpec("calm")),
+    ("KBTP 151953Z VRB03KT 10SM CLR", WindSpec("calm")),  # light and variable: flown as calm
+])
+def test_a_metar_gives_its_wind(report: str, expected: WindSpec) -> None:
+    assert WindSpec.from_metar(report) == expected
+    assert expected.reported  # a reported wind, which the planner is told
+
+
+@pytest.mark.parametrize(("report", "message"), [
+    ("KBTP 151953Z 10SM CLR", "has no wind group"),
+    ("not a report at all", "has no wind group"),
+    ("KBTP 151953Z VRB12KT 10SM", "variable wind of 12 kt has no direction"),
+    ("KBTP 151953Z 25075KT 10SM", "beyond 60 kt"),
+])
+def test_a_metar_without_a_usable_wind_is_refused_in_one_sentence(report: str, message: str) -> None:
+    with pytest.raises(ConfigError, match=message):
+        WindSpec.from_metar(report)
+
+
+def test_random_is_not_a_reported_wind() -> None:
+    assert not WindSpec.parse("random").reported and WindSpec.parse("12@250").reported
+
+
+@pytest.mark.parametrize("from_deg", [0.0, 45.0, 90.0, 135.0, 180.0, 225.0, 270.0, 315.0])
+def test_the_runway_in_use_is_the_one_with_the_headwind(from_deg: float) -> None:
+    spec = WindSpec("fixed", 10.0, from_deg)
+    choice = runway_into(spec, spec.draw(0))
+    heads = {r: components_kt(10.0, from_deg, r)[0] for r in airfield.RUNWAY_GOALS}
+    other = "R08" if choice.runway == "R26" else "R26"
+    assert heads[choice.runway] >= heads[other] or abs(heads["R08"] - heads["R26"]) < RUNWAY_TIE_KT
+    assert choice.headwind_kt == pytest.approx(heads[choice.runway])
+    # the angle to the runway heading decides: within 90 degrees of 072 is runway 08
+    off = (from_deg - runway_heading_deg("R08") + 180.0) % 360.0 - 180.0
+    if abs(abs(off) - 90.0) > 5.0:
+        assert choice.runway == ("R08" if abs(off) < 90.0 else "R26")
+
+
+def test_calm_and_a_pure_crosswind_take_the_calm_wind_runway_and_a_strong_crosswind_is_flagged() -> None:
+    assert runway_into(WindSpec("calm"), CALM).runway == "R26"
+    across = (runway_heading_deg("R08") + 90.0) % 360.0
+    spec = WindSpec("fixed", 15.0, across, 20.0)
+    choice = runway_into(spec, spec.draw(0))
+    assert choice.runway == "R26" and "favours neither runway" in choice.reason
+    assert choice.crosswind_kt == pytest.approx(20.0) and choice.beyond_crosswind_limit  # the gust's peak
+    assert "beyond a C172's demonstrated 15 kt" in choice.reason
+
+
+@given(st.floats(0.0, 40.0), st.floats(0.0, 360.0), st.floats(-3000.0, 3000.0), st.floats(-3000.0, 3000.0),
+       st.floats(-math.pi, math.pi))
+@settings(max_examples=50, deadline=None)
+def test_a_library_told_the_wind_rolls_out_as_if_given_it(speed: float, from_deg: float, x: float, y: float,
+                                                           chi: float) -> None:
+    from planner.primitives import paper_library
+
+    wind = Wind(speed, from_deg)
+    lib = paper_library()
+    told = lib.with_wind(wind.vector_m_s)
+    state = np.array([x, y, 700.0, chi, 40.0, 0.0])
+    expected = lib.rollout(state[None], wind.vector_m_s)
+    np.testing.assert_allclose(told.rollout(state[None]), expected)
+    np.testing.assert_allclose(told.rollout_each(state[None], np.array([7])), expected[:, 7])
+    np.testing.assert_allclose(told.rollout_one(state, 7), expected[0, 7])
