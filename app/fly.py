@@ -251,7 +251,7 @@ def fly(options: FlyOptions) -> int:
               ExitStack() as stack):
             link.wait_heartbeat(timeout_s=CONNECT_TIMEOUT_S)
             airframe, library = fit_to_vehicle(link, options.primitives, say)
-            if library is not setup.library:
+            if library.variant != setup.library.variant:
                 setup = build_setup(scenario, options.policy, options.rules, options.stl, simulations=simulations,
                                     budget_s=options.budget, value=options.value,
                                     temperature=options.temperature, library=library, wind=told)
@@ -284,10 +284,8 @@ def fly(options: FlyOptions) -> int:
             say(f"flying {scenario}: policy {setup.policy.name}, "
                 f"{'with' if setup.config.c2 > 0 else 'without'} the STL term, log {log_path}")
             phases = Phases(link, scenario, sinks, say)
-            landing = options.land and scenario.goal in airfield.RUNWAY_GOALS
-            if landing and not options.connect:
-                say("the project's simulators do not fly ArduPlane's landing: the flight ends at the landing goal")
-                landing = False
+            # The project's simulators do not fly ArduPlane's landing: with them the flight ends at the goal.
+            landing = options.land and options.connect is not None and scenario.goal in airfield.RUNWAY_GOALS
 
             def land() -> tuple[str, str]:
                 try:

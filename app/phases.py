@@ -4,7 +4,7 @@ Before the planner flies (``prepare``):
 
 - a departure (start R08 / R26) begins on that runway's threshold, disarmed or armed on the ground: the vehicle is
   armed (MAV_CMD_COMPONENT_ARM_DISARM, repeated while its pre-arm checks still fail), takes off in AUTO with a
-  one-item mission (NAV_TAKEOFF along the runway) and is handed to the planner (GUIDED) once it is
+  mission of home and a NAV_TAKEOFF along the runway, and is handed to the planner (GUIDED) once it is
   ``airfield.RUNWAY_START_HEIGHT_M`` above the field, the scenario's start condition;
 - an arrival (an outer start, e.g. SW) first takes off the same way from wherever the vehicle stands (if it is on
   the ground), then flies in GUIDED with MAV_CMD_DO_REPOSITION to a point REPOSITION_BEYOND_M beyond the start on
@@ -36,7 +36,7 @@ from core import airfield
 from core.errors import LinkError
 from core.state import Telemetry
 from mav import plane
-from mav.link import Link
+from mav.link import CommandResult, Link
 from mav.mission import MissionItem
 from planner.flight import EVENT_PHASE, EventRecord, FlightSink
 
@@ -111,9 +111,7 @@ class Phases:
     def prepare(self) -> None:
         """Bring the vehicle to the scenario's start (nothing when it is already placed there)."""
         self._wall_deadline = time.monotonic() + WALL_LIMIT_S
-        # A vehicle just started has no position yet (lat/lon 0 until its GPS and EKF settle)
-        now = self._until(lambda t: math.hypot(t.state.x_m, t.state.y_m) < NEAR_FIELD_M, ARM_TIMEOUT_S,
-                          f"the vehicle reported no position within {NEAR_FIELD_M / 1000:.0f} km of the field")
+        now = self._wait_for_fix()
         start = tuple(float(v) for v in airfield.start_state(self.scenario.start))
         departure = self.scenario.start in airfield.RUNWAY_STARTS
         if self._placed(now, start):  # the project's simulators: nothing to do, nothing to record
@@ -145,6 +143,18 @@ class Phases:
                 f"{math.hypot(s.x_m - x0, s.y_m):.0f} m from it at {s.alt_m_msl - airfield.FIELD_ELEVATION_M:.0f} m "
                 "above the field: start it there (ArduPlane SITL: --home at the threshold) or place it yourself and "
                 "fly with --no-reposition")
+
+    def take_off(self, until_height_m: float) -> None:
+        """Take off from where the vehicle stands (see ``_take_off``), on its own: e.g. to test what follows."""
+        self._wall_deadline = time.monotonic() + WALL_LIMIT_S
+        self._wait_for_fix()
+        self._take_off(until_height_m)
+
+    def _wait_for_fix(self) -> Telemetry:
+        """The first state with a position near the field: a vehicle just started reports lat/lon 0 until its
+        GPS and EKF settle."""
+        return self._until(lambda t: math.hypot(t.state.x_m, t.state.y_m) < NEAR_FIELD_M, ARM_TIMEOUT_S,
+                           f"the vehicle reported no position within {NEAR_FIELD_M / 1000:.0f} km of the field")
 
     def _take_off(self, until_height_m: float) -> None:
         """Arm, upload [home, NAV_TAKEOFF], AUTO; return once the vehicle is ``until_height_m`` above the field."""
@@ -288,10 +298,9 @@ class Phases:
             raise PhaseFailed(f"the vehicle refused mode {name} ({result.result})")
 
     @staticmethod
-    def _accepted(result: object, what: str) -> None:
-        ok = getattr(result, "ok", False)
-        if not ok:
-            raise PhaseFailed(f"the vehicle answered {getattr(result, 'result', '?')} to {what}")
+    def _accepted(result: CommandResult, what: str) -> None:
+        if not result.ok:
+            raise PhaseFailed(f"the vehicle answered {result.result} to {what}")
 
 
 def _item(seq: int, command: int, lat_deg: float, lon_deg: float, height_m: float, param1: float = 0.0,

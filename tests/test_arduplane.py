@@ -16,7 +16,6 @@ import signal
 import socket
 import subprocess
 import sys
-import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -187,9 +186,7 @@ def _script(link: Link) -> dict[str, Any]:
 
 def _guided_in_the_air(link: Link) -> None:
     """Take the SITL off (AUTO, NAV_TAKEOFF), then GUIDED."""
-    phases = Phases(link, airfield.Scenario("R08", "N"), [_Sinks()], say=lambda _m: None)
-    phases._wall_deadline = time.monotonic() + 300.0  # noqa: SLF001 - the take-off piece on its own
-    phases._take_off(until_height_m=100.0)  # noqa: SLF001
+    Phases(link, airfield.Scenario("R08", "N"), [_Sinks()], say=lambda _m: None).take_off(until_height_m=100.0)
     assert link.set_mode("GUIDED").ok
 
 
