@@ -34,6 +34,7 @@ from mav.signing import Signing, signing_from, write_key_file
 from planner.flight import (
     DEFAULT_MAX_STEPS,
     EVENT_END,
+    EVENT_RUNWAY,
     RESULT_GOAL,
     RESULT_LANDED,
     RESULT_LINK_LOST,
@@ -279,8 +280,16 @@ def fly(options: FlyOptions) -> int:
                 "signing": signing is not None,
             })
             rec.enable_foxglove(setup.ruleset.regions, [r.text for r in setup.rules.rules])
-            if choice is not None:
+            if choice is not None:  # in the log and, as a STATUSTEXT, at the ground station
                 say(f"runway in use: {choice.runway} ({choice.reason})")
+                latest = link.latest()
+                record = EventRecord(latest.sim_time_s if latest else 0.0, EVENT_RUNWAY,
+                                     f"runway {choice.runway}: {choice.headwind_kt:.0f} kt headwind, "
+                                     f"{choice.crosswind_kt:.0f} kt cross",
+                                     {"runway": choice.runway, "headwind_kt": choice.headwind_kt,
+                                      "crosswind_kt": choice.crosswind_kt, "reason": choice.reason})
+                for sink in sinks:
+                    sink.on_event(record)
             say(f"flying {scenario}: policy {setup.policy.name}, "
                 f"{'with' if setup.config.c2 > 0 else 'without'} the STL term, log {log_path}")
             phases = Phases(link, scenario, sinks, say)

@@ -62,8 +62,10 @@ EVENT_DEADLINE: Final = "deadline"
 EVENT_COMMAND_FAILED: Final = "command_failed"
 #: A phase around the planner's flight (``app.phases``; ``detail.phase``: takeoff, reposition, landing, ...).
 EVENT_PHASE: Final = "phase"
+#: The runway in use chosen from the wind (``detail``: runway, headwind_kt, crosswind_kt, reason).
+EVENT_RUNWAY: Final = "runway"
 EVENT_KINDS: Final = (EVENT_START, EVENT_GOAL, EVENT_END, EVENT_LINK_LOST, EVENT_MODE_CHANGE, EVENT_ERROR,
-                      EVENT_DEADLINE, EVENT_COMMAND_FAILED, EVENT_PHASE)
+                      EVENT_DEADLINE, EVENT_COMMAND_FAILED, EVENT_PHASE, EVENT_RUNWAY)
 
 
 def result_of_event(code: int, wanted: int) -> str:

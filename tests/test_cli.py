@@ -165,7 +165,12 @@ def test_fly_lands_on_the_runway_into_the_metars_wind(tmp_path: Path) -> None:
     assert "runway in use: R08 (12 kt of headwind on it in 12 kt from 070" in proc.stderr
     from logs.reader import read_flight
 
-    config = read_flight(tmp_path / "f.mcap").config
+    flight = read_flight(tmp_path / "f.mcap")
+    (runway,) = [e for e in flight.payloads("/flight/event") if e["kind"] == "runway"]
+    # the crosswind of the 18 kt gusts, 1.9 degrees off the runway; the whole line fits a STATUSTEXT
+    assert runway["message"] == "runway R08: 12 kt headwind, 1 kt cross" and runway["detail"]["runway"] == "R08"
+    assert len("planner: " + runway["message"]) <= 50
+    config = flight.config
     assert config["wind"] == "12@70G18" and config["runway_choice"].startswith("12 kt of headwind")
     told = json.loads(config["wind_told_m_s"])
     assert told[0] < -5.0  # the planner was told a wind blowing toward -x (from 070, along the runway)
