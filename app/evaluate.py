@@ -20,7 +20,7 @@ import numpy as np
 from app.setup import DEFAULT_VALUE, build_setup
 from core import airfield
 from core.errors import ConfigError, ProjectError, WorkerError
-from core.wind import RUNWAY_IN_USE, WindSpec, runway_into
+from core.wind import WindSpec, resolve_runway_in_use
 from planner.episode import fly_episode
 from planner.flight import DEFAULT_MAX_STEPS, RESULT_GOAL
 from planner.quality import flight_quality
@@ -155,9 +155,7 @@ def resolve_cell(cell: str, wind: WindSpec, seed: int) -> str:
     if cell.count("->") != 1:
         airfield.Scenario.parse(cell)  # the error that shows the format
     start, goal = (part.strip() for part in cell.split("->"))
-    if RUNWAY_IN_USE in (start, goal):
-        runway = runway_into(wind, wind.draw(seed)).runway
-        start, goal = (runway if n == RUNWAY_IN_USE else n for n in (start, goal))
+    start, goal, _ = resolve_runway_in_use(start, goal, wind, seed)
     return str(airfield.Scenario(start, goal))
 
 
@@ -282,11 +280,13 @@ class EvaluateOptions:
     def jobs(self) -> list[EpisodeJob]:
         """Every episode, planner by planner (without the STL term first), cell by cell, wind by wind, seed by
         seed; a cell with the runway in use (``R``) becomes the runway its episode's wind picks."""
-        return [EpisodeJob(resolve_cell(cell, WindSpec.parse(wind), self.seed + k), policy, stl, self.seed + k,
-                           self.simulations, self.max_steps, self.rules, self.value, self.sim, wind,
-                           self.temperature, self.c1, self.c2, cell=cell)
-                for policy in self.policy_list for stl in STL_MODES[self.stl] for cell in parse_cells(self.cells)
-                for wind in parse_winds(self.wind) for k in range(self.episodes)]
+        cells = parse_cells(self.cells)
+        winds = {text: WindSpec.parse(text) for text in parse_winds(self.wind)}
+        return [EpisodeJob(resolve_cell(cell, spec, self.seed + k), policy, stl, self.seed + k, self.simulations,
+                           self.max_steps, self.rules, self.value, self.sim, wind, self.temperature, self.c1,
+                           self.c2, cell=cell)
+                for policy in self.policy_list for stl in STL_MODES[self.stl] for cell in cells
+                for wind, spec in winds.items() for k in range(self.episodes)]
 
 
 def run_jobs(jobs: Sequence[EpisodeJob], workers: int, ray: str | None = None,

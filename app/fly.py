@@ -25,7 +25,7 @@ from core import airfield
 from core.airframe import CESSNA_172, ENVELOPE_PARAMS, Airframe
 from core.errors import ConfigError, LinkError
 from core.kinematic import STATE_DIM
-from core.wind import RUNWAY_IN_USE, WindSpec, runway_into
+from core.wind import RUNWAY_IN_USE, WindSpec, resolve_runway_in_use
 from logs.live import LiveView, parse_address
 from logs.recorder import Recorder, default_log_path
 from logs.sink import RecorderSink
@@ -205,14 +205,13 @@ def phase_failed(scenario: airfield.Scenario, reason: str, sinks: Sequence[Fligh
 def fly(options: FlyOptions) -> int:
     """The ``fly`` command; returns the exit code (LinkError propagates when the link cannot even be made)."""
     spec = options.wind_spec()
-    choice = None
-    if RUNWAY_IN_USE in (options.start, options.goal):
-        if options.connect and spec.mode == "random":
-            raise ConfigError(f"a runway '{RUNWAY_IN_USE}' is chosen by the reported wind: with --connect give "
-                              "--metar or --wind SPEED_KT@DIR_DEG")
-        choice = runway_into(spec, spec.draw(options.seed))
-    scenario = scenario_from(choice.runway if options.start == RUNWAY_IN_USE and choice else options.start,
-                             choice.runway if options.goal == RUNWAY_IN_USE and choice else options.goal)
+    if RUNWAY_IN_USE in (options.start, options.goal) and options.connect and not spec.reported:
+        raise ConfigError(f"a runway '{RUNWAY_IN_USE}' is chosen by the reported wind: with --connect give "
+                          "--metar or --wind SPEED_KT@DIR_DEG")
+    default = airfield.DEFAULT_SCENARIO
+    start, goal, choice = resolve_runway_in_use(options.start or default.start, options.goal or default.goal, spec,
+                                                options.seed)
+    scenario = scenario_from(start, goal)
     simulations = None if options.budget else (options.simulations or DEFAULT_SIMULATIONS)
     told = spec.draw(options.seed) if spec.reported else None  # the planner knows a reported wind's mean
     setup = build_setup(scenario, options.policy, options.rules, options.stl, simulations=simulations,

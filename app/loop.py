@@ -84,6 +84,10 @@ DEADLINE_MARGIN_S = 0.5
 class PlannerFailed(Exception):
     """The planner raised (its search or its setpoint); the message names the error."""
 
+    @classmethod
+    def of(cls, exc: Exception) -> PlannerFailed:
+        return cls(f"the planner failed: {type(exc).__name__}: {exc}")
+
 
 class CommandFailed(Exception):
     """The vehicle refused (or never acknowledged) a setpoint command twice; the message names it."""
@@ -187,7 +191,7 @@ class FlightLoop:
         try:
             sp = with_altitude_lead(self.planner.setpoint(decision, now.state), now.state.alt_m_msl)
         except Exception as exc:
-            raise PlannerFailed(f"the planner failed: {type(exc).__name__}: {exc}") from exc
+            raise PlannerFailed.of(exc) from exc
         for attempt in (1, 2):
             results = self._command(sp, {"primitive": decision.action, "attempt": attempt})
             refused = [(r, p) for r, p in zip(results, setpoint_params(sp), strict=True) if not r.ok]
@@ -226,7 +230,7 @@ class FlightLoop:
         try:
             decision = self.planner.decide(flown, in_flight, stop=lambda: self.stopped or cut())
         except Exception as exc:
-            raise PlannerFailed(f"the planner failed: {type(exc).__name__}: {exc}") from exc
+            raise PlannerFailed.of(exc) from exc
         wanted = self.planner.config.simulations
         if not self.stopped and boundary is not None and cut() and (
                 wanted is None or decision.result.simulations < wanted):

@@ -35,22 +35,13 @@ from typing import Final
 from core import airfield
 from core.errors import LinkError
 from core.state import Telemetry
+from core.units import FT_TO_M
 from mav import plane
 from mav.link import CommandResult, Link
-from mav.mission import MissionItem
+from mav.mission import MISSION_ACCEPTED, NAV_LAND, NAV_TAKEOFF, NAV_WAYPOINT, MissionItem, relative_item
 from planner.flight import EVENT_PHASE, EventRecord, FlightSink
 
-#: Mission-item numbers used here (MAV_CMD).
-NAV_WAYPOINT: Final = 16
-NAV_LAND: Final = 21
-NAV_TAKEOFF: Final = 22
-ARM_DISARM: Final = 400
-DO_REPOSITION: Final = 192
-MISSION_ACCEPTED: Final = 0
-FRAME_RELATIVE: Final = 3  # MAV_FRAME_GLOBAL_RELATIVE_ALT
-FRAME_RELATIVE_INT: Final = 6
-LANDED_ON_GROUND: Final = 1
-EXTENDED_SYS_STATE_ID: Final = 245
+#: The answer of a vehicle that has no DO_REPOSITION (the project's simulators).
 UNSUPPORTED: Final = "UNSUPPORTED"
 
 #: Take-off climbs to this height above the field (m) in AUTO before any hand-over.
@@ -61,12 +52,14 @@ TAKEOFF_PITCH_DEG: Final = 10.0
 REPOSITION_BEYOND_M: Final = 1500.0
 #: ... and counts as there within this distance (m): ArduPlane loiters about 80-110 m around a guided point.
 REPOSITION_ARRIVED_M: Final = 300.0
+#: The turn toward the field from there: MAV_CMD_GUIDED_CHANGE_HEADING's acceleration limit (m/s^2).
+REPOSITION_TURN_ACCEL_M_S2: Final = 10.0
 #: A vehicle within these of the start (m horizontally, m vertically), in the air, is already placed.
 PLACED_DISTANCE_M: Final = 3000.0
 PLACED_HEIGHT_M: Final = 60.0
 #: Landing: the approach point and the aim point of NAV_LAND (m).
 LAND_APPROACH_M: Final = 2500.0
-LAND_APPROACH_HEIGHT_M: Final = 300.0 * 0.3048
+LAND_APPROACH_HEIGHT_M: Final = 300.0 * FT_TO_M
 LAND_AIM_PAST_THRESHOLD_M: Final = 300.0
 #: A position farther than this from the field (m) is not a fix near it.
 NEAR_FIELD_M: Final = 50_000.0
@@ -135,7 +128,7 @@ class Phases:
 
     def _check_on_threshold(self, now: Telemetry) -> None:
         runway = self.scenario.start
-        x0 = 0.0 if runway == "R08" else airfield.RUNWAY_LENGTH_M
+        x0 = _threshold_x_m(runway)
         s = now.state
         if self._airborne(now) or math.hypot(s.x_m - x0, s.y_m) > 150.0:
             raise PhaseFailed(
@@ -161,8 +154,8 @@ class Phases:
         self._phase("takeoff", f"arming and taking off in AUTO to {TAKEOFF_HEIGHT_M:.0f} m")
         self._arm()
         here = self._state()
-        home = _item(0, NAV_WAYPOINT, here.lat_deg, here.lon_deg, 0.0)
-        takeoff = _item(1, NAV_TAKEOFF, 0.0, 0.0, TAKEOFF_HEIGHT_M, param1=TAKEOFF_PITCH_DEG, global_xy=False)
+        home = relative_item(0, NAV_WAYPOINT, here.lat_deg, here.lon_deg, 0.0)
+        takeoff = relative_item(1, NAV_TAKEOFF, 0.0, 0.0, TAKEOFF_HEIGHT_M, param1=TAKEOFF_PITCH_DEG)
         self._upload([home, takeoff])
         self._set_current(1)
         self._mode(PLANE_AUTO)
@@ -178,9 +171,7 @@ class Phases:
         lat, lon, _ = airfield.runway_to_geodetic(px, py, start[2])
         self._mode(PLANE_GUIDED)
         target = self._vehicle()
-        msg = plane.command_int(target, DO_REPOSITION, FRAME_RELATIVE_INT, -1.0, 1.0, 0.0, math.nan,
-                                round(float(lat) * 1e7), round(float(lon) * 1e7),
-                                float(start[2] - airfield.FIELD_ELEVATION_M))
+        msg = plane.reposition_command(target, float(lat), float(lon), start[2] - airfield.FIELD_ELEVATION_M)
         result = self.link.command(msg)
         if result.result == UNSUPPORTED:  # the project's simulators: they are placed at their own start
             self._phase("placed", "the vehicle cannot reposition (MAV_CMD_DO_REPOSITION unsupported): flying "
@@ -195,8 +186,7 @@ class Phases:
                     distance / 10.0 + 300.0, "the vehicle did not reach the point before the start")
         self._phase("approach", f"turning toward the field to cross the {self.scenario.start} start")
         bearing = float(airfield.course_to_bearing_deg(start[3]))
-        heading = plane.command_int(target, plane.SETPOINT_COMMANDS[2], 0, 1.0, bearing % 360.0, 10.0, 0.0, 0, 0,
-                                    0.0)
+        heading = plane.heading_command(target, bearing, REPOSITION_TURN_ACCEL_M_S2)
         self._accepted(self.link.command(heading), "MAV_CMD_GUIDED_CHANGE_HEADING")
         radius = math.hypot(start[0] - cx, start[1] - cy)
         self._until(lambda t: math.hypot(t.state.x_m - cx, t.state.y_m - cy) <= radius,
@@ -210,24 +200,24 @@ class Phases:
         self._wall_deadline = time.monotonic() + WALL_LIMIT_S
         runway = self.scenario.goal
         sign = 1.0 if runway == "R08" else -1.0  # the landing direction along +x
-        x_threshold = 0.0 if runway == "R08" else airfield.RUNWAY_LENGTH_M
+        x_threshold = _threshold_x_m(runway)
         ax, aim_x = x_threshold - sign * LAND_APPROACH_M, x_threshold + sign * LAND_AIM_PAST_THRESHOLD_M
         field = airfield.FIELD_ELEVATION_M
         a_lat, a_lon, _ = airfield.runway_to_geodetic(ax, 0.0, field + LAND_APPROACH_HEIGHT_M)
         l_lat, l_lon, _ = airfield.runway_to_geodetic(aim_x, 0.0, field)
         here = self._state()
         self._phase("landing", f"handing over to ArduPlane's landing on {runway} (AUTO, NAV_LAND)")
-        self.link.request_message_rate(EXTENDED_SYS_STATE_ID, 2.0)
-        items = [_item(0, NAV_WAYPOINT, here.lat_deg, here.lon_deg, 0.0),
-                 _item(1, NAV_WAYPOINT, float(a_lat), float(a_lon), LAND_APPROACH_HEIGHT_M),
-                 _item(2, NAV_LAND, float(l_lat), float(l_lon), 0.0)]
+        self.link.request_message_rate(plane.EXTENDED_SYS_STATE_ID, 2.0)
+        items = [relative_item(0, NAV_WAYPOINT, here.lat_deg, here.lon_deg, 0.0),
+                 relative_item(1, NAV_WAYPOINT, float(a_lat), float(a_lon), LAND_APPROACH_HEIGHT_M),
+                 relative_item(2, NAV_LAND, float(l_lat), float(l_lon), 0.0)]
         self._upload(items)
         self._set_current(1)
         self._mode(PLANE_AUTO)
-        self._until(lambda t: self.link.landed_state() == LANDED_ON_GROUND, LAND_TIMEOUT_S,
+        self._until(lambda t: self.link.landed_state() == plane.LANDED_ON_GROUND, LAND_TIMEOUT_S,
                     "the vehicle did not touch down")
-        disarm = plane.command_long(self._vehicle(), ARM_DISARM, 0.0)
-        self.link.command(disarm)  # ArduPlane disarms by itself LAND_DISARMDELAY later if it refuses now
+        # ArduPlane disarms by itself LAND_DISARMDELAY later if it refuses now
+        self.link.command(plane.arm_command(self._vehicle(), arm=False))
         self._until(lambda t: not t.armed, 60.0, "the vehicle did not disarm after touchdown")
         s = self._state().state
         along = sign * (s.x_m - x_threshold)
@@ -274,7 +264,7 @@ class Phases:
         first = self._state().sim_time_s
         last = ""
         while True:
-            result = self.link.command(plane.command_long(self._vehicle(), ARM_DISARM, 1.0))
+            result = self.link.command(plane.arm_command(self._vehicle(), arm=True))
             if result.ok:
                 break
             last = result.result
@@ -289,8 +279,7 @@ class Phases:
             raise PhaseFailed(f"the vehicle refused the mission (MAV_MISSION_RESULT {result})")
 
     def _set_current(self, seq: int) -> None:
-        target = self._vehicle()
-        self.link.command(plane.command_long(target, plane.DO_SET_MISSION_CURRENT, float(seq)))
+        self.link.command(plane.set_mission_current_command(self._vehicle(), seq))
 
     def _mode(self, name: str) -> None:
         result = self.link.set_mode(name)
@@ -303,9 +292,6 @@ class Phases:
             raise PhaseFailed(f"the vehicle answered {result.result} to {what}")
 
 
-def _item(seq: int, command: int, lat_deg: float, lon_deg: float, height_m: float, param1: float = 0.0,
-          global_xy: bool = True) -> MissionItem:
-    """A mission item at (lat, lon) and ``height_m`` above home (frame GLOBAL_RELATIVE_ALT)."""
-    x = round(lat_deg * 1e7) if global_xy else 0
-    y = round(lon_deg * 1e7) if global_xy else 0
-    return MissionItem(seq, FRAME_RELATIVE, command, 0, 1, param1, 0.0, 0.0, 0.0, x, y, float(height_m))
+def _threshold_x_m(runway: str) -> float:
+    """Where ``runway``'s threshold is along x (the runway frame starts at the 08 threshold)."""
+    return 0.0 if runway == "R08" else airfield.RUNWAY_LENGTH_M

@@ -30,8 +30,10 @@ from typing import Any
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
+from app.replay import flown_trace  # noqa: E402
 from core import airfield  # noqa: E402
 from logs.reader import read_flight  # noqa: E402
+from planner.quality import path_length_m  # noqa: E402
 
 DEFAULT_CELLS = "R08->N,R26->S,SW->R26,N->R08"
 
@@ -57,11 +59,9 @@ def _free_instance() -> int:
 
 def _path_km(log: Path) -> float:
     try:
-        states = read_flight(log, topics="/vehicle/state").payloads("/vehicle/state")
-    except Exception:  # a flight that never started has no log
+        return path_length_m(flown_trace(read_flight(log))) / 1000.0
+    except Exception:  # a flight that never started has no (readable) log
         return math.nan
-    xy = [(s["x_m"], s["y_m"]) for s in states]
-    return sum(math.dist(a, b) for a, b in zip(xy, xy[1:], strict=False)) / 1000.0
 
 
 def _run(cmd: list[str], timeout_s: float) -> dict[str, Any]:

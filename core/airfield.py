@@ -402,6 +402,14 @@ class Scenario:
         return GOAL_INDEX[self.goal]
 
 
+def runway_heading_deg(runway: str) -> float:
+    """True heading of landing / taking off on ``runway`` ("08" / "R08": 071.9, "26" / "R26": 251.9)."""
+    name = runway.removeprefix("R")
+    if name not in ("08", "26"):
+        raise ConfigError(f"unknown runway {runway!r}; runways: {', '.join(RUNWAY_GOALS)}")
+    return RUNWAY_BEARING_DEG % 360.0 if name == "08" else (RUNWAY_BEARING_DEG + 180.0) % 360.0
+
+
 def runway_in_use(item: Scenario | str) -> str:
     """The runway ("08" or "26") a scenario uses: its landing runway, else its departure runway.
 

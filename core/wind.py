@@ -190,16 +190,9 @@ class RunwayChoice:
         return self.crosswind_kt > MAX_CROSSWIND_KT
 
 
-def runway_heading_deg(runway: str) -> float:
-    """True heading of landing / taking off on ``runway`` ("R08": 071.9, "R26": 251.9)."""
-    if runway not in airfield.RUNWAY_GOALS:
-        raise ConfigError(f"unknown runway {runway!r}; runways: {', '.join(airfield.RUNWAY_GOALS)}")
-    return airfield.RUNWAY_BEARING_DEG % 360.0 if runway == "R08" else (airfield.RUNWAY_BEARING_DEG + 180.0) % 360.0
-
-
 def components_kt(speed_kt: float, from_deg: float, runway: str) -> tuple[float, float]:
     """(headwind, crosswind) components (kt) of a wind of ``speed_kt`` from ``from_deg`` on ``runway``."""
-    angle = math.radians(from_deg - runway_heading_deg(runway))
+    angle = math.radians(from_deg - airfield.runway_heading_deg(runway))
     return speed_kt * math.cos(angle), abs(speed_kt * math.sin(angle))
 
 
@@ -220,3 +213,14 @@ def runway_into(spec: WindSpec, wind: Wind) -> RunwayChoice:
     if cross > MAX_CROSSWIND_KT:
         why += f"; its crosswind of {cross:.0f} kt is beyond a C172's demonstrated {MAX_CROSSWIND_KT:g} kt"
     return RunwayChoice(runway, head[runway][0], cross, why)
+
+
+def resolve_runway_in_use(start: str, goal: str, spec: WindSpec, seed: int | None
+                          ) -> tuple[str, str, RunwayChoice | None]:
+    """``start`` and ``goal`` with RUNWAY_IN_USE replaced by the runway into the wind ``spec`` draws for ``seed``,
+    and the choice (None when neither names it)."""
+    if RUNWAY_IN_USE not in (start, goal):
+        return start, goal, None
+    choice = runway_into(spec, spec.draw(seed))
+    return (choice.runway if start == RUNWAY_IN_USE else start, choice.runway if goal == RUNWAY_IN_USE else goal,
+            choice)

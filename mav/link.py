@@ -388,14 +388,10 @@ class Link:
         result if unacked)."""
         if not (math.isfinite(rate_hz) and rate_hz > 0):
             raise ValueError(f"rate_hz must be finite and positive, got {rate_hz!r}")
-        vehicle = self._require_vehicle()
         # One SET_MESSAGE_INTERVAL per message: the acks cannot tell them apart, so send them one by one.
-        results: list[CommandResult] = []
         deadline = time.monotonic() + timeout_s
-        for name in plane.STATE_MESSAGES:
-            msg = plane.message_interval_command(vehicle, name, rate_hz)
-            results.extend(self._transact([msg], max(deadline - time.monotonic(), 0.0)))
-        return results
+        return [self.request_message_rate(name, rate_hz, max(deadline - time.monotonic(), 0.0))
+                for name in plane.STATE_MESSAGES]
 
     def command(self, msg: MAVMessage, timeout_s: float = DEFAULT_SETPOINT_TIMEOUT_S) -> CommandResult:
         """Send one COMMAND_LONG / COMMAND_INT (resent until acknowledged) and return its result; a missing ack
@@ -408,12 +404,11 @@ class Link:
         with self._cond:
             return self._landed_state
 
-    def request_message_rate(self, msg_id: int, rate_hz: float, timeout_s: float = DEFAULT_SETPOINT_TIMEOUT_S
-                             ) -> CommandResult:
-        """MAV_CMD_SET_MESSAGE_INTERVAL for message ``msg_id`` at ``rate_hz`` (vehicle time)."""
-        target = self._require_vehicle()
-        return self.command(plane.command_long(target, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, float(msg_id),
-                                               float(round(1e6 / rate_hz))), timeout_s)
+    def request_message_rate(self, message: str | int, rate_hz: float,
+                             timeout_s: float = DEFAULT_SETPOINT_TIMEOUT_S) -> CommandResult:
+        """MAV_CMD_SET_MESSAGE_INTERVAL for ``message`` (a ``plane.STREAM_IDS`` name or a message id) at
+        ``rate_hz`` (vehicle time)."""
+        return self.command(plane.message_interval_command(self._require_vehicle(), message, rate_hz), timeout_s)
 
     def upload_mission(self, items: Sequence[Any], timeout_s: float = 10.0) -> int:
         """Upload ``items`` (``mav.mission.MissionItem``, seq 0 = home) with the mission protocol: MISSION_COUNT,

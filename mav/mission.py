@@ -72,6 +72,21 @@ class MissionItem:
                    msg.param3, msg.param4, x, y, msg.z)
 
 
+#: The mission items ``app.phases`` flies (MAV_CMD) and the upload's success (MAV_MISSION_RESULT).
+NAV_WAYPOINT: Final = mavlink.MAV_CMD_NAV_WAYPOINT
+NAV_LAND: Final = mavlink.MAV_CMD_NAV_LAND
+NAV_TAKEOFF: Final = mavlink.MAV_CMD_NAV_TAKEOFF
+MISSION_ACCEPTED: Final = mavlink.MAV_MISSION_ACCEPTED
+
+
+def relative_item(seq: int, command: int, lat_deg: float, lon_deg: float, height_m: float,
+                  param1: float = 0.0) -> MissionItem:
+    """Item ``seq`` at (lat, lon) and ``height_m`` above home (MAV_FRAME_GLOBAL_RELATIVE_ALT); lat and lon 0 for
+    a take-off, which climbs where it is."""
+    return MissionItem(seq, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT, command, 0, 1, param1, 0.0, 0.0, 0.0,
+                       round(lat_deg * 1e7), round(lon_deg * 1e7), float(height_m))
+
+
 def item_message(item: MissionItem, target: tuple[int, int], as_int: bool = True) -> MAVMessage:
     """MISSION_ITEM_INT (``as_int``) or MISSION_ITEM of ``item`` addressed to ``target`` (system, component)."""
     common = (target[0], target[1], item.seq, item.frame, item.command, item.current, item.autocontinue,

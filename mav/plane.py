@@ -343,19 +343,15 @@ def setpoint_commands(target: tuple[int, int], sp: Setpoint) -> list[MAVMessage]
     _ALTITUDE (frame MAV_FRAME_GLOBAL: MSL, z the target m, p3 ALTITUDE_RATE_AS_ALLOWED) and _HEADING (p1
     heading, p2 degrees true in [0, 360), p3 maximum centripetal acceleration m/s^2), addressed to ``target``
     (system, component). ``sp.climb_rate_m_s`` is not sent (see ALTITUDE_RATE_AS_ALLOWED)."""
-    heading = wrap_bearing(sp.heading_deg)
-    if float(np.float32(heading)) >= 360.0:  # 359.99999... rounds to 360 in the float32 field
-        heading = 0.0
     ts, tc = target
     frame = mavlink.MAV_FRAME_GLOBAL
-    speed, altitude, turn = SETPOINT_COMMANDS
+    speed, altitude, _ = SETPOINT_COMMANDS
     return [
         mavlink.MAVLink_command_int_message(ts, tc, frame, speed, 0, 0, float(mavlink.SPEED_TYPE_AIRSPEED),
                                             float(sp.airspeed_m_s), 0.0, 0.0, 0, 0, 0.0),
         mavlink.MAVLink_command_int_message(ts, tc, frame, altitude, 0, 0, 0.0, 0.0, ALTITUDE_RATE_AS_ALLOWED, 0.0,
                                             0, 0, float(sp.alt_m_msl)),
-        mavlink.MAVLink_command_int_message(ts, tc, frame, turn, 0, 0, float(mavlink.HEADING_TYPE_HEADING), heading,
-                                            float(sp.max_centripetal_m_s2), 0.0, 0, 0, 0.0),
+        heading_command(target, sp.heading_deg, sp.max_centripetal_m_s2),
     ]
 
 
@@ -369,10 +365,6 @@ def param_name(msg: MAVMessage) -> str:
     raw = msg.param_id
     text = raw.decode("ascii", "replace") if isinstance(raw, bytes | bytearray) else str(raw)
     return text.split("\0", 1)[0]
-
-
-#: MAV_CMD_DO_SET_MISSION_CURRENT (param1: the item to fly next).
-DO_SET_MISSION_CURRENT: Final = 224
 
 
 def command_int(target: tuple[int, int], command: int, frame: int, p1: float = 0.0, p2: float = 0.0,
@@ -417,10 +409,49 @@ def set_mode_command(target: tuple[int, int], mode: int) -> MAVMessage:
                         float(mode))
 
 
-def message_interval_command(target: tuple[int, int], name: str, rate_hz: float) -> MAVMessage:
-    """MAV_CMD_SET_MESSAGE_INTERVAL for stream ``name`` (``STREAM_IDS``) at ``rate_hz``."""
-    return command_long(target, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, float(STREAM_IDS[name]),
-                        float(round(1e6 / rate_hz)))
+def message_interval_command(target: tuple[int, int], message: str | int, rate_hz: float) -> MAVMessage:
+    """MAV_CMD_SET_MESSAGE_INTERVAL for ``message`` (a stream name of ``STREAM_IDS``, or a message id) at
+    ``rate_hz``."""
+    msg_id = STREAM_IDS[message] if isinstance(message, str) else int(message)
+    return command_long(target, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, float(msg_id), float(round(1e6 / rate_hz)))
+
+
+# --- what getting to the start and onto the runway needs (``app.phases``) ------------------------------------
+
+#: EXTENDED_SYS_STATE (its landed_state) and the state that means touchdown.
+EXTENDED_SYS_STATE_ID: Final = mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE
+LANDED_ON_GROUND: Final = mavlink.MAV_LANDED_STATE_ON_GROUND
+
+
+def arm_command(target: tuple[int, int], arm: bool) -> MAVMessage:
+    """MAV_CMD_COMPONENT_ARM_DISARM: arm (True) or disarm."""
+    return command_long(target, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0 if arm else 0.0)
+
+
+def set_mission_current_command(target: tuple[int, int], seq: int) -> MAVMessage:
+    """MAV_CMD_DO_SET_MISSION_CURRENT: fly mission item ``seq`` next."""
+    return command_long(target, mavlink.MAV_CMD_DO_SET_MISSION_CURRENT, float(seq))
+
+
+def reposition_command(target: tuple[int, int], lat_deg: float, lon_deg: float, height_m: float) -> MAVMessage:
+    """MAV_CMD_DO_REPOSITION (COMMAND_INT) to (lat, lon) at ``height_m`` above home, switching to GUIDED if
+    needed, default speed and loiter radius."""
+    return mavlink.MAVLink_command_int_message(
+        target[0], target[1], mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, mavlink.MAV_CMD_DO_REPOSITION, 0, 0, -1.0,
+        float(mavlink.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE), 0.0, math.nan, round(lat_deg * 1e7),
+        round(lon_deg * 1e7), float(height_m))
+
+
+def heading_command(target: tuple[int, int], heading_deg: float, max_centripetal_m_s2: float) -> MAVMessage:
+    """MAV_CMD_GUIDED_CHANGE_HEADING (COMMAND_INT) to ``heading_deg`` true, turning with at most
+    ``max_centripetal_m_s2``."""
+    heading = wrap_bearing(heading_deg)
+    if float(np.float32(heading)) >= 360.0:  # 359.99999... rounds to 360 in the float32 field
+        heading = 0.0
+    return mavlink.MAVLink_command_int_message(target[0], target[1], mavlink.MAV_FRAME_GLOBAL,
+                                               mavlink.MAV_CMD_GUIDED_CHANGE_HEADING, 0, 0,
+                                               float(mavlink.HEADING_TYPE_HEADING), heading,
+                                               float(max_centripetal_m_s2), 0.0, 0, 0, 0.0)
 
 
 @dataclass(frozen=True)

@@ -135,7 +135,7 @@ def scenario_fields(scenario: airfield.Scenario) -> dict[str, str]:
     """Placeholder values for ``scenario``: ``downwind_sign`` is the sign of the downwind leg's direction along
     +x in standard left traffic (+1 for runway 26, whose downwind is flown toward +x; -1 for runway 08)."""
     runway = airfield.runway_in_use(scenario)
-    heading = airfield.RUNWAY_BEARING_DEG if runway == "08" else (airfield.RUNWAY_BEARING_DEG + 180.0) % 360.0
+    heading = airfield.runway_heading_deg(runway)
     return {"runway": runway, "goal": scenario.goal, "start": scenario.start,
             "runway_heading_deg": f"{heading:.1f}", "downwind_sign": "1" if runway == "26" else "-1"}
 

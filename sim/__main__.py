@@ -43,6 +43,7 @@ from typing import NoReturn
 from core import airfield
 from core.errors import ConfigError, ProjectError
 from core.wind import WindSpec
+from mav.signing import READ_ONLY_MESSAGES, add_signing_arguments, signing_from
 
 MODELS = ("kinematic", "jsbsim")
 
@@ -133,8 +134,6 @@ def _parser() -> _Parser:
                       help="calm, random or SPEED_KT@DIR_DEG[Ggust] (e.g. 12@250G18; default calm)")
     wind.add_argument("--metar", metavar="REPORT",
                       help='the wind of a METAR report, e.g. "KBTP 151953Z 25012G18KT 10SM CLR 05/M03 A3012"')
-    from mav.signing import add_signing_arguments
-
     add_signing_arguments(p)
     p.add_argument("--allow-unsigned-readonly", action="store_true",
                    help="with signing: still answer unsigned parameter and mission reads (never a command)")
@@ -152,8 +151,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         args = _parser().parse_args(argv)
         spec = WindSpec.from_metar(args.metar) if args.metar is not None else WindSpec.parse(args.wind)
         wind = spec.draw(args.seed)
-        from mav.signing import READ_ONLY_MESSAGES, signing_from
-
         if args.allow_unsigned_readonly and args.signing_key is None and args.signing_passphrase is None:
             raise ConfigError("--allow-unsigned-readonly needs --signing-key or --signing-passphrase")
         signing = signing_from(args.signing_key, args.signing_passphrase,

@@ -351,7 +351,7 @@ def test_an_unsigned_heartbeat_never_keeps_the_failsafe_away_and_stream_rates_ne
     for _ in range(8):  # an impostor's unsigned heartbeats, 1 Hz
         vehicle.feed(peer, pack(plain, beat))
         vehicle.advance(50)
-    assert vehicle.mode == PlaneMode.RTL, "the failsafe fired although unsigned heartbeats kept coming"
+    assert vehicle.mode == PlaneMode.RTL, "unsigned heartbeats kept the failsafe away"
     stop_all = mavlink.MAVLink_request_data_stream_message(1, 1, mavlink.MAV_DATA_STREAM_ALL, 0, 0)
     vehicle.feed(peer, pack(plain, stop_all))
     peer.take()
@@ -360,7 +360,7 @@ def test_an_unsigned_heartbeat_never_keeps_the_failsafe_away_and_stream_rates_ne
     assert "GLOBAL_POSITION_INT" in kinds, "an unsigned REQUEST_DATA_STREAM stopped the telemetry"
 
 
-def test_the_vehicle_sends_with_the_newest_timestamp_it_took(vehicle_stub_backend: Any) -> None:
+def test_the_vehicle_sends_with_the_newest_timestamp_it_took() -> None:
     ahead = Signing(KEY, link_id=4, clock=lambda: time.time() + 120.0)  # a station whose clock runs 2 min ahead
     vehicle = Signing(KEY)
     vehicle.arm(codec(1, 1)).parse_buffer(pack(ahead.arm(codec(255, 190)), _mode_command(PlaneMode.GUIDED)))

@@ -31,7 +31,6 @@ from core.wind import (
     Wind,
     WindSpec,
     components_kt,
-    runway_heading_deg,
     runway_into,
 )
 from sim.inprocess import make_backend
@@ -326,8 +325,9 @@ def test_random_draws_light_winds_uniformly_as_documented() -> None:
     ("KBTP 151953Z VRB03KT 10SM CLR", WindSpec("calm")),  # light and variable: flown as calm
 ])
 def test_a_metar_gives_its_wind(report: str, expected: WindSpec) -> None:
-    assert WindSpec.from_metar(report) == expected
-    assert expected.reported  # a reported wind, which the planner is told
+    parsed = WindSpec.from_metar(report)
+    assert parsed == expected
+    assert parsed.reported  # a reported wind, which the planner is told
 
 
 @pytest.mark.parametrize(("report", "message"), [
@@ -354,14 +354,14 @@ def test_the_runway_in_use_is_the_one_with_the_headwind(from_deg: float) -> None
     assert heads[choice.runway] >= heads[other] or abs(heads["R08"] - heads["R26"]) < RUNWAY_TIE_KT
     assert choice.headwind_kt == pytest.approx(heads[choice.runway])
     # the angle to the runway heading decides: within 90 degrees of 072 is runway 08
-    off = (from_deg - runway_heading_deg("R08") + 180.0) % 360.0 - 180.0
+    off = (from_deg - airfield.runway_heading_deg("R08") + 180.0) % 360.0 - 180.0
     if abs(abs(off) - 90.0) > 5.0:
         assert choice.runway == ("R08" if abs(off) < 90.0 else "R26")
 
 
 def test_calm_and_a_pure_crosswind_take_the_calm_wind_runway_and_a_strong_crosswind_is_flagged() -> None:
     assert runway_into(WindSpec("calm"), CALM).runway == "R26"
-    across = (runway_heading_deg("R08") + 90.0) % 360.0
+    across = (airfield.runway_heading_deg("R08") + 90.0) % 360.0
     spec = WindSpec("fixed", 15.0, across, 20.0)
     choice = runway_into(spec, spec.draw(0))
     assert choice.runway == "R26" and "favours neither runway" in choice.reason
