@@ -119,9 +119,16 @@ def test_fly_json_last_line_and_exit_code(tmp_path: Path) -> None:
     assert proc.returncode == 1  # did not reach the goal in 2 decisions
     out = json.loads(proc.stdout.strip().splitlines()[-1])
     assert out["result"] == "timeout" and out["steps"] == 2 and out["start"] == "SW" and out["goal"] == "R26"
-    # two 20 s primitives, plus the simulated time that passed while decision 0 was planned and the vehicle was
-    # switched to GUIDED after it (at speed-up 20, 0.35 s of wall time is 7 s)
-    assert 40.0 <= out["sim_time_s"] <= 47.0
+    # two 20 s primitives from boundary 0, plus the simulated time that passed before it while decision 0 was
+    # planned and the vehicle switched to GUIDED (the flown history starts at the first sample)
+    from logs.reader import read_flight
+
+    flight = read_flight(log)
+    t0 = flight.payloads("/vehicle/state")[0]["sim_time_s"]
+    boundary0 = flight.payloads("/planner/decision")[0]["sim_time_s"]
+    assert out["sim_time_s"] >= 40.0
+    # (the history is 1 Hz from the first sample and ends at the last whole second: up to 2 s short)
+    assert boundary0 - t0 + 38.0 <= out["sim_time_s"] <= boundary0 - t0 + 40.5
     assert out["satisfied"] is False and isinstance(out["robustness"], float) and out["log"] == str(log)
     assert log.stat().st_size > 0
 

@@ -220,9 +220,9 @@ def _check_flight(log: FlightLog, out: dict[str, Any], sim: str, steps: int, url
         assert cfg["url"] == url
 
 
-def _check_default_timeout(tmp_path: Path, sim: str, steps: int) -> None:
+def _check_default_timeout(tmp_path: Path, sim: str, steps: int, speedup: float = 20.0) -> None:
     log_path = tmp_path / "f.mcap"
-    run = _fly(tmp_path, "--sim", sim, "--speedup", "20", "--max-steps", str(steps), "--json", "--log",
+    run = _fly(tmp_path, "--sim", sim, "--speedup", f"{speedup:g}", "--max-steps", str(steps), "--json", "--log",
                str(log_path))
     assert run.returncode == 1, run.stderr
     assert "Traceback" not in run.stderr
@@ -276,7 +276,9 @@ def test_fly_kinematic_times_out_and_records_everything(tmp_path: Path) -> None:
 @pytest.mark.slow
 def test_fly_jsbsim_times_out_and_records_everything(tmp_path: Path) -> None:
     pytest.importorskip("jsbsim")
-    _check_default_timeout(tmp_path, "jsbsim", 2)
+    # JSBSim's 120 Hz model and the search share two cores: at speed-up 10 a primitive is 2 s of wall time, so the
+    # default search finishes before its boundary (no "deadline" event) even on a busy machine
+    _check_default_timeout(tmp_path, "jsbsim", 2, speedup=10.0)
 
 
 @pytest.mark.slow
