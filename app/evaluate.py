@@ -17,7 +17,7 @@ from typing import Any, Final
 
 import numpy as np
 
-from app.setup import DEFAULT_VALUE, build_setup
+from app.setup import DEFAULT_TURNS, DEFAULT_VALUE, TURNS, build_setup
 from core import airfield
 from core.errors import ConfigError, ProjectError, WorkerError
 from core.wind import WindSpec, resolve_runway_in_use
@@ -60,6 +60,7 @@ class EpisodeJob:
     temperature: float = 0.0
     c1: float = SearchConfig.c1
     c2: float = SearchConfig.c2
+    turns: str = DEFAULT_TURNS
     #: The cell as asked ("SW->R": the runway in use) when ``scenario`` is what it resolved to; "" otherwise.
     cell: str = ""
 
@@ -92,7 +93,8 @@ def run_job(job: EpisodeJob) -> EpisodeOutcome:
     spec = WindSpec.parse(job.wind)
     wind = spec.draw(job.seed)
     setup = build_setup(scenario, job.policy, job.rules, job.stl, simulations=job.simulations, value=job.value,
-                        temperature=job.temperature, c1=job.c1, c2=job.c2, wind=wind if spec.reported else None)
+                        temperature=job.temperature, c1=job.c1, c2=job.c2, wind=wind if spec.reported else None,
+                        turns=job.turns)
     ep = fly_episode(setup.planner(job.seed), max_steps=job.max_steps,
                      aircraft=make_aircraft(job.sim, wind, job.seed))
     return EpisodeOutcome(job, ep.result, ep.combined_robustness, ep.robustness, ep.satisfied, ep.steps, str(wind),
@@ -234,9 +236,10 @@ class EvaluateOptions:
     """What ``evaluate`` was asked: ``episodes`` per cell, planner and mode; ``cells`` (``parse_cells``); the
     planners: ``policies`` (comma-separated), ``value``, ``rules`` (a file, or "pattern" / "paper"), ``stl`` "both",
     "on" or "off", ``simulations`` per decision, ``max_steps`` per episode, ``temperature`` of acting, ``c1`` and
-    ``c2`` of the selection rule (c2 only with the term); the domain: ``sim`` and ``wind``; the first ``seed``
-    (episode k uses seed + k); ``workers`` processes, or ``ray`` a Ray cluster address ("local" starts one on this
-    machine); ``report`` a directory for the Markdown report; ``json``."""
+    ``c2`` of the selection rule (c2 only with the term), ``turns`` of the primitives (``app.setup.TURNS``); the
+    domain: ``sim`` and ``wind``; the first ``seed`` (episode k uses seed + k); ``workers`` processes, or ``ray`` a
+    Ray cluster address ("local" starts one on this machine); ``report`` a directory for the Markdown report;
+    ``json``."""
 
     episodes: int = 10
     cells: str | None = None
@@ -249,6 +252,7 @@ class EvaluateOptions:
     temperature: float = 0.0
     c1: float = SearchConfig.c1
     c2: float = SearchConfig.c2
+    turns: str = DEFAULT_TURNS
     sim: str = "kinematic"
     wind: str = "random"
     seed: int = 0
@@ -268,6 +272,8 @@ class EvaluateOptions:
             raise ConfigError(f"--workers must be at least 1, got {self.workers}")
         if self.temperature not in (0.0, 1.0):
             raise ConfigError(f"--temperature must be 0 (most visited) or 1 (proportional), got {self.temperature}")
+        if self.turns not in TURNS:
+            raise ConfigError(f"--turns must be one of {', '.join(TURNS)}, got {self.turns!r}")
         if not self.policy_list:
             raise ConfigError("--policy names no policy")
         parse_winds(self.wind)  # a bad --wind is found before any work
@@ -284,7 +290,7 @@ class EvaluateOptions:
         winds = {text: WindSpec.parse(text) for text in parse_winds(self.wind)}
         return [EpisodeJob(resolve_cell(cell, spec, self.seed + k), policy, stl, self.seed + k, self.simulations,
                            self.max_steps, self.rules, self.value, self.sim, wind, self.temperature, self.c1,
-                           self.c2, cell=cell)
+                           self.c2, self.turns, cell=cell)
                 for policy in self.policy_list for stl in STL_MODES[self.stl] for cell in cells
                 for wind, spec in winds.items() for k in range(self.episodes)]
 

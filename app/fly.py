@@ -19,7 +19,16 @@ from app.gcs import GroundStation, check_url
 from app.loop import FlightLoop, FlightOutcome
 from app.output import EXIT_LINK, EXIT_NOT_REACHED, EXIT_OK, print_json
 from app.phases import PhaseFailed, Phases
-from app.setup import DEFAULT_POLICY, DEFAULT_SIMULATIONS, DEFAULT_VALUE, build_setup, ensure_writable, scenario_from
+from app.setup import (
+    DEFAULT_POLICY,
+    DEFAULT_SIMULATIONS,
+    DEFAULT_TURNS,
+    DEFAULT_VALUE,
+    TURNS,
+    build_setup,
+    ensure_writable,
+    scenario_from,
+)
 from app.simproc import SimulatorProcess
 from core import airfield
 from core.airframe import CESSNA_172, ENVELOPE_PARAMS, Airframe
@@ -65,7 +74,8 @@ class FlyOptions:
     decisions before a timeout; seed; log: the MCAP path (None: runs/<time>_<scenario>.mcap); gcs: a ground
     station URL; json: print one JSON object as the last line; wind: the started simulator's wind
     (``core.wind.WindSpec``, drawn from the seed; a vehicle named by ``connect`` has its own); temperature: 0 flies
-    the most visited primitive, 1 samples in proportion to the visits (the paper's); signing_key (a file) or
+    the most visited primitive, 1 samples in proportion to the visits (the paper's); turns: how the primitives
+    turn (``app.setup.TURNS``); signing_key (a file) or
     signing_passphrase: MAVLink 2 signing on the vehicle link and the ground station's (``mav.signing``); a
     simulator ``fly`` starts gets the same key; foxglove: HOST:PORT to serve the flight live to Foxglove
     (``logs.live``).
@@ -90,6 +100,7 @@ class FlyOptions:
     wind: str | None = None
     metar: str | None = None
     temperature: float = 0.0
+    turns: str = DEFAULT_TURNS
     signing_key: str | None = None
     signing_passphrase: str | None = None
     foxglove: str | None = None
@@ -103,6 +114,8 @@ class FlyOptions:
         self.wind_spec()  # a bad --wind or --metar is a usage error, found before anything starts
         if self.temperature not in (0.0, 1.0):
             raise ConfigError(f"--temperature must be 0 (most visited) or 1 (proportional), got {self.temperature}")
+        if self.turns not in TURNS:
+            raise ConfigError(f"unknown --turns {self.turns!r}; choose {' or '.join(TURNS)}")
         if self.sim not in SIMULATORS:
             raise ConfigError(f"unknown simulator {self.sim!r}; choose {' or '.join(SIMULATORS)}")
         if self.simulations is not None and self.budget is not None:
@@ -215,7 +228,8 @@ def fly(options: FlyOptions) -> int:
     simulations = None if options.budget else (options.simulations or DEFAULT_SIMULATIONS)
     told = spec.draw(options.seed) if spec.reported else None  # the planner knows a reported wind's mean
     setup = build_setup(scenario, options.policy, options.rules, options.stl, simulations=simulations,
-                        budget_s=options.budget, value=options.value, temperature=options.temperature, wind=told)
+                        budget_s=options.budget, value=options.value, temperature=options.temperature, wind=told,
+                        turns=options.turns)
     out_stream = sys.stderr if options.json else sys.stdout
 
     def say(message: str) -> None:
@@ -254,7 +268,8 @@ def fly(options: FlyOptions) -> int:
             if library.variant != setup.library.variant:
                 setup = build_setup(scenario, options.policy, options.rules, options.stl, simulations=simulations,
                                     budget_s=options.budget, value=options.value,
-                                    temperature=options.temperature, library=library, wind=told)
+                                    temperature=options.temperature, library=library, wind=told,
+                                    turns=options.turns)
             max_steps = options.max_steps or scaled_steps(DEFAULT_MAX_STEPS, library)
             sinks: list[FlightSink] = [RecorderSink(rec)]
             station = None
@@ -273,6 +288,7 @@ def fly(options: FlyOptions) -> int:
                 "runway_choice": choice.reason if choice else "",
                 "wind_told_m_s": list(setup.library.wind_m_s),
                 "search": dataclasses.asdict(setup.config), "primitives": setup.library.variant,
+                "turns": options.turns,
                 "airframe": airframe.as_dict(),
                 "primitive_airspeeds_m_s": sorted({round(float(v), 3) for v in setup.library.airspeed_m_s}),
                 "primitive_vertical_speed_m_s": round(float(setup.library.vs_m_s.max()), 3),

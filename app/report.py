@@ -250,9 +250,11 @@ def write_report(directory: str | os.PathLike[str], options: EvaluateOptions, ou
                        f"<sub>{_ci(r.success_ci95)} {_ci(r.stl_score_ci95)}</sub>")
         lines.append(f"| {sc} | " + " | ".join(row) + " |")
     lines += ["", "## Flight quality (means ± 95% half-intervals)", "",
-              "360s: full turns flown; reversals: changes of turning direction; straight final: the straight aligned "
-              "final flown to the goal (landings that reached it); pattern: satisfied landings with no 360 and a "
-              f"straight final of at least {GOOD_FINAL_M / 1000:g} km.", "",
+              "360s: circles flown (turning 360 degrees without a straight leg of 15 s); reversals: changes of "
+              "turning direction; straight final: from where the aircraft was established on the final (within 10 "
+              "degrees and 150 m of the centre line, unbroken to the goal) to the threshold (landings that reached "
+              "the goal); pattern: satisfied landings with no 360 and a straight final of at least "
+              f"{GOOD_FINAL_M / 1000:g} km.", "",
               "| planner | 360s | reversals | straight final (km) | time to goal (s) | path (km) | pattern |",
               "| --- | --- | --- | --- | --- | --- | --- |"]
     for q in quality_rows(outcomes):

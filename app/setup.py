@@ -19,6 +19,9 @@ from planner.search import SearchConfig
 POLICY_NAMES = ("bc", "goalgail", "heuristic", "uniform")
 DEFAULT_POLICY = "goalgail"
 DEFAULT_SIMULATIONS = 500
+#: How the primitives turn (``build_setup``): on the runway lattice (the default) or relative to the course.
+TURNS = ("runway", "relative")
+DEFAULT_TURNS = "runway"
 
 
 @dataclass(frozen=True)
@@ -99,10 +102,17 @@ def build_setup(scenario: airfield.Scenario, policy: str = DEFAULT_POLICY, rules
                 stl: bool = True, simulations: int | None = DEFAULT_SIMULATIONS, budget_s: float | None = None,
                 temperature: float = 0.0, c1: float = SearchConfig.c1, c2: float = SearchConfig.c2,
                 value: str = DEFAULT_VALUE, library: PrimitiveLibrary | None = None,
-                wind: Wind | None = None) -> PlannerSetup:
+                wind: Wind | None = None, turns: str = DEFAULT_TURNS) -> PlannerSetup:
     """Everything the planner needs for ``scenario``; ``library`` the primitives (default: the paper's);
-    ``wind`` the reported wind the planner predicts its primitives in (its mean, not its gusts; None: calm)."""
+    ``wind`` the reported wind the planner predicts its primitives in (its mean, not its gusts; None: calm);
+    ``turns`` (TURNS): "runway" snaps the primitives' target courses to the runway lattice and intercepts the
+    landing centre line (``PrimitiveLibrary.on_runway_lattice``), "relative" turns them from the current course
+    as the paper's do."""
+    if turns not in TURNS:
+        raise ConfigError(f"unknown turns {turns!r}; valid: {', '.join(TURNS)}")
     library = library or build_library()
+    if turns == "runway":
+        library = library.on_runway_lattice(scenario)
     if wind is not None and not wind.calm:
         library = library.with_wind(wind.vector_m_s)
     ruleset = load_rules(rules_path)

@@ -26,7 +26,7 @@ constant-velocity extrapolation along the same chord (so that an untrained decod
 flight). Histories shorter than 11 samples are padded at the front by repeating their first sample.
 
 **Prior.** For the search, the predicted future is rotated from the psi frame into the frame of the state's
-course CHI, in which every primitive's 20 samples are ``library.rel_samples[..., :3]`` (no rollout needed), and
+course CHI, in which every primitive's 20 samples are ``library.relative(state)[..., :3]`` (no rollout needed), and
 compared with each of them by a weighted RMS distance over the 20 samples,
 ``d_a = sqrt(mean_t((dx^2 + dy^2 + w_z dz^2)))`` with ``w_z = PRIOR_Z_WEIGHT`` (9: one metre of altitude counts
 like three of horizontal distance, since the vertical speeds separate primitives by only about 30 m RMS against
@@ -421,11 +421,9 @@ class LearnedPolicy:
         self.z_weight = float(z_weight)
         self.epsilon = float(epsilon)
         self.metadata = dict(metadata or {})
-        rel = np.asarray(self.library.rel_samples[:, :, :3], dtype=float)
-        if rel.shape[1] != FUTURE_SAMPLES:
-            raise ConfigError(f"the library's primitives have {rel.shape[1]} samples; the model predicts "
-                              f"{FUTURE_SAMPLES}")
-        self._rel = rel  # (A, 20, 3) in the frame of the start course
+        if self.library.rel_samples.shape[1] != FUTURE_SAMPLES:
+            raise ConfigError(f"the library's primitives have {self.library.rel_samples.shape[1]} samples; the "
+                              f"model predicts {FUTURE_SAMPLES}")
 
     def predict_local(self, histories: ArrayLike, goals: ArrayLike | str | int) -> tuple[Array, Features]:
         """Predicted futures (B, 20, 3) m in the psi frame (offsets from the newest position), and the features."""
@@ -461,10 +459,12 @@ class LearnedPolicy:
         c, s = np.cos(delta)[:, None], np.sin(delta)[:, None]
         px = c * local[..., 0] - s * local[..., 1]
         py = s * local[..., 0] + c * local[..., 1]
-        rel = self._rel
-        dx = px[:, None, :] - rel[None, :, :, 0]
-        dy = py[:, None, :] - rel[None, :, :, 1]
-        dz = local[:, None, :, 2] - rel[None, :, :, 2]
+        rel = self.library.relative(h[:, -1, :])  # (A, 20, 6) or (B, A, 20, 6), in the frame of the start course
+        if rel.ndim == 3:
+            rel = rel[None]
+        dx = px[:, None, :] - rel[..., 0]
+        dy = py[:, None, :] - rel[..., 1]
+        dz = local[:, None, :, 2] - rel[..., 2]
         d = np.sqrt(np.mean(dx * dx + dy * dy + self.z_weight * dz * dz, axis=-1))  # (B, A) m
         logits = -(d - d.min(axis=1, keepdims=True)) / self.temperature_m
         p = np.exp(logits)

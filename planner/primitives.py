@@ -13,8 +13,12 @@ Action order (the same in every variant, so an action index means the same every
     turn_i:  0 = straight, 1 = small left, 2 = small right, 3 = large left, 4 = large right
 
 Left is counter-clockwise (course increases), i.e. a negative bank in the kinematic model's right-positive
-convention. "paper": small/large = 45/90 degrees of heading change over the 20 s, with the bank that gives
-it (about 8/16 degrees at 70 kt, 10/20 at 90 kt). "authors": small/large = 7/15 degrees of bank, as in the
+convention. ``PrimitiveLibrary.on_runway_lattice`` turns the same primitives to target courses on the runway
+frame's 45-degree lattice instead of by a fixed change, with a lead turn onto a landing's centre line
+(``PrimitiveLibrary.heading_changes``); on the lattice they are exactly the fixed ones.
+
+"paper": small/large = 45/90 degrees of heading change over the 20 s, with the bank that gives it (about 8/16
+degrees at 70 kt, 10/20 at 90 kt). "authors": small/large = 7/15 degrees of bank, as in the
 authors' code (about 38/84 degrees of turn at 70 kt, 30/65 at 90 kt).
 """
 
@@ -30,6 +34,7 @@ from typing import Final, SupportsIndex
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from core import airfield
 from core.airfield import FIELD_ELEVATION_M, MIN_TARGET_HEIGHT_M, course_to_bearing_deg
 from core.airframe import Airframe
 from core.angles import wrap_course_rad
@@ -54,6 +59,23 @@ from core.units import FPM_TO_M_S, KT_TO_M_S
 FloatArray = NDArray[np.float64]
 
 DURATION_S: Final = 20
+#: The runway lattice of ``PrimitiveLibrary.on_runway_lattice``: target courses are multiples of this (deg) in
+#: the runway frame, so the runway heading is one of them.
+LATTICE_DEG: Final = 45.0
+#: The centre-line intercept: ending at most one degree off the landing course per this many metres of offset
+#: from the centre line, and between INTERCEPT_MIN_DEG and INTERCEPT_MAX_DEG (searched in INTERCEPT_STEP_DEG
+#: steps; less than half the lattice, so that a straight primitive after it snaps back to the landing course),
+#: from at most INTERCEPT_HALF_WIDTH_M beside the centre line, between INTERCEPT_PAST_M past the threshold and
+#: INTERCEPT_RANGE_M before it (m).
+INTERCEPT_M_PER_DEG: Final = 20.0
+INTERCEPT_MIN_DEG: Final = 5.0
+INTERCEPT_MAX_DEG: Final = 20.0
+INTERCEPT_STEP_DEG: Final = 0.5
+INTERCEPT_HALF_WIDTH_M: Final = 1000.0
+INTERCEPT_PAST_M: Final = 100.0
+INTERCEPT_RANGE_M: Final = 6000.0
+#: A heading change within this of the nominal one (rad) is the nominal one (rounding on the lattice).
+_NOMINAL_TOLERANCE_RAD: Final = 1e-9
 SAMPLE_DT_S: Final = 1.0
 #: Samples per primitive, at t = 1 .. DURATION_S s.
 N_SAMPLES: Final = int(round(DURATION_S / SAMPLE_DT_S))
@@ -101,12 +123,27 @@ class PrimitiveLibrary:
     rel_samples: FloatArray
     #: The wind the planner was told (m/s along x, y, the air's velocity): every rollout drifts with it.
     wind_m_s: tuple[float, float] = (0.0, 0.0)
+    #: 0: a primitive turns by its nominal heading change from the current course (the paper's primitives);
+    #: > 0: its target course is the current course plus the nominal change, snapped to the nearest multiple
+    #: of this angle in the runway frame (``heading_changes``), so courses stay on the runway's lattice.
+    lattice_rad: float = 0.0
+    #: With a lattice: the landing (course rad, threshold x m) whose centre line a primitive aiming along the
+    #: landing course intercepts (``heading_changes``); None: no intercept.
+    final: tuple[float, float] | None = None
 
     def __post_init__(self) -> None:
         wind = tuple(float(w) for w in self.wind_m_s)
         if len(wind) != 2 or not all(math.isfinite(w) for w in wind):
             raise ValueError(f"PrimitiveLibrary.wind_m_s must be two finite numbers, got {self.wind_m_s!r}")
         object.__setattr__(self, "wind_m_s", wind)
+        if not (math.isfinite(self.lattice_rad) and 0.0 <= self.lattice_rad <= math.pi):
+            raise ValueError(f"PrimitiveLibrary.lattice_rad must be in [0, pi], got {self.lattice_rad!r}")
+        if self.final is not None:
+            final = tuple(float(f) for f in self.final)
+            if len(final) != 2 or not all(math.isfinite(f) for f in final) or self.lattice_rad == 0.0:
+                raise ValueError(f"PrimitiveLibrary.final must be (course rad, threshold x m) with a lattice, "
+                                 f"got {self.final!r}")
+            object.__setattr__(self, "final", final)
         n = len(self.names)
         expected = {
             "airspeed_m_s": (n,),
@@ -133,6 +170,94 @@ class PrimitiveLibrary:
         w = np.asarray(wind_m_s, dtype=float)
         return dataclasses.replace(self, wind_m_s=(float(w[0]), float(w[1])))
 
+    def on_runway_lattice(self, scenario: airfield.Scenario | None = None) -> PrimitiveLibrary:
+        """The same primitives with their target courses snapped to the runway frame's LATTICE_DEG lattice and,
+        for a landing ``scenario``, the intercept of its runway's centre line (``heading_changes``)."""
+        final = None
+        if scenario is not None and scenario.is_landing:
+            final = ((airfield.R08_LANDING_COURSE_RAD, 0.0) if scenario.goal == "R08"
+                     else (airfield.R26_LANDING_COURSE_RAD, airfield.RUNWAY_LENGTH_M))
+        return dataclasses.replace(self, lattice_rad=math.radians(LATTICE_DEG), final=final)
+
+    def heading_changes(self, states: ArrayLike) -> FloatArray:
+        """Heading change (rad, CCW positive) of each primitive from each state: (..., 6) -> (..., A).
+
+        Without a lattice: the nominal ``heading_change_rad``. With one: target = lattice x round((chi +
+        nominal) / lattice), so the straight primitives turn to the nearest lattice course and the turns to the
+        next ones (the change is within half a lattice step of the nominal). With a ``final`` as well, a
+        primitive whose target is the landing course, flown from within INTERCEPT_HALF_WIDTH_M of the centre
+        line and INTERCEPT_PAST_M past to INTERCEPT_RANGE_M before the threshold, ends instead at the course
+        landing course + theta (|theta| at most |offset| / INTERCEPT_M_PER_DEG, within INTERCEPT_MIN_DEG ..
+        INTERCEPT_MAX_DEG: a steep intercept from afar, a gentle one near the centre line) after which one more
+        primitive turning from theta back to the landing course ends on the centre line: the two constant-rate
+        turns (from the deviation dev0 it has now to theta, then to 0) move it sideways by v2D DURATION_S
+        (arc(dev0, theta) + arc(theta, 0)), arc(a, b) = (cos a - cos b) / (b - a), the mean of sin over the
+        turn; theta makes that closest to minus its offset from the centre line (a lead turn from base, a gentle
+        correction on final). The next decision plans it again from where the aircraft is."""
+        s = np.asarray(states, dtype=float)
+        nominal = self.heading_change_rad
+        if self.lattice_rad == 0.0:
+            return np.broadcast_to(nominal, s.shape[:-1] + nominal.shape).copy()
+        chi = s[..., CHI, None]
+        target = self.lattice_rad * np.round((chi + nominal) / self.lattice_rad)
+        delta = target - chi
+        if self.final is None:
+            return delta
+        course, x_threshold = self.final
+        left = np.array([-math.sin(course), math.cos(course)])
+        dx, dy = s[..., X, None] - x_threshold, s[..., Y, None]
+        ahead = -(dx * math.cos(course) + dy * math.sin(course))  # m before the threshold
+        offset = dx * left[0] + dy * left[1]  # m left of the centre line
+        aiming = np.abs(wrap_course_rad(target - course)) < 1e-6
+        near = (ahead >= -INTERCEPT_PAST_M) & (ahead <= INTERCEPT_RANGE_M) & (np.abs(offset) <= INTERCEPT_HALF_WIDTH_M)
+        which = np.nonzero(np.broadcast_to(aiming & near, delta.shape))
+        if not which[0].size:
+            return delta
+        dev0 = np.broadcast_to(wrap_course_rad(chi - course), delta.shape)[which][:, None]  # rad, left positive
+        v2d = np.broadcast_to(horizontal_speed(self.airspeed_m_s, self.vs_m_s), delta.shape)[which][:, None]
+        want = -np.broadcast_to(offset, delta.shape)[which][:, None]
+        theta = np.radians(np.arange(-INTERCEPT_MAX_DEG, INTERCEPT_MAX_DEG + 1e-9, INTERCEPT_STEP_DEG))[None, :]
+        limit = np.radians(np.clip(np.abs(want) / INTERCEPT_M_PER_DEG, INTERCEPT_MIN_DEG, INTERCEPT_MAX_DEG))
+        sideways = v2d * DURATION_S * (_mean_sin(dev0, theta) + _mean_sin(theta, np.zeros_like(theta)))
+        miss = np.where(np.abs(theta) <= limit + 1e-12, np.abs(sideways - want), np.inf)
+        best = theta[0, np.argmin(miss, axis=1)]
+        out = delta.copy()
+        out[which] += best
+        return out
+
+    def relative(self, states: ArrayLike) -> FloatArray:
+        """Every primitive's samples from each state, in the frame of its start (origin at the start, x along
+        its course): (..., 6) -> (..., A, T, 6), or the library's ``rel_samples`` (A, T, 6) when no state needs
+        other heading changes than the nominal ones (always without a lattice; on it, in the tree)."""
+        s = np.asarray(states, dtype=float)
+        if self.lattice_rad == 0.0:
+            return self.rel_samples
+        delta = self.heading_changes(s)
+        off = np.abs(delta - self.heading_change_rad) > _NOMINAL_TOLERANCE_RAD
+        if not off.any():
+            return self.rel_samples
+        rel = np.broadcast_to(self.rel_samples, delta.shape + self.rel_samples.shape[1:]).copy()
+        rel[off] = self._arcs(delta[off], np.broadcast_to(np.arange(self.n_actions), delta.shape)[off])
+        return rel
+
+    def _arcs(self, delta: FloatArray, actions: NDArray[np.int64]) -> FloatArray:
+        """Samples (K, T, 6) from the origin of primitives ``actions`` (K,) turning by ``delta`` (K,) rad at a
+        constant rate over DURATION_S (``core.kinematic.step``'s exact arc)."""
+        v2d = horizontal_speed(self.airspeed_m_s[actions], self.vs_m_s[actions])[:, None]
+        w = (delta / DURATION_S)[:, None]
+        t = self.sample_times_s[None, :]
+        wt = w * t
+        small = np.abs(w) < 1e-9
+        safe = np.where(small, 1.0, w)
+        out = np.empty(delta.shape + (N_SAMPLES, STATE_DIM))
+        out[..., X] = v2d * np.where(small, t, np.sin(wt) / safe)
+        out[..., Y] = v2d * np.where(small, wt * t / 2.0, (1.0 - np.cos(wt)) / safe)
+        out[..., Z] = self.vs_m_s[actions][:, None] * t
+        out[..., CHI] = wt
+        out[..., V] = self.airspeed_m_s[actions][:, None]
+        out[..., VS] = self.vs_m_s[actions][:, None]
+        return out
+
     def _wind(self, wind: ArrayLike | None) -> ArrayLike | None:
         if wind is not None:
             return wind
@@ -151,10 +276,12 @@ class PrimitiveLibrary:
             raise ConfigError(f"unknown primitive {name!r} in the {self.variant} library") from None
 
     def setpoint(self, action: SupportsIndex, state: AircraftState) -> Setpoint:
-        """The GUIDED setpoint that flies primitive ``action`` from ``state`` (``primitive_setpoint``)."""
+        """The GUIDED setpoint that flies primitive ``action`` from ``state`` (``primitive_setpoint``). The heading
+        change is the one of the course over ground (``heading_changes`` of ``state.vector()``), so with a lattice
+        the aircraft keeps the drift it has now as its crab angle and the target course lands on the lattice."""
         a = operator.index(action)
         return primitive_setpoint(state, float(self.airspeed_m_s[a]), float(self.vs_m_s[a]),
-                                  float(self.heading_change_rad[a]), float(DURATION_S))
+                                  float(self.heading_changes(state.vector())[a]), float(DURATION_S))
 
     def rollout(self, states: ArrayLike, wind: ArrayLike | None = None) -> FloatArray:
         """Every primitive from every state: states (B, 6) -> (B, A, N_SAMPLES, 6).
@@ -164,14 +291,16 @@ class PrimitiveLibrary:
         with CHI wrapped to [-pi, pi). Any leading shape works: (..., 6) -> (..., A, T, 6).
         ``wind``: optional constant wind velocity (m/s, runway frame), (2,) or (B, 2).
         """
-        return self._place(np.asarray(states, dtype=float), self.rel_samples, self._wind(wind))
+        s = np.asarray(states, dtype=float)
+        return self._place(s, self.relative(s), self._wind(wind))
 
     def rollout_one(self, state: ArrayLike, action: SupportsIndex, wind: ArrayLike | None = None) -> FloatArray:
         """Primitive ``action`` from ``state`` (6,) -> (N_SAMPLES, 6) (or (..., 6) -> (..., N_SAMPLES, 6))."""
         a = operator.index(action)
         if not 0 <= a < self.n_actions:
             raise ValueError(f"action must be in [0, {self.n_actions}), got {action!r}")
-        return self._place(np.asarray(state, dtype=float), self.rel_samples[a : a + 1], self._wind(wind))[..., 0, :, :]
+        s = np.asarray(state, dtype=float)
+        return self._place(s, self.relative(s)[..., a : a + 1, :, :], self._wind(wind))[..., 0, :, :]
 
     def rollout_each(self, states: ArrayLike, actions: ArrayLike) -> FloatArray:
         """Primitive ``actions[b]`` from ``states[b]``: states (B, 6), actions (B,) -> (B, N_SAMPLES, 6), in the
@@ -182,7 +311,8 @@ class PrimitiveLibrary:
             raise ValueError(f"states must be (B, {STATE_DIM}) and actions (B,), got {s.shape} and {a.shape}")
         if a.size and (a.min() < 0 or a.max() >= self.n_actions):
             raise ValueError(f"actions must be in [0, {self.n_actions})")
-        rel = self.rel_samples[a]  # (B, T, 6)
+        rel = self.relative(s)
+        rel = rel[a] if rel.ndim == 3 else rel[np.arange(a.size), a]  # (B, T, 6)
         chi0 = s[:, None, CHI]
         c, sn = np.cos(chi0), np.sin(chi0)
         out = np.empty(rel.shape)
@@ -199,14 +329,14 @@ class PrimitiveLibrary:
         return out
 
     def _place(self, s: FloatArray, rel: FloatArray, wind: ArrayLike | None) -> FloatArray:
-        """Rotate by the start course and translate: s (..., 6), rel (A, T, 6) -> (..., A, T, 6)."""
+        """Rotate by the start course and translate: s (..., 6), rel (A, T, 6) or (..., A, T, 6) -> (..., A, T, 6)."""
         if s.shape[-1:] != (STATE_DIM,):
             raise ValueError(f"states must have last axis {STATE_DIM}, got shape {s.shape}")
         start = s[..., None, None, :]  # (..., 1, 1, 6)
         chi0 = start[..., CHI]
         c, sn = np.cos(chi0), np.sin(chi0)
         rx, ry = rel[..., X], rel[..., Y]
-        out = np.empty(s.shape[:-1] + rel.shape)
+        out = np.empty(s.shape[:-1] + rel.shape[-3:])
         out[..., X] = start[..., X] + c * rx - sn * ry
         out[..., Y] = start[..., Y] + sn * rx + c * ry
         out[..., Z] = start[..., Z] + rel[..., Z]
@@ -221,6 +351,14 @@ class PrimitiveLibrary:
             out[..., X] += w[..., 0, None, None] * t
             out[..., Y] += w[..., 1, None, None] * t
         return out
+
+
+def _mean_sin(a: FloatArray, b: FloatArray) -> FloatArray:
+    """Mean of sin over a constant-rate turn from angle ``a`` to ``b`` (rad): (cos a - cos b) / (b - a), sin a
+    when they are equal."""
+    d = b - a
+    same = np.abs(d) < 1e-9
+    return np.where(same, np.sin(a), (np.cos(a) - np.cos(b)) / np.where(same, 1.0, d))
 
 
 def primitive_setpoint(

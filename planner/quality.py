@@ -6,18 +6,22 @@ only the part inside the terminal area): a loop flown anywhere is a loop flown. 
 
 Turn runs. The course change from sample k to k + 1 is ``wrap(chi[k+1] - chi[k])`` in [-pi, pi) (so a 1 Hz
 trace must turn less than 180 degrees per second, which any aircraft does); their running sum A (A[0] = 0) is
-the accumulated, unwrapped course (counter-clockwise positive). A is split into alternating *runs* at its
-turning points with hysteresis ``TURN_HYSTERESIS_DEG``: a turning point is confirmed once A has come back from
-its extreme by at least that much, so straight flight (A constant) and wiggles smaller than the hysteresis
-neither split nor end a run. A run's turn is A at its closing extreme minus A at its opening extreme (signed,
-rad). A wiggle before the first run is established and the final swing back of less than the hysteresis belong
-to no run. So every run turns by at least the hysteresis, and consecutive runs turn opposite ways.
+the accumulated, unwrapped course (counter-clockwise positive). A *straight leg* is a stretch of at least
+``STRAIGHT_LEG_S`` seconds over which A stays within less than ``TURN_HYSTERESIS_DEG``: the legs of a pattern
+(a downwind, a final) are straight legs, the few seconds between two turns of one manoeuvre are not. The trace
+is cut at its straight legs, and each piece between them is split into alternating *runs* at its turning points
+with hysteresis ``TURN_HYSTERESIS_DEG``: a turning point is confirmed once A has come back from its extreme by
+at least that much, so wiggles smaller than the hysteresis neither split nor end a run. A run's turn is A at its
+closing extreme minus A at its opening extreme (signed, rad). A wiggle before the first run of a piece is
+established and a final swing back of less than the hysteresis belong to no run. So every run turns by at least
+the hysteresis; consecutive runs of one piece turn opposite ways, runs on either side of a straight leg either.
 
-- ``full_turns``: the sum over runs of floor(|turn| / 360 degrees) (with 1e-9 rad of slack for rounding). A
-  normal pattern entry and landing (at most ~270-300 degrees one way) counts 0; two circles on final count 2
-  (the pattern's turns join the circles' run when they turn the same way: 270 + 720 degrees still counts 2).
-- ``turn_reversals``: how many pairs of consecutive runs both turn by at least ``REVERSAL_MIN_TURN_DEG``. While
-  that threshold is at most the hysteresis (the defaults: 15 and 15) this is the number of runs minus one.
+- ``full_turns``: the sum over runs of floor(|turn| / 360 degrees) (with 1e-9 rad of slack for rounding): the
+  circles flown, turning without a straight leg. A traffic pattern of straight legs joined by turns counts 0
+  however much it turns in all (a full circuit with upwind and crosswind legs turns 360 degrees one way); two
+  circles on final count 2.
+- ``turn_reversals``: how many pairs of consecutive runs turn opposite ways and both by at least
+  ``REVERSAL_MIN_TURN_DEG`` (an S-turn; a right turn, a straight leg and a left turn count one too).
 - ``time_to_goal_s``: the time (s, = index at 1 Hz) of the first sample with an event
   (``core.airfield.first_event``: ground, out of bounds, a runway box, a sector) when that event is the wanted
   goal, as ``fly`` judges success; None when the first event is another one or none was met.
@@ -26,7 +30,10 @@ to no run. So every run turns by at least the hysteresis, and consecutive runs t
   while its course is within ``FINAL_MAX_COURSE_ERROR_DEG`` of the landing course (``R08_LANDING_COURSE_RAD``
   toward +x, ``R26_LANDING_COURSE_RAD`` toward -x) and ``|y| <= FINAL_MAX_LATERAL_M`` (the goal box's half
   width); the measure is the horizontal path length from the first sample of that unbroken stretch to the end
-  sample (m), 0 when the end sample itself is not on the final.
+  sample (m), 0 when the end sample itself is not on the final. When the end sample is the goal sample, the
+  final goes on to the runway (the episode ends only because the goal box, on the final, is reached): the
+  along-track distance left from the goal sample to the threshold is added, so that the measure is what a
+  pilot calls the length of the final, the distance from where the aircraft was established to the threshold.
 - ``path_length_m``: the horizontal path length of the whole trace, sum of hypot(dx, dy) between samples (m).
 """
 
@@ -49,6 +56,8 @@ FloatArray = NDArray[np.float64]
 SAMPLE_DT_S: Final = 1.0
 #: A run of turning ends only once the course has come back from the run's extreme by at least this (deg).
 TURN_HYSTERESIS_DEG: Final = 15.0
+#: A straight leg, which ends a run of turning, lasts at least this long (s) without turning by the hysteresis.
+STRAIGHT_LEG_S: Final = 15.0
 #: A change of turning direction is a reversal when the runs on both sides turn at least this much (deg).
 REVERSAL_MIN_TURN_DEG: Final = 15.0
 #: One full turn (deg).
@@ -100,18 +109,48 @@ def accumulated_course_rad(chi_rad: ArrayLike) -> FloatArray:
     return np.concatenate([[0.0], np.cumsum(wrap_course_rad(np.diff(chi)))])
 
 
-def turn_runs_rad(chi_rad: ArrayLike, hysteresis_deg: float = TURN_HYSTERESIS_DEG) -> FloatArray:
+def straight_samples(chi_rad: ArrayLike, hysteresis_deg: float = TURN_HYSTERESIS_DEG,
+                     leg_s: float = STRAIGHT_LEG_S) -> NDArray[np.bool_]:
+    """Which samples of courses (T,) rad lie on a straight leg: a stretch of at least ``leg_s`` seconds over which
+    the accumulated course stays within less than ``hysteresis_deg`` (bool (T,))."""
+    a = accumulated_course_rad(chi_rad)
+    n = int(math.ceil(leg_s / SAMPLE_DT_S - 1e-9))  # samples after the first of a window
+    out = np.zeros(a.size, dtype=bool)
+    if a.size <= n:
+        return out
+    windows = np.lib.stride_tricks.sliding_window_view(a, n + 1)
+    flat = np.flatnonzero(np.ptp(windows, axis=1) < math.radians(hysteresis_deg))
+    for k in flat:
+        out[k : k + n + 1] = True
+    return out
+
+
+def turn_runs_rad(chi_rad: ArrayLike, hysteresis_deg: float = TURN_HYSTERESIS_DEG,
+                  leg_s: float = STRAIGHT_LEG_S) -> FloatArray:
     """Signed turn (rad, CCW positive) of each run of turning one way, in order: courses (T,) rad -> (R,).
 
-    Runs are split at the turning points of the accumulated course (``accumulated_course_rad``), each confirmed
-    once the course has come back at least ``hysteresis_deg`` from its extreme; every run turns at least that
-    much and consecutive runs alternate in sign (see the module docstring).
+    The trace is cut at its straight legs (``straight_samples``: at least ``leg_s`` seconds without turning by
+    the hysteresis); within each piece between them runs are split at the turning points of the accumulated
+    course (``accumulated_course_rad``), each confirmed once the course has come back at least
+    ``hysteresis_deg`` from its extreme. Every run turns at least that much; consecutive runs within a piece
+    alternate in sign (see the module docstring).
     """
     a = accumulated_course_rad(chi_rad)
-    h = math.radians(hysteresis_deg)
-    runs: list[float] = []
     if a.size == 0:
         return np.zeros(0)
+    # cut at the middle sample of each straight leg: every turn lies within one piece
+    edges = np.diff(np.r_[0, straight_samples(chi_rad, hysteresis_deg, leg_s).astype(np.int8), 0])
+    starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1) - 1
+    cuts = np.r_[0, (starts + ends) // 2, a.size - 1]
+    runs: list[float] = []
+    for first, last in zip(cuts[:-1], cuts[1:], strict=True):
+        runs.extend(_runs(a[first : last + 1], math.radians(hysteresis_deg)))
+    return np.array(runs, dtype=float)
+
+
+def _runs(a: FloatArray, h: float) -> list[float]:
+    """The runs (rad) of one piece of accumulated course ``a`` (the hysteresis split, ``turn_runs_rad``)."""
+    runs: list[float] = []
     # Before the first run: the lowest and highest course so far; the first run starts at one of them.
     lo = hi = float(a[0])
     direction = 0
@@ -132,7 +171,7 @@ def turn_runs_rad(chi_rad: ArrayLike, hysteresis_deg: float = TURN_HYSTERESIS_DE
             direction, start, extreme = -direction, extreme, v
     if direction != 0:
         runs.append(extreme - start)
-    return np.array(runs, dtype=float)
+    return runs
 
 
 def count_full_turns(runs_rad: ArrayLike) -> int:
@@ -142,9 +181,10 @@ def count_full_turns(runs_rad: ArrayLike) -> int:
 
 
 def count_reversals(runs_rad: ArrayLike, min_turn_deg: float = REVERSAL_MIN_TURN_DEG) -> int:
-    """Pairs of consecutive runs (R,) (rad, alternating in sign) that both turn at least ``min_turn_deg``."""
-    big = np.abs(np.asarray(runs_rad, dtype=float)) >= math.radians(min_turn_deg)
-    return int(np.sum(big[1:] & big[:-1]))
+    """Pairs of consecutive runs (R,) (rad) that turn opposite ways and both at least ``min_turn_deg``."""
+    r = np.asarray(runs_rad, dtype=float)
+    big = np.abs(r) >= math.radians(min_turn_deg)
+    return int(np.sum(big[1:] & big[:-1] & (np.sign(r[1:]) != np.sign(r[:-1]))))
 
 
 def path_length_m(trace: ArrayLike) -> float:
@@ -166,10 +206,12 @@ def time_to_goal_s(trace: ArrayLike, scenario: airfield.Scenario) -> float | Non
     return None if k is None else k * SAMPLE_DT_S
 
 
-def straight_final_m(trace: ArrayLike, scenario: airfield.Scenario, end: int | None = None) -> float:
+def straight_final_m(trace: ArrayLike, scenario: airfield.Scenario, end: int | None = None,
+                     to_threshold: bool = False) -> float:
     """Length (m, horizontal path) of the straight aligned final ending at sample ``end`` (default the last) of a
     trace (T, 6): the unbroken stretch back from ``end`` with the course within FINAL_MAX_COURSE_ERROR_DEG of
-    the landing course and |y| <= FINAL_MAX_LATERAL_M. 0 for a departure or when sample ``end`` is off it."""
+    the landing course and |y| <= FINAL_MAX_LATERAL_M, plus, when ``to_threshold``, the along-track distance
+    from sample ``end`` to the threshold (0 past it). 0 for a departure or when sample ``end`` is off it."""
     s = _check(trace)
     if not scenario.is_landing:
         return 0.0
@@ -183,7 +225,11 @@ def straight_final_m(trace: ArrayLike, scenario: airfield.Scenario, end: int | N
         return 0.0
     off = np.flatnonzero(~on_final)
     first = int(off[-1]) + 1 if off.size else 0
-    return path_length_m(s[first : last + 1])
+    left = 0.0
+    if to_threshold:
+        threshold_x = 0.0 if scenario.goal == "R08" else airfield.RUNWAY_LENGTH_M
+        left = max(0.0, (threshold_x - float(s[last, X])) * math.cos(course))
+    return path_length_m(s[first : last + 1]) + left
 
 
 def flight_quality(trace: ArrayLike, scenario: airfield.Scenario) -> FlightQuality:
@@ -195,6 +241,6 @@ def flight_quality(trace: ArrayLike, scenario: airfield.Scenario) -> FlightQuali
     runs = turn_runs_rad(s[:, CHI])
     goal = goal_sample(s, scenario)
     return FlightQuality(full_turns=count_full_turns(runs), turn_reversals=count_reversals(runs),
-                         straight_final_m=straight_final_m(s, scenario, goal),
+                         straight_final_m=straight_final_m(s, scenario, goal, to_threshold=goal is not None),
                          time_to_goal_s=None if goal is None else goal * SAMPLE_DT_S,
                          path_length_m=path_length_m(s))

@@ -115,3 +115,24 @@ def test_a_wind_axis_picks_the_headwind_runway_for_every_episode_of_a_runway_in_
 def test_bad_cells_and_wind_axes_are_refused_before_any_work(cells: str, wind: str, message: str) -> None:
     with pytest.raises(ConfigError, match=message):
         EvaluateOptions(cells=cells, wind=wind)
+
+
+def test_turns_reach_every_episode_and_the_planner_and_a_bad_choice_is_refused() -> None:
+    from app.evaluate import run_job
+    from app.setup import build_setup
+    from core import airfield
+
+    assert {j.turns for j in EvaluateOptions(cells="W->R26", episodes=2).jobs()} == {"runway"}
+    assert {j.turns for j in EvaluateOptions(cells="W->R26", episodes=2, turns="relative").jobs()} == {"relative"}
+    landing = build_setup(airfield.Scenario("W", "R26"), "heuristic").library
+    assert landing.lattice_rad == pytest.approx(math.radians(45.0)) and landing.final is not None
+    assert build_setup(airfield.Scenario("R26", "N"), "heuristic").library.final is None  # nothing to intercept
+    assert build_setup(airfield.Scenario("W", "R26"), "heuristic", turns="relative").library.lattice_rad == 0.0
+    with pytest.raises(ConfigError, match="--turns"):
+        EvaluateOptions(turns="absolute")
+    with pytest.raises(ConfigError, match="turns"):
+        build_setup(airfield.Scenario("W", "R26"), "heuristic", turns="absolute")
+    # the two kinds of turns fly different episodes from the same seed
+    base = EpisodeJob("W->R26", "heuristic", True, 3, simulations=16, max_steps=4, wind="calm")
+    a, b = run_job(base), run_job(EpisodeJob(**{**base.__dict__, "turns": "relative"}))
+    assert a.path != b.path

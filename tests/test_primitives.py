@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -10,10 +11,12 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
+from core import airfield
 from core.airframe import CESSNA_172, Airframe
 from core.angles import wrap_course_rad
 from core.errors import ConfigError
-from core.kinematic import CHI, VS, V, X, Y, Z, propagate
+from core.kinematic import CHI, VS, V, X, Y, Z, bank_for_turn_rate, propagate
+from core.state import AircraftState
 from core.units import FPM_TO_M_S, G_M_S2, KT_TO_M_S
 from planner import primitives as pr
 
@@ -313,3 +316,109 @@ def test_slow_climbers_get_gentler_climbs_and_an_envelope_without_room_is_refuse
         Airframe.from_params({**SITL_PLANE, "AIRSPEED_MIN": 30.0})
     with pytest.raises(ConfigError, match="finite positive"):
         Airframe.from_params({**SITL_PLANE, "ROLL_LIMIT_DEG": math.nan})
+
+
+# --- the runway lattice and the centre-line intercept -------------------------------------------------------
+
+LATTICE = pr.paper_library().on_runway_lattice()
+R26_FINAL = pr.paper_library().on_runway_lattice(airfield.Scenario("N", "R26"))
+LATTICE_RAD = math.radians(pr.LATTICE_DEG)
+
+
+def _lattice_reference(lib: pr.PrimitiveLibrary, states: np.ndarray) -> np.ndarray:
+    """Every primitive from every state by core.kinematic.propagate, each with the bank that turns it by its own
+    heading change (``heading_changes``) in 20 s: (B, 6) -> (B, A, 20, 6)."""
+    delta = lib.heading_changes(states)  # (B, A)
+    v = np.broadcast_to(lib.airspeed_m_s, delta.shape)
+    vs = np.broadcast_to(lib.vs_m_s, delta.shape)
+    controls = np.stack([v, vs, bank_for_turn_rate(v, vs, delta / pr.DURATION_S)], axis=-1)
+    s = np.broadcast_to(states[:, None, :], delta.shape + (6,))
+    return propagate(s, controls, pr.N_SAMPLES, pr.SAMPLE_DT_S)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(state_strategy, min_size=1, max_size=4), st.sampled_from([LATTICE, R26_FINAL]))
+def test_lattice_rollouts_fly_each_primitives_own_turn_and_end_on_the_lattice(states_list: list,
+                                                                             lib: pr.PrimitiveLibrary) -> None:
+    states = np.array(states_list, dtype=float)
+    got = lib.rollout(states)
+    assert_states_close(got, _lattice_reference(lib, states), tol=1e-6)  # a micrometre: courses within 1e-9 rad of
+    # the lattice are taken as on it
+    delta = lib.heading_changes(states)
+    # within half a lattice step of the nominal change, and an end course on the lattice (no intercept here)
+    assert np.all(np.abs(delta - lib.heading_change_rad) <= LATTICE_RAD / 2 + 1e-9)
+    if lib.final is None:
+        ends = (states[:, None, CHI] + delta) / LATTICE_RAD
+        np.testing.assert_allclose(ends, np.round(ends), atol=1e-9)
+        # the straight primitives go to the nearest lattice course; the turns 45 / 90 degrees on from it
+        nearest = LATTICE_RAD * np.round(states[:, CHI] / LATTICE_RAD)
+        for a in range(lib.n_actions):
+            want = nearest + lib.heading_change_rad[a]
+            np.testing.assert_allclose(wrap_course_rad(states[:, CHI] + delta[:, a] - want), 0.0, atol=1e-9)
+
+
+def test_on_the_lattice_the_primitives_are_the_papers() -> None:
+    on = np.array([[500.0, -700.0, 600.0, k * LATTICE_RAD, 40.0, 0.0] for k in range(-4, 4)])
+    np.testing.assert_array_equal(LATTICE.heading_changes(on), np.broadcast_to(PAPER.heading_change_rad, (8, 30)))
+    assert LATTICE.relative(on) is LATTICE.rel_samples  # no arcs computed for states on the lattice
+    assert_states_close(LATTICE.rollout(on), PAPER.rollout(on))
+    # an unlatticed library never snaps
+    off = on + np.array([0, 0, 0, 0.3, 0, 0])
+    np.testing.assert_array_equal(PAPER.heading_changes(off), np.broadcast_to(PAPER.heading_change_rad, (8, 30)))
+    # the runway heading itself is on the lattice: a straight primitive from 18 degrees off it turns onto it
+    start = np.array([-3000.0, 0.0, 600.0, math.radians(18.1), 46.0, 0.0])
+    straight = pr.action_index(1, 0, 0)
+    assert LATTICE.rollout_one(start, straight)[-1, CHI] == pytest.approx(0.0, abs=1e-12)
+
+
+def test_the_intercept_turns_onto_the_centre_line_and_stays_on_it() -> None:
+    left90 = pr.action_index(0, 2, 3)  # 70 kt, descending, large left: base to final for runway 26
+    straight = pr.action_index(0, 2, 0)
+
+    def fly(lib: pr.PrimitiveLibrary, start: np.ndarray, actions: list[int]) -> np.ndarray:
+        samples = [start[None]]
+        for a in actions:
+            samples.append(lib.rollout_one(samples[-1][-1], a))
+        return np.concatenate(samples)
+
+    for offset in (-450.0, -200.0, 0.0, 150.0, 400.0):
+        # on base toward +y, 2.5 km out, ``offset`` m beside the centre line
+        base = np.array([airfield.RUNWAY_LENGTH_M + 2500.0, offset, 550.0, math.pi / 2, 36.0, -2.54])
+        path = fly(R26_FINAL, base, [left90, *[straight] * 5])
+        # never more than INTERCEPT_MAX_DEG off the landing course after the turn, and on the centre line,
+        # aligned, within three more primitives (a turn begun on the centre line cannot end on it; one begun
+        # 400 m north of it, turning north, is still 70 m off then)
+        assert np.all(np.abs(wrap_course_rad(path[20:, CHI] - math.pi)) <= math.radians(pr.INTERCEPT_MAX_DEG) + 1e-9)
+        settled = 80 if offset < 300 else 100
+        assert np.all(np.abs(path[settled:, Y]) < 20.0), (offset, path[settled:, Y])
+        assert np.all(np.abs(wrap_course_rad(path[settled:, CHI] - math.pi)) < math.radians(5.0))
+        # the plain lattice turn ends about a turn radius (460 m) beyond where it started
+        plain = fly(LATTICE, base, [left90, straight])
+        assert plain[-1, Y] == pytest.approx(offset + math.sqrt(36.0**2 - 2.54**2) * 40.0 / math.pi, abs=1.0)
+    # far beside the centre line, or past the threshold, or aiming elsewhere: the lattice turn unchanged
+    for state in ([airfield.RUNWAY_LENGTH_M + 2500.0, -1500.0, 550.0, math.pi / 2, 36.0, 0.0],
+                  [airfield.RUNWAY_LENGTH_M - 400.0, -300.0, 550.0, math.pi / 2, 36.0, 0.0],
+                  [airfield.RUNWAY_LENGTH_M + 2500.0, -300.0, 550.0, 0.0, 36.0, 0.0]):
+        np.testing.assert_allclose(R26_FINAL.heading_changes(np.array(state)),
+                                   LATTICE.heading_changes(np.array(state)), atol=1e-12)
+    # a runway 08 landing intercepts its own centre line, toward +x
+    r08 = pr.paper_library().on_runway_lattice(airfield.Scenario("S", "R08"))
+    base08 = np.array([-2500.0, -300.0, 550.0, math.pi / 2, 36.0, -2.54])
+    path = fly(r08, base08, [pr.action_index(0, 2, 4), straight, straight, straight])  # large right onto final
+    assert np.all(np.abs(path[80:, Y]) < 20.0) and abs(path[-1, CHI]) < math.radians(3.0)
+
+
+def test_a_lattice_setpoint_flies_the_courses_heading_change_from_the_heading() -> None:
+    # a crab of 6 degrees (course right of heading) is kept: the target course lands on the lattice
+    state = AircraftState(time_s=0.0, x_m=-4000.0, y_m=2000.0, alt_m_msl=600.0, course_rad=math.radians(40.0),
+                          heading_rad=math.radians(46.0), airspeed_m_s=46.3, groundspeed_m_s=44.0, vs_m_s=0.0)
+    for a in range(30):
+        sp = LATTICE.setpoint(a, state)
+        change = LATTICE.heading_changes(state.vector())[a]
+        assert sp.heading_deg == pytest.approx(float(airfield.course_to_bearing_deg(state.heading_rad + change)))
+        course_after = state.course_rad + change
+        assert course_after / LATTICE_RAD == pytest.approx(round(course_after / LATTICE_RAD), abs=1e-9)
+    with pytest.raises(ValueError, match="lattice"):
+        dataclasses.replace(PAPER, final=(0.0, 0.0))
+    with pytest.raises(ValueError, match="lattice_rad"):
+        dataclasses.replace(PAPER, lattice_rad=-1.0)

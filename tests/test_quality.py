@@ -86,16 +86,26 @@ def test_full_turns_count_every_360_degrees_of_one_run(rate_deg_s: float, second
     assert got.path_length_m == pytest.approx(V_M_S * 60 + chord_m * seconds, rel=1e-9)
 
 
-def test_straight_legs_between_turns_do_not_split_a_run() -> None:
+def test_straight_legs_end_a_run_and_a_circuit_is_not_a_circle() -> None:
     # a pattern: downwind, base, final (270 degrees left with straight legs between) counts 0 ...
     pattern = [(0.0, 40), (3.0, 30), (0.0, 20), (3.0, 30), (0.0, 20), (3.0, 30), (0.0, 40)]
     assert q.flight_quality(fly(_state(), pattern), LANDING).full_turns == 0
     # ... a right turn onto the entry first does not change that, but reverses once
     got = q.flight_quality(fly(_state(), [(-3.0, 15), *pattern]), LANDING)
     assert (got.full_turns, got.turn_reversals) == (0, 1)
-    # ... and one more 90-degree left turn with a straight leg before it makes a full (square) circle
-    got = q.flight_quality(fly(_state(), [*pattern, (3.0, 30), (0.0, 30)]), LANDING)
-    assert (got.full_turns, got.turn_reversals) == (1, 0)
+    # ... nor does a full circuit: four 90-degree left turns joined by legs of STRAIGHT_LEG_S turn 360 degrees
+    # one way, but fly no circle, and the turns on either side of a leg turn the same way (no reversal)
+    leg = round(q.STRAIGHT_LEG_S)
+    circuit = [(0.0, 40), (3.0, 30), (0.0, leg), (3.0, 30), (0.0, leg), (3.0, 30), (0.0, leg), (3.0, 30), (0.0, 40)]
+    got = q.flight_quality(fly(_state(), circuit), LANDING)
+    assert (got.full_turns, got.turn_reversals) == (0, 0)
+    assert np.degrees(q.turn_runs_rad(fly(_state(), circuit)[:, CHI])) == pytest.approx([90.0] * 4, abs=1e-6)
+    # legs of a few seconds join the four turns into one circle (a manoeuvre, not a pattern)
+    square = [(0.0, 40), *[(3.0, 30), (0.0, 5)] * 4, (0.0, 40)]
+    assert q.flight_quality(fly(_state(), square), LANDING).full_turns == 1
+    # a right turn, a straight leg and a left turn is a reversal
+    got = q.flight_quality(fly(_state(), [(0.0, 30), (-3.0, 30), (0.0, 40), (3.0, 30), (0.0, 30)]), LANDING)
+    assert (got.full_turns, got.turn_reversals) == (0, 1)
 
 
 def test_two_circles_on_final_count_two() -> None:
@@ -203,8 +213,10 @@ def test_a_straight_aligned_final_into_the_r26_box_gives_its_length() -> None:
     got = q.flight_quality(trace, LANDING)
     assert got.time_to_goal_s == float(goal)
     straight = V_M_S * (goal - rollout)
-    # measured to the goal sample, not to the trace's end; at most the turn's last second more
-    assert straight <= got.straight_final_m <= straight + V_M_S + 1e-6
+    left = trace[goal, X] - airfield.RUNWAY_LENGTH_M  # the goal box is on the final: the rest of it to the threshold
+    assert 0.0 < left <= airfield.RUNWAY_GOAL_BEFORE_M
+    # flown to the goal sample (not to the trace's end; at most the turn's last second more), then to the threshold
+    assert straight + left <= got.straight_final_m <= straight + left + V_M_S + 1e-6
     # without reaching the box, it is measured to the last sample
     short = trace[: goal - 5]
     got = q.flight_quality(short, LANDING)
@@ -217,7 +229,8 @@ def test_runway_08_final_is_judged_toward_plus_x() -> None:
     trace = fly(start, [(0.0, 60)])
     got = q.flight_quality(trace, airfield.Scenario("N", "R08"))
     assert got.time_to_goal_s is not None
-    assert got.straight_final_m == pytest.approx(V_M_S * got.time_to_goal_s, rel=1e-9)
+    goal_x = trace[int(got.time_to_goal_s), X]
+    assert got.straight_final_m == pytest.approx(V_M_S * got.time_to_goal_s - goal_x, rel=1e-9)
     # the same trace judged for runway 26 is flown the wrong way
     assert q.flight_quality(trace, LANDING).straight_final_m == 0.0
 

@@ -397,5 +397,7 @@ def test_the_flown_trace_is_sampled_each_second_after_the_first_sample_so_the_go
     quality = summarize(log).quality
     assert quality is not None
     assert quality.time_to_goal_s == k_goal
-    assert quality.straight_final_m == pytest.approx(v * k_goal) == quality.path_length_m
+    # the final flown, and on from the goal sample to the threshold
+    assert quality.straight_final_m == pytest.approx(v * k_goal + trace[k_goal, 0] - airfield.RUNWAY_LENGTH_M)
+    assert quality.path_length_m == pytest.approx(v * k_goal)
     assert "40 s to the goal" in format_summary(summarize(log))
