@@ -13,6 +13,7 @@ from app.output import EXIT_OK, print_json
 from app.setup import build_setup
 from core import airfield
 from planner.policy import Policy
+from planner.primitives import build_library
 from planner.search import Search, SearchConfig
 from planner.stl import rtamt_robustness
 
@@ -24,8 +25,7 @@ def bench_history() -> np.ndarray:
     """A 301-sample flown history for the landing scenario that keeps every goal out of the tree's reach, so
     that every simulation expands a new node (the expensive case): from the south-west start, 15 primitives of
     70 kt S-turns (left 90, right 90, ...) at pattern altitude, about 7 km from the field."""
-    setup = build_setup(BENCH_SCENARIO, "heuristic")
-    lib = setup.library
+    lib = build_library()  # the paper's turns: the history stays where it always was, whatever --turns is
     left = lib.index("70kt/0fpm/L90")
     right = lib.index("70kt/0fpm/R90")
     trace = [airfield.start_state(BENCH_SCENARIO.start)[None, :]]

@@ -396,6 +396,7 @@ def test_evaluate_and_bench_run_with_the_learned_priors(capsys: pytest.CaptureFi
 
     from app.bench import bench_history, search_rate
     from app.cli import main
+    from app.setup import build_setup
 
     assert main(["evaluate", "--cells", "SW->R26", "--episodes", "1", "--workers", "1", "--simulations", "20",
                  "--max-steps", "2", "--policy", "goalgail", "--json"]) == 0
@@ -403,6 +404,12 @@ def test_evaluate_and_bench_run_with_the_learned_priors(capsys: pytest.CaptureFi
     assert [(c["planner"], c["policy"]) for c in cells] == [("goalgail+MCTS", "goalgail"),
                                                             ("goalgail+MCTS+STL", "goalgail")]
     assert search_rate(None, bench_history(), 40, 1, "bc") > 0
+    # the bench's history keeps every goal out of reach, whatever the primitives' turns: no child of its last
+    # state meets an event, so the search expands a new node in every simulation
+    for turns in ("runway", "relative"):
+        library = build_setup(airfield.Scenario("SW", "R26"), "heuristic", turns=turns).library
+        kids = library.rollout(bench_history()[-1])
+        assert np.all(airfield.first_event(kids)[0] == airfield.EVENT_NONE)
 
 
 def test_value_functions_by_name() -> None:
