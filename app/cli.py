@@ -14,7 +14,7 @@ from collections.abc import Callable, Sequence
 
 from app.evaluate import EVALUATE_SIMULATIONS, SIMULATORS, TABLE_POLICIES
 from app.output import EXIT_INTERRUPTED, exit_code_for
-from app.setup import DEFAULT_POLICY, DEFAULT_SIMULATIONS, DEFAULT_TURNS, DEFAULT_VALUE, TURNS, VALUE_NAMES
+from app.setup import DEFAULT_POLICY, DEFAULT_SIMULATIONS, DEFAULT_TURNS, DEFAULT_VALUE, TURNS, TURNS_HELP, VALUE_NAMES
 from core.errors import ProjectError
 from core.wind import WindSpec
 from mav.signing import add_signing_arguments
@@ -96,9 +96,7 @@ def build_parser() -> argparse.ArgumentParser:
                       help='the wind of a METAR report, e.g. "KBTP 151953Z 25012G18KT 10SM CLR 05/M03 A3012"')
     fly.add_argument("--temperature", type=float, choices=(0.0, 1.0), default=0.0,
                      help="0: fly the most visited primitive (default); 1: sample by visits (the paper)")
-    fly.add_argument("--turns", choices=TURNS, default=DEFAULT_TURNS,
-                     help="runway: primitives turn to courses on the runway's 45-degree lattice and intercept "
-                          "the landing centre line (default); relative: by 45/90 degrees from the course (the paper)")
+    fly.add_argument("--turns", choices=TURNS, default=DEFAULT_TURNS, help=TURNS_HELP)
     fly.add_argument("--max-steps", type=_positive_int, default=None,
                      help=f"decisions before timeout (default {DEFAULT_MAX_STEPS}, more for a slower airframe's "
                           "primitives)")
@@ -133,9 +131,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--rules", metavar="FILE", help="rules file (TOML), or pattern (the default) or paper")
     ev.add_argument("--temperature", type=float, choices=(0.0, 1.0), default=0.0,
                     help="0: fly the most visited primitive (default); 1: sample by visits (the paper)")
-    ev.add_argument("--turns", choices=TURNS, default=DEFAULT_TURNS,
-                    help="runway: primitives turn to courses on the runway's 45-degree lattice and intercept "
-                         "the landing centre line (default); relative: by 45/90 degrees from the course (the paper)")
+    ev.add_argument("--turns", choices=TURNS, default=DEFAULT_TURNS, help=TURNS_HELP)
     ev.add_argument("--c1", type=float, default=SearchConfig.c1,
                     help=f"weight of the prior in the selection rule (default {SearchConfig.c1:g})")
     ev.add_argument("--c2", type=float, default=SearchConfig.c2,

@@ -17,7 +17,7 @@ from typing import Any, Final
 
 import numpy as np
 
-from app.setup import DEFAULT_TURNS, DEFAULT_VALUE, TURNS, build_setup
+from app.setup import DEFAULT_TURNS, DEFAULT_VALUE, build_setup, check_turns
 from core import airfield
 from core.errors import ConfigError, ProjectError, WorkerError
 from core.wind import WindSpec, resolve_runway_in_use
@@ -272,8 +272,7 @@ class EvaluateOptions:
             raise ConfigError(f"--workers must be at least 1, got {self.workers}")
         if self.temperature not in (0.0, 1.0):
             raise ConfigError(f"--temperature must be 0 (most visited) or 1 (proportional), got {self.temperature}")
-        if self.turns not in TURNS:
-            raise ConfigError(f"--turns must be one of {', '.join(TURNS)}, got {self.turns!r}")
+        check_turns(self.turns)
         if not self.policy_list:
             raise ConfigError("--policy names no policy")
         parse_winds(self.wind)  # a bad --wind is found before any work

@@ -24,8 +24,8 @@ from app.setup import (
     DEFAULT_SIMULATIONS,
     DEFAULT_TURNS,
     DEFAULT_VALUE,
-    TURNS,
     build_setup,
+    check_turns,
     ensure_writable,
     scenario_from,
 )
@@ -114,8 +114,7 @@ class FlyOptions:
         self.wind_spec()  # a bad --wind or --metar is a usage error, found before anything starts
         if self.temperature not in (0.0, 1.0):
             raise ConfigError(f"--temperature must be 0 (most visited) or 1 (proportional), got {self.temperature}")
-        if self.turns not in TURNS:
-            raise ConfigError(f"unknown --turns {self.turns!r}; choose {' or '.join(TURNS)}")
+        check_turns(self.turns)
         if self.sim not in SIMULATORS:
             raise ConfigError(f"unknown simulator {self.sim!r}; choose {' or '.join(SIMULATORS)}")
         if self.simulations is not None and self.budget is not None:

@@ -128,7 +128,7 @@ class Phases:
 
     def _check_on_threshold(self, now: Telemetry) -> None:
         runway = self.scenario.start
-        x0 = _threshold_x_m(runway)
+        x0 = airfield.threshold_x_m(runway)
         s = now.state
         if self._airborne(now) or math.hypot(s.x_m - x0, s.y_m) > 150.0:
             raise PhaseFailed(
@@ -200,7 +200,7 @@ class Phases:
         self._wall_deadline = time.monotonic() + WALL_LIMIT_S
         runway = self.scenario.goal
         sign = 1.0 if runway == "R08" else -1.0  # the landing direction along +x
-        x_threshold = _threshold_x_m(runway)
+        x_threshold = airfield.threshold_x_m(runway)
         ax, aim_x = x_threshold - sign * LAND_APPROACH_M, x_threshold + sign * LAND_AIM_PAST_THRESHOLD_M
         field = airfield.FIELD_ELEVATION_M
         a_lat, a_lon, _ = airfield.runway_to_geodetic(ax, 0.0, field + LAND_APPROACH_HEIGHT_M)
@@ -290,8 +290,3 @@ class Phases:
     def _accepted(result: CommandResult, what: str) -> None:
         if not result.ok:
             raise PhaseFailed(f"the vehicle answered {result.result} to {what}")
-
-
-def _threshold_x_m(runway: str) -> float:
-    """Where ``runway``'s threshold is along x (the runway frame starts at the 08 threshold)."""
-    return 0.0 if runway == "R08" else airfield.RUNWAY_LENGTH_M

@@ -22,6 +22,14 @@ DEFAULT_SIMULATIONS = 500
 #: How the primitives turn (``build_setup``): on the runway lattice (the default) or relative to the course.
 TURNS = ("runway", "relative")
 DEFAULT_TURNS = "runway"
+TURNS_HELP = ("runway: primitives turn to courses on the runway's 45-degree lattice and intercept the landing centre "
+              "line (default); relative: by 45/90 degrees from the course (the paper)")
+
+
+def check_turns(turns: str) -> None:
+    """ConfigError (one sentence) unless ``turns`` is one of TURNS."""
+    if turns not in TURNS:
+        raise ConfigError(f"--turns must be one of {', '.join(TURNS)}, got {turns!r}")
 
 
 @dataclass(frozen=True)
@@ -108,8 +116,7 @@ def build_setup(scenario: airfield.Scenario, policy: str = DEFAULT_POLICY, rules
     ``turns`` (TURNS): "runway" snaps the primitives' target courses to the runway lattice and intercepts the
     landing centre line (``PrimitiveLibrary.on_runway_lattice``), "relative" turns them from the current course
     as the paper's do."""
-    if turns not in TURNS:
-        raise ConfigError(f"unknown turns {turns!r}; valid: {', '.join(TURNS)}")
+    check_turns(turns)
     library = library or build_library()
     if turns == "runway":
         library = library.on_runway_lattice(scenario)

@@ -402,12 +402,26 @@ class Scenario:
         return GOAL_INDEX[self.goal]
 
 
-def runway_heading_deg(runway: str) -> float:
-    """True heading of landing / taking off on ``runway`` ("08" / "R08": 071.9, "26" / "R26": 251.9)."""
+def _runway_name(runway: str) -> str:
     name = runway.removeprefix("R")
     if name not in ("08", "26"):
         raise ConfigError(f"unknown runway {runway!r}; runways: {', '.join(RUNWAY_GOALS)}")
-    return RUNWAY_BEARING_DEG % 360.0 if name == "08" else (RUNWAY_BEARING_DEG + 180.0) % 360.0
+    return name
+
+
+def runway_heading_deg(runway: str) -> float:
+    """True heading of landing / taking off on ``runway`` ("08" / "R08": 071.9, "26" / "R26": 251.9)."""
+    return RUNWAY_BEARING_DEG % 360.0 if _runway_name(runway) == "08" else (RUNWAY_BEARING_DEG + 180.0) % 360.0
+
+
+def landing_course_rad(runway: str) -> float:
+    """Course of landing on ``runway`` in the runway frame: R08_LANDING_COURSE_RAD (+x) or R26_LANDING_COURSE_RAD."""
+    return R08_LANDING_COURSE_RAD if _runway_name(runway) == "08" else R26_LANDING_COURSE_RAD
+
+
+def threshold_x_m(runway: str) -> float:
+    """Where ``runway``'s threshold is along x (m; the runway frame starts at the 08 threshold)."""
+    return 0.0 if _runway_name(runway) == "08" else RUNWAY_LENGTH_M
 
 
 def runway_in_use(item: Scenario | str) -> str:

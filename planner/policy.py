@@ -128,9 +128,9 @@ class GoalValue:
         s = np.asarray(states, dtype=float)
         if not scenario.is_landing:
             return self._departure(s, scenario)
-        threshold_x = airfield.RUNWAY_LENGTH_M if scenario.goal == "R26" else 0.0
+        threshold_x = airfield.threshold_x_m(scenario.goal)
         out_dir = 1.0 if scenario.goal == "R26" else -1.0  # from the threshold along the approach, +x for 26
-        landing_course = airfield.R26_LANDING_COURSE_RAD if scenario.goal == "R26" else airfield.R08_LANDING_COURSE_RAD
+        landing_course = airfield.landing_course_rad(scenario.goal)
         along = (s[..., X] - threshold_x) * out_dir  # metres out on the approach side
         glide_z = airfield.FIELD_ELEVATION_M + FAF_HEIGHT_M * np.clip(along, 0.0, FAF_DISTANCE_M) / FAF_DISTANCE_M
         on_final = ((np.abs(s[..., Y]) <= FINAL_HALF_WIDTH_M) & (along >= -100.0) & (along <= FAF_DISTANCE_M)

@@ -175,8 +175,7 @@ class PrimitiveLibrary:
         for a landing ``scenario``, the intercept of its runway's centre line (``heading_changes``)."""
         final = None
         if scenario is not None and scenario.is_landing:
-            final = ((airfield.R08_LANDING_COURSE_RAD, 0.0) if scenario.goal == "R08"
-                     else (airfield.R26_LANDING_COURSE_RAD, airfield.RUNWAY_LENGTH_M))
+            final = (airfield.landing_course_rad(scenario.goal), airfield.threshold_x_m(scenario.goal))
         return dataclasses.replace(self, lattice_rad=math.radians(LATTICE_DEG), final=final)
 
     def heading_changes(self, states: ArrayLike) -> FloatArray:

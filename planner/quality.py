@@ -113,17 +113,16 @@ def straight_samples(chi_rad: ArrayLike, hysteresis_deg: float = TURN_HYSTERESIS
                      leg_s: float = STRAIGHT_LEG_S) -> NDArray[np.bool_]:
     """Which samples of courses (T,) rad lie on a straight leg: a stretch of at least ``leg_s`` seconds over which
     the accumulated course stays within less than ``hysteresis_deg`` (bool (T,))."""
-    a = accumulated_course_rad(chi_rad)
-    n = int(math.ceil(leg_s / SAMPLE_DT_S - 1e-9))  # samples after the first of a window
-    out = np.zeros(a.size, dtype=bool)
-    if a.size <= n:
-        return out
-    windows = np.lib.stride_tricks.sliding_window_view(a, n + 1)
-    flat = np.flatnonzero(np.ptp(windows, axis=1) < math.radians(hysteresis_deg))
-    for k in flat:
-        out[k : k + n + 1] = True
-    return out
+    return _straight(accumulated_course_rad(chi_rad), math.radians(hysteresis_deg), leg_s)
 
+
+def _straight(a: FloatArray, h: float, leg_s: float) -> NDArray[np.bool_]:
+    """``straight_samples`` of the accumulated course ``a`` (T,), hysteresis ``h`` rad."""
+    n = int(math.ceil(leg_s / SAMPLE_DT_S - 1e-9))  # samples after the first of a window
+    if a.size <= n:
+        return np.zeros(a.size, dtype=bool)
+    starts = np.ptp(np.lib.stride_tricks.sliding_window_view(a, n + 1), axis=1) < h  # (T - n,) straight windows
+    return np.convolve(starts.astype(np.int64), np.ones(n + 1, dtype=np.int64)) > 0  # (T,) samples they cover
 
 def turn_runs_rad(chi_rad: ArrayLike, hysteresis_deg: float = TURN_HYSTERESIS_DEG,
                   leg_s: float = STRAIGHT_LEG_S) -> FloatArray:
@@ -138,13 +137,14 @@ def turn_runs_rad(chi_rad: ArrayLike, hysteresis_deg: float = TURN_HYSTERESIS_DE
     a = accumulated_course_rad(chi_rad)
     if a.size == 0:
         return np.zeros(0)
+    h = math.radians(hysteresis_deg)
     # cut at the middle sample of each straight leg: every turn lies within one piece
-    edges = np.diff(np.r_[0, straight_samples(chi_rad, hysteresis_deg, leg_s).astype(np.int8), 0])
+    edges = np.diff(np.r_[0, _straight(a, h, leg_s).astype(np.int8), 0])
     starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1) - 1
     cuts = np.r_[0, (starts + ends) // 2, a.size - 1]
     runs: list[float] = []
     for first, last in zip(cuts[:-1], cuts[1:], strict=True):
-        runs.extend(_runs(a[first : last + 1], math.radians(hysteresis_deg)))
+        runs.extend(_runs(a[first : last + 1], h))
     return np.array(runs, dtype=float)
 
 
@@ -218,7 +218,7 @@ def straight_final_m(trace: ArrayLike, scenario: airfield.Scenario, end: int | N
     last = s.shape[0] - 1 if end is None else int(end)
     if not 0 <= last < s.shape[0]:
         raise ValueError(f"end must index the trace (0..{s.shape[0] - 1}), got {end}")
-    course = airfield.R08_LANDING_COURSE_RAD if scenario.goal == "R08" else airfield.R26_LANDING_COURSE_RAD
+    course = airfield.landing_course_rad(scenario.goal)
     error = np.abs(wrap_course_rad(s[: last + 1, CHI] - course))
     on_final = (error <= math.radians(FINAL_MAX_COURSE_ERROR_DEG)) & (np.abs(s[: last + 1, Y]) <= FINAL_MAX_LATERAL_M)
     if not on_final[last]:
@@ -227,8 +227,7 @@ def straight_final_m(trace: ArrayLike, scenario: airfield.Scenario, end: int | N
     first = int(off[-1]) + 1 if off.size else 0
     left = 0.0
     if to_threshold:
-        threshold_x = 0.0 if scenario.goal == "R08" else airfield.RUNWAY_LENGTH_M
-        left = max(0.0, (threshold_x - float(s[last, X])) * math.cos(course))
+        left = max(0.0, (airfield.threshold_x_m(scenario.goal) - float(s[last, X])) * math.cos(course))
     return path_length_m(s[first : last + 1]) + left
 
 

@@ -489,3 +489,18 @@ def test_runway_in_use() -> None:
         af.runway_in_use("N->S")
     with pytest.raises(ConfigError):
         af.runway_in_use("N")
+
+
+def test_each_runways_landing_course_threshold_and_heading_by_either_name() -> None:
+    for name in ("R08", "08"):
+        assert af.landing_course_rad(name) == af.R08_LANDING_COURSE_RAD
+        assert af.threshold_x_m(name) == 0.0
+        assert af.runway_heading_deg(name) == pytest.approx(af.RUNWAY_BEARING_DEG % 360.0)
+    for name in ("R26", "26"):
+        assert af.landing_course_rad(name) == af.R26_LANDING_COURSE_RAD
+        assert af.threshold_x_m(name) == af.RUNWAY_LENGTH_M
+        assert af.runway_heading_deg(name) == pytest.approx((af.RUNWAY_BEARING_DEG + 180.0) % 360.0)
+    for bad in ("R27", "N", ""):
+        for f in (af.landing_course_rad, af.threshold_x_m, af.runway_heading_deg):
+            with pytest.raises(ConfigError, match="unknown runway"):
+                f(bad)

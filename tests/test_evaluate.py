@@ -3,6 +3,7 @@ episode named (the project's own errors as they are, anything else as a WorkerEr
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
 
@@ -134,5 +135,5 @@ def test_turns_reach_every_episode_and_the_planner_and_a_bad_choice_is_refused()
         build_setup(airfield.Scenario("W", "R26"), "heuristic", turns="absolute")
     # the two kinds of turns fly different episodes from the same seed
     base = EpisodeJob("W->R26", "heuristic", True, 3, simulations=16, max_steps=4, wind="calm")
-    a, b = run_job(base), run_job(EpisodeJob(**{**base.__dict__, "turns": "relative"}))
+    a, b = run_job(base), run_job(dataclasses.replace(base, turns="relative"))
     assert a.path != b.path
