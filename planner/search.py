@@ -304,6 +304,11 @@ class SearchResult:
         )
 
 
+#: What a virtual loss changed on one path, to undo it: nodes, actions, and the edges' visits, value sums, robustness
+#: sums and selection bases before it.
+_Undo = tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64], Array, Array, Array]
+
+
 def _up_to_event(kids: Array, at: NDArray[np.int64]) -> Array:
     """Children's samples (B, A, T, 6) scored up to their first event: each sample after index ``at`` (B, A) (-1
     for no event) repeats the event sample. For formulas whose intervals all start at 0 this gives exactly the
@@ -392,62 +397,65 @@ class Search:
         tree.base[idx] = base
         return by_rule
 
-    def _simulate(self, tree: Tree) -> tuple[list[tuple[int, int]], int, int]:
-        """Walk down by U from the root to an unexpanded or terminal edge: (path, node, action)."""
+    def _simulate(self, tree: Tree) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+        """Walk down by U from the root to an unexpanded or terminal edge: the path's nodes and actions (L,),
+        ending at that edge."""
         cfg = self.config
         child, child_event = tree.child, tree.child_event
         node = ROOT_INDEX
-        path: list[tuple[int, int]] = []
+        nodes: list[int] = []
+        acts: list[int] = []
         while True:
-            a = int(np.argmax(selection_scores(tree, node, cfg)))
-            path.append((node, a))
+            a = int(selection_scores(tree, node, cfg).argmax())
+            nodes.append(node)
+            acts.append(a)
             if child_event[node, a] != airfield.EVENT_NONE:
-                return path, node, a
+                break
             nxt = int(child[node, a])
             if nxt == UNEXPANDED:
-                return path, node, a
+                break
             node = nxt
+        return np.array(nodes, dtype=np.int64), np.array(acts, dtype=np.int64)
 
-    def _backup(self, tree: Tree, path: list[tuple[int, int]], value: float, h: float) -> None:
-        c2 = self.config.c2
-        for node, a in path:
-            n = tree.visits[node, a] + 1
-            tree.visits[node, a] = n
-            tree.fvisits[node, a] = n
-            vs = tree.value_sum[node, a] + value
-            hs = tree.h_sum[node, a] + h
-            tree.value_sum[node, a] = vs
-            tree.h_sum[node, a] = hs
-            tree.base[node, a] = vs / n + c2 * hs / n + tree.tiebreak[node, a]
-            tree.node_visits[node] += 1
+    def _backup(self, tree: Tree, nodes: NDArray[np.int64], acts: NDArray[np.int64], value: float,
+                h: float) -> None:
+        """Add one visit with ``value`` and robustness term ``h`` to every edge of a path (its nodes are
+        distinct, so the edges can be updated as one vector)."""
+        n = tree.visits[nodes, acts] + 1
+        tree.visits[nodes, acts] = n
+        tree.fvisits[nodes, acts] = n
+        vs = tree.value_sum[nodes, acts] + value
+        hs = tree.h_sum[nodes, acts] + h
+        tree.value_sum[nodes, acts] = vs
+        tree.h_sum[nodes, acts] = hs
+        tree.base[nodes, acts] = vs / n + self.config.c2 * hs / n + tree.tiebreak[nodes, acts]
+        tree.node_visits[nodes] += 1
 
-    def _virtual_loss(self, tree: Tree, path: list[tuple[int, int]],
-                      undo: list[tuple[int, int, int, float, float, float]]) -> None:
-        """Count ``path`` as visited once more, with its current mean values, until the batch is expanded, so
+    def _virtual_loss(self, tree: Tree, nodes: NDArray[np.int64], acts: NDArray[np.int64], undo: list[_Undo]) -> None:
+        """Count a path as visited once more, with its current mean values, until the batch is expanded, so
         that the next selections of the batch see a smaller exploration bonus there; remember how to undo."""
-        for node, a in path:
-            n = int(tree.visits[node, a])
-            undo.append((node, a, n, float(tree.value_sum[node, a]), float(tree.h_sum[node, a]),
-                         float(tree.base[node, a])))
-            if n > 0:
-                tree.value_sum[node, a] *= (n + 1) / n
-                tree.h_sum[node, a] *= (n + 1) / n
-            else:  # an unvisited edge keeps the values it is selected with (node value, own robustness)
-                tree.value_sum[node, a] = tree.node_value[node]
-                tree.h_sum[node, a] = tree.h_init[node, a]
-            tree.visits[node, a] = n + 1
-            tree.fvisits[node, a] = n + 1
-            tree.node_visits[node] += 1
+        n = tree.visits[nodes, acts]
+        vs = tree.value_sum[nodes, acts]
+        hs = tree.h_sum[nodes, acts]
+        undo.append((nodes, acts, n, vs, hs, tree.base[nodes, acts]))
+        seen = n > 0
+        grow = (n + 1) / np.where(seen, n, 1)
+        # an unvisited edge keeps the values it is selected with (node value, own robustness)
+        tree.value_sum[nodes, acts] = np.where(seen, vs * grow, tree.node_value[nodes])
+        tree.h_sum[nodes, acts] = np.where(seen, hs * grow, tree.h_init[nodes, acts])
+        tree.visits[nodes, acts] = n + 1
+        tree.fvisits[nodes, acts] = n + 1
+        tree.node_visits[nodes] += 1
 
     @staticmethod
-    def _undo(tree: Tree, undo: list[tuple[int, int, int, float, float, float]]) -> None:
-        for node, a, n, vs, hs, base in reversed(undo):
-            tree.visits[node, a] = n
-            tree.fvisits[node, a] = n
-            tree.value_sum[node, a] = vs
-            tree.h_sum[node, a] = hs
-            tree.base[node, a] = base
-            tree.node_visits[node] -= 1
+    def _undo(tree: Tree, undo: list[_Undo]) -> None:
+        for nodes, acts, n, vs, hs, base in reversed(undo):
+            tree.visits[nodes, acts] = n
+            tree.fvisits[nodes, acts] = n
+            tree.value_sum[nodes, acts] = vs
+            tree.h_sum[nodes, acts] = hs
+            tree.base[nodes, acts] = base
+            tree.node_visits[nodes] -= 1
 
     # -- the loop -------------------------------------------------------------------------------------------
     def run(self, history: Array, seed: int | None = None,
@@ -493,16 +501,17 @@ class Search:
     def _batch(self, tree: Tree, k: int, rng: np.random.Generator, use_stl: bool) -> int:
         """Run ``k`` simulations: select k paths (virtual loss in between), expand their new nodes together,
         then back every path up. Returns k."""
-        paths: list[tuple[list[tuple[int, int]], int, int]] = []
+        paths: list[tuple[NDArray[np.int64], NDArray[np.int64]]] = []
         pending: dict[tuple[int, int], int] = {}
-        undo: list[tuple[int, int, int, float, float, float]] = []
+        undo: list[_Undo] = []
         for j in range(k):
-            path, node, a = self._simulate(tree)
-            paths.append((path, node, a))
+            nodes, acts = self._simulate(tree)
+            paths.append((nodes, acts))
+            node, a = int(nodes[-1]), int(acts[-1])
             if tree.child_event[node, a] == airfield.EVENT_NONE and (node, a) not in pending:
                 pending[(node, a)] = tree.size + len(pending)
             if j < k - 1:
-                self._virtual_loss(tree, path, undo)
+                self._virtual_loss(tree, nodes, acts, undo)
         self._undo(tree, undo)
         if pending:
             parents = np.array([na[0] for na in pending], dtype=np.int64)
@@ -518,14 +527,15 @@ class Search:
                 for track in tree.tracks:
                     track.extend(parents, idx, segments)
             self._expand(tree, idx, tree.child_state[parents, actions], segments, rng, use_stl)
-        for path, node, a in paths:
+        for nodes, acts in paths:
+            node, a = int(nodes[-1]), int(acts[-1])
             event = int(tree.child_event[node, a])
             h_leaf = float(tree.h_init[node, a]) if use_stl else 0.0
             if event != airfield.EVENT_NONE:
                 value = self._leaf_value(event, bool(tree.rules_kept[node, a]), use_stl)
             else:
                 value = float(tree.node_value[tree.child[node, a]])
-            self._backup(tree, path, value, h_leaf)
+            self._backup(tree, nodes, acts, value, h_leaf)
         return k
 
     def _act(self, tree: Tree, visits: NDArray[np.int64], rng: np.random.Generator) -> int:

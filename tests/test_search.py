@@ -143,8 +143,8 @@ def test_the_logged_scores_are_the_ones_selection_maximises() -> None:
         res = search.run(airfield.start_state("SW")[None, :], seed=4)
         tree = res.tree
         np.testing.assert_array_equal(res.snapshot().root_u, selection_scores(tree, ROOT_INDEX, cfg))
-        path, _, _ = search._simulate(tree)
-        for node, action in path:
+        nodes, actions = search._simulate(tree)
+        for node, action in zip(nodes, actions, strict=True):
             assert action == int(np.argmax(selection_scores(tree, node, cfg)))
         # base is Q + c2 H + tiebreak on every edge of every node, visited or not
         for node in range(tree.size):
