@@ -248,9 +248,11 @@ def _plural(n: int, word: str) -> str:
 
 
 def format_quality(q: FlightQuality) -> str:
-    """One line: full turns, reversals, straight final (km), time to the goal (s), path length (km)."""
+    """One line: full turns (those in the pattern), reversals, straight final (km), time to the goal (s), path
+    length (km)."""
     goal = "goal not reached" if q.time_to_goal_s is None else f"{q.time_to_goal_s:.0f} s to the goal"
-    return (f"{_plural(q.full_turns, 'full turn')}, {_plural(q.turn_reversals, 'reversal')}, "
+    return (f"{_plural(q.full_turns, 'full turn')} ({q.pattern_full_turns} in the pattern), "
+            f"{_plural(q.turn_reversals, 'reversal')}, "
             f"straight final {q.straight_final_m * _KM:.1f} km, {goal}, path {q.path_length_m * _KM:.1f} km")
 
 

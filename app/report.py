@@ -67,17 +67,25 @@ def _mean(values: Sequence[float | None]) -> str:
     return f"{m:.1f}" + (f" ± {(hi - lo) / 2:.1f}" if math.isfinite(lo) else "")
 
 
+def _share(k: int, n: int) -> str:
+    return f"{k}/{n}" + (f" ({k / n:.2f})" if n else "")
+
+
 def quality_rows(outcomes: Sequence[EpisodeOutcome]) -> list[dict[str, Any]]:
     """Per planner: mean 360s, reversals, straight final (km, landings that reached the goal), time to the goal
     (s), path length (km), and the share of the landings that reached the goal with every rule satisfied which flew
-    no 360 and a straight final >= GOOD_FINAL_M."""
+    a straight final >= GOOD_FINAL_M and no 360 once in the pattern (``pattern_share``) or none at all
+    (``strict_share``)."""
     out = []
     for policy, stl in dict.fromkeys((o.job.policy, o.job.stl) for o in outcomes):
         mine = [o for o in outcomes if (o.job.policy, o.job.stl) == (policy, stl)]
         landings = [o for o in mine if airfield.Scenario.parse(o.job.scenario).is_landing]
         landed = [o for o in landings if o.success]
         good = [o for o in landings if o.satisfied and o.success]
-        flew = [o for o in good if o.quality["full_turns"] == 0 and o.quality["straight_final_m"] >= GOOD_FINAL_M]
+        long_final = [o for o in good if o.quality["straight_final_m"] >= GOOD_FINAL_M]
+        # results written before pattern_full_turns existed: the circles anywhere (the stricter count)
+        flew = [o for o in long_final if o.quality.get("pattern_full_turns", o.quality["full_turns"]) == 0]
+        strict = [o for o in long_final if o.quality["full_turns"] == 0]
         out.append({
             "planner": planner_name(policy, stl), "episodes": len(mine),
             "full_turns": _mean([o.quality["full_turns"] for o in mine]),
@@ -85,7 +93,8 @@ def quality_rows(outcomes: Sequence[EpisodeOutcome]) -> list[dict[str, Any]]:
             "straight_final_km": _mean([o.quality["straight_final_m"] / 1000.0 for o in landed]),
             "time_to_goal_s": _mean([o.quality["time_to_goal_s"] for o in mine]),
             "path_km": _mean([o.quality["path_length_m"] / 1000.0 for o in mine]),
-            "pattern_share": (f"{len(flew)}/{len(good)}" + (f" ({len(flew) / len(good):.2f})" if good else "")),
+            "pattern_share": _share(len(flew), len(good)),
+            "strict_share": _share(len(strict), len(good)),
         })
     return out
 
@@ -253,13 +262,16 @@ def write_report(directory: str | os.PathLike[str], options: EvaluateOptions, ou
               "360s: circles flown (turning 360 degrees without a straight leg of 15 s); reversals: changes of "
               "turning direction; straight final: from where the aircraft was established on the final (within 10 "
               "degrees and 150 m of the centre line, unbroken to the goal) to the threshold (landings that reached "
-              "the goal); pattern: satisfied landings with no 360 and a straight final of at least "
-              f"{GOOD_FINAL_M / 1000:g} km.", "",
-              "| planner | 360s | reversals | straight final (km) | time to goal (s) | path (km) | pattern |",
-              "| --- | --- | --- | --- | --- | --- | --- |"]
+              "the goal); pattern: satisfied landings with a straight final of at least "
+              f"{GOOD_FINAL_M / 1000:g} km and no 360 once in the pattern (from the start of the first downwind leg: "
+              "30 s within 15 degrees of the downwind course, on the traffic side); no 360 at all: the same with no "
+              "360 anywhere (a loop flown before joining the pattern counts).", "",
+              "| planner | 360s | reversals | straight final (km) | time to goal (s) | path (km) | pattern | "
+              "no 360 at all |",
+              "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     for q in quality_rows(outcomes):
         lines.append(f"| {q['planner']} | {q['full_turns']} | {q['turn_reversals']} | {q['straight_final_km']} | "
-                     f"{q['time_to_goal_s']} | {q['path_km']} | {q['pattern_share']} |")
+                     f"{q['time_to_goal_s']} | {q['path_km']} | {q['pattern_share']} | {q['strict_share']} |")
     lines += ["", "## Flown paths", ""]
     # The outcomes first: a failed plot must not lose the episodes.
     (root / RESULTS_FILE).write_text(json_line({

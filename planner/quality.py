@@ -20,6 +20,13 @@ the hysteresis; consecutive runs of one piece turn opposite ways, runs on either
   circles flown, turning without a straight leg. A traffic pattern of straight legs joined by turns counts 0
   however much it turns in all (a full circuit with upwind and crosswind legs turns 360 degrees one way); two
   circles on final count 2.
+- ``pattern_full_turns``: for a landing, the circles (as ``full_turns``) flown once in the pattern: from the
+  start of the first downwind leg (below) on; the whole trace's when it flew none before the end sample, and for a
+  departure (which starts in the pattern). A *downwind leg* is a straight leg (as above, but lasting at least
+  ``DOWNWIND_LEG_S``) on which the course stays within ``DOWNWIND_MAX_COURSE_ERROR_DEG`` of the reciprocal of the
+  landing course, on the left-traffic side of the centre line (to the left of the landing direction). A loop
+  flown before the aircraft joined its circuit (on a straight-in it then gave up, say) counts in ``full_turns``
+  but not here.
 - ``turn_reversals``: how many pairs of consecutive runs turn opposite ways and both by at least
   ``REVERSAL_MIN_TURN_DEG`` (an S-turn; a right turn, a straight leg and a left turn count one too).
 - ``time_to_goal_s``: the time (s, = index at 1 Hz) of the first sample with an event
@@ -66,6 +73,10 @@ FULL_TURN_DEG: Final = 360.0
 FINAL_MAX_COURSE_ERROR_DEG: Final = 10.0
 #: Largest cross-track offset |y| from the runway centre line on the straight final (m, inclusive).
 FINAL_MAX_LATERAL_M: Final = airfield.RUNWAY_GOAL_HALF_WIDTH_M
+#: A downwind leg: a straight leg of at least this long (s) ...
+DOWNWIND_LEG_S: Final = 30.0
+#: ... within this of the reciprocal of the landing course (deg).
+DOWNWIND_MAX_COURSE_ERROR_DEG: Final = 15.0
 #: Slack for rounding when counting full turns (rad): 360 degrees less this still counts one.
 _FULL_TURN_SLACK_RAD: Final = 1e-9
 
@@ -74,13 +85,15 @@ _FULL_TURN_SLACK_RAD: Final = 1e-9
 class FlightQuality:
     """The quality measures of one flown trace (see the module docstring for the exact definitions).
 
-    full_turns: 360-degree turns flown; turn_reversals: changes of turning direction between turns of at least
+    full_turns: 360-degree turns flown; pattern_full_turns: those flown once in the pattern (from a landing's first
+    downwind leg on); turn_reversals: changes of turning direction between turns of at least
     REVERSAL_MIN_TURN_DEG; straight_final_m: length of the straight aligned final flown at the end (m, 0 for a
     departure or a misaligned end); time_to_goal_s: seconds from the start to the first sample in the wanted goal
     (None when it was not reached); path_length_m: horizontal path length (m).
     """
 
     full_turns: int
+    pattern_full_turns: int
     turn_reversals: int
     straight_final_m: float
     time_to_goal_s: float | None
@@ -231,6 +244,24 @@ def straight_final_m(trace: ArrayLike, scenario: airfield.Scenario, end: int | N
     return path_length_m(s[first : last + 1]) + left
 
 
+def pattern_entry(trace: ArrayLike, scenario: airfield.Scenario, end: int | None = None) -> int:
+    """Index of the first sample of the first downwind leg (module docstring) that starts at or before sample
+    ``end`` (default the last) of a trace (T, 6) flying a landing ``scenario``; 0 when there is none or for a
+    departure."""
+    s = _check(trace)
+    if not scenario.is_landing:
+        return 0
+    last = s.shape[0] - 1 if end is None else int(end)
+    s = s[: last + 1]
+    course = airfield.landing_course_rad(scenario.goal)
+    left = (s[:, X] - airfield.threshold_x_m(scenario.goal)) * -math.sin(course) + s[:, Y] * math.cos(course)
+    error = np.abs(wrap_course_rad(s[:, CHI] - course - math.pi))
+    on_leg = (_straight(accumulated_course_rad(s[:, CHI]), math.radians(TURN_HYSTERESIS_DEG), DOWNWIND_LEG_S)
+              & (error <= math.radians(DOWNWIND_MAX_COURSE_ERROR_DEG)) & (left > 0.0))
+    starts = np.flatnonzero(on_leg)
+    return int(starts[0]) if starts.size else 0
+
+
 def flight_quality(trace: ArrayLike, scenario: airfield.Scenario) -> FlightQuality:
     """The quality measures of a flown 1 Hz trace (T, 6), T >= 1, flying ``scenario`` (module docstring).
 
@@ -239,7 +270,11 @@ def flight_quality(trace: ArrayLike, scenario: airfield.Scenario) -> FlightQuali
     s = _check(trace)
     runs = turn_runs_rad(s[:, CHI])
     goal = goal_sample(s, scenario)
-    return FlightQuality(full_turns=count_full_turns(runs), turn_reversals=count_reversals(runs),
+    entry = pattern_entry(s, scenario, goal)
+    return FlightQuality(full_turns=count_full_turns(runs),
+                         pattern_full_turns=count_full_turns(turn_runs_rad(s[entry:, CHI])) if entry else
+                         count_full_turns(runs),
+                         turn_reversals=count_reversals(runs),
                          straight_final_m=straight_final_m(s, scenario, goal, to_threshold=goal is not None),
                          time_to_goal_s=None if goal is None else goal * SAMPLE_DT_S,
                          path_length_m=path_length_m(s))

@@ -108,6 +108,34 @@ def test_straight_legs_end_a_run_and_a_circuit_is_not_a_circle() -> None:
     assert (got.full_turns, got.turn_reversals) == (0, 1)
 
 
+def test_pattern_full_turns_count_the_circles_from_the_downwind_leg_on() -> None:
+    """A loop flown before the aircraft joins its circuit counts in full_turns but not in pattern_full_turns; one
+    flown after the downwind leg began counts in both; with no downwind leg every circle is in the pattern."""
+    # south of runway 26's centre line flying west (toward the runway), a left circle, a left 180 onto an eastbound
+    # downwind (on the left-traffic side, y < 0), then base and final
+    start = _state(x=3000.0, y=-1000.0, chi=math.pi)
+    circuit = [(0.0, 40), (3.0, 30), (0.0, 10), (3.0, 30), (0.0, 20)]
+    before = fly(start, [(0.0, 20), (3.0, 120), (3.0, 60), *circuit])
+    got = q.flight_quality(before, LANDING)
+    assert (got.full_turns, got.pattern_full_turns) == (1, 0)
+    # the downwind leg begins as the 180 ends (its last seconds turn by less than the hysteresis)
+    assert 20 + 120 + 60 - q.TURN_HYSTERESIS_DEG / 3.0 <= q.pattern_entry(before, LANDING) <= 20 + 120 + 60 + 1
+    # the same circle flown on the downwind leg
+    on_downwind = fly(start, [(0.0, 20), (3.0, 60), (0.0, 40), (3.0, 120), *circuit])
+    got = q.flight_quality(on_downwind, LANDING)
+    assert (got.full_turns, got.pattern_full_turns) == (1, 1)
+    # no downwind leg of 30 s (a tight circuit turning all the way): every circle counts
+    tight = fly(start, [(0.0, 20), (3.0, 60), (0.0, 20), (3.0, 180), (0.0, 20)])
+    got = q.flight_quality(tight, LANDING)
+    assert q.pattern_entry(tight, LANDING) == 0
+    assert got.pattern_full_turns == got.full_turns
+    # the downwind must be on the traffic side: the same flight mirrored north of the centre line has no entry
+    mirrored = before.copy()
+    mirrored[:, Y] = -before[:, Y]
+    mirrored[:, CHI] = wrap_course_rad(-before[:, CHI])
+    assert q.pattern_entry(mirrored, LANDING) == 0
+
+
 def test_two_circles_on_final_count_two() -> None:
     # left pattern (270 degrees), two left circles on final, land: the pattern's turns join the circles' run
     pattern = [(0.0, 40), (3.0, 30), (0.0, 20), (3.0, 30), (0.0, 20), (3.0, 30), (0.0, 20)]
@@ -275,7 +303,7 @@ def test_a_departure_has_no_straight_final_and_its_time_to_the_sector() -> None:
 
 def test_to_dict_and_bad_traces() -> None:
     got = q.flight_quality(fly(_state(), [(0.0, 10)]), LANDING)
-    assert got.to_dict() == {"full_turns": 0, "turn_reversals": 0, "straight_final_m": 0.0,
+    assert got.to_dict() == {"full_turns": 0, "pattern_full_turns": 0, "turn_reversals": 0, "straight_final_m": 0.0,
                              "time_to_goal_s": None, "path_length_m": pytest.approx(V_M_S * 10)}
     one = q.flight_quality(_state()[None, :], LANDING)
     assert (one.full_turns, one.turn_reversals, one.path_length_m) == (0, 0, 0.0)

@@ -310,8 +310,8 @@ def test_replay_quality_line_and_json_match_flight_quality_of_the_flown_states(
     assert main(["replay", str(path), "--json"]) == 0
     captured = capsys.readouterr()
     out = _last_json(captured.out)
-    assert set(out["quality"]) == {"full_turns", "turn_reversals", "straight_final_m", "time_to_goal_s",
-                                   "path_length_m"}
+    assert set(out["quality"]) == {"full_turns", "pattern_full_turns", "turn_reversals", "straight_final_m",
+                                   "time_to_goal_s", "path_length_m"}
     assert out["quality"] == pytest.approx(want.to_dict())
     # three decisions from 8.5 km out: a minute of flight, no circle, no runway yet
     assert out["quality"]["time_to_goal_s"] is None and out["quality"]["full_turns"] == 0
@@ -323,7 +323,8 @@ def test_replay_quality_line_and_json_match_flight_quality_of_the_flown_states(
     (line,) = [ln for ln in captured.err.splitlines() if ln.startswith("  quality")]
     turns = "full turn" if want.full_turns == 1 else "full turns"
     reversals = "reversal" if want.turn_reversals == 1 else "reversals"
-    assert line == (f"  quality      {want.full_turns} {turns}, {want.turn_reversals} {reversals}, "
+    assert line == (f"  quality      {want.full_turns} {turns} ({want.pattern_full_turns} in the pattern), "
+                    f"{want.turn_reversals} {reversals}, "
                     f"straight final {want.straight_final_m / 1000:.1f} km, goal not reached, "
                     f"path {want.path_length_m / 1000:.1f} km")
     # a recording cut short is judged on what it holds

@@ -119,8 +119,8 @@ def test_state_signals_units() -> None:
 
 #: Course (rad, runway frame) flown on each leg of runway 26's left traffic; runway 08's is turned by 180 degrees.
 LEG_COURSE_26 = {"downwind": 0.0, "base": np.pi / 2, "final": np.pi}
-#: Samples per leg in the test traces (the downwind must be held for 20 s).
-LEG_SAMPLES = {"downwind": 25, "base": 5, "final": 8}
+#: Samples per leg in the test traces (the downwind must be held for 30 s).
+LEG_SAMPLES = {"downwind": 35, "base": 5, "final": 8}
 
 
 def _pattern_trace(runway: str, legs: list[str], rules: str | None = None, course: dict[str, float] | None = None
@@ -157,8 +157,18 @@ def test_landing_rule_accepts_the_pattern_and_refuses_shortcuts(runway: str) -> 
     wrong = {"downwind": 0.0, "base": np.pi / 2, "final": 0.0}
     assert float(rule.robustness(_pattern_trace(runway, ["downwind", "base", "final"], course=wrong))) < 0
     # Too short a downwind (10 s) fails.
-    short = _pattern_trace(runway, ["downwind", "base", "final"])[15:]
+    short = _pattern_trace(runway, ["downwind", "base", "final"])[25:]
     assert float(rule.robustness(short)) < 0
+    # A downwind that is no straight leg fails: the course swept at 3 degrees/s through the downwind course (a
+    # tight circuit turning all the way round) is within 15 degrees of it for 10 s only.
+    good = _pattern_trace(runway, ["downwind", "base", "final"])
+    swept = good.copy()
+    n_dw = LEG_SAMPLES["downwind"]
+    swept[:n_dw, 3] += np.radians(3.0) * (np.arange(n_dw) - n_dw // 2)
+    assert float(rule.robustness(swept)) < 0
+    held = good.copy()
+    held[:n_dw, 3] += np.radians(10.0) * np.sin(np.arange(n_dw))  # wandering within 10 degrees: still a leg
+    assert float(rule.robustness(held)) > 0
 
 
 @pytest.mark.parametrize("runway", ["08", "26"])

@@ -7,11 +7,12 @@ bearing; compliant ones fly the standard left-hand pattern: a 45-degree entry to
 midfield 700-1000 ft above the pattern first when they come from the other side), base, final, ending just
 past the threshold at 45-65 ft. About a third break the rules: straight-in (only from the approach side),
 right-hand pattern, or an early base (turned within 400 m of the threshold). Departures lift off, climb
-straight out to 750-1150 ft above the field, turn toward their sector's departure gate (6 km out) and leave
-past 9.7-11 km; a tenth of those that must turn 45 degrees or more turn early (250-480 ft). Pilots differ in
-pattern width (0.8-1.45 km), base extension (1-2.4 km), pattern altitude (+-200 ft), glide angle (3-4.5 deg),
-speeds, bank (20-30 deg), climb and descent rates and guidance gains. ``_ar1_noise`` is the ADS-B-like
-position error (AR(1); by default 4 m horizontal, 2 m vertical, correlation 0.95 per second).
+straight out to 750-1150 ft above the field, turn toward their sector's departure gate (6 km out) and leave past
+9.7-11 km; a tenth of those that must turn 45 degrees or more turn early (250-480 ft). Pilots differ in pattern
+width (0.8-1.45 km), base extension (1.5-2.6 km, so that the final is 1.1 km or more), pattern altitude (+-200
+ft), glide angle (3-4.5 deg), speeds, bank (20-30 deg), climb and descent rates and guidance gains.
+``_ar1_noise`` is the ADS-B-like position error (AR(1); by default 4 m horizontal, 2 m vertical, correlation
+0.95 per second).
 
 Each flight is a list of waypoints with target altitudes and airspeeds, built in a "pattern frame" in which
 every runway looks like runway 26 (as in planner.guide): landing toward -x', left traffic on y' < 0. Runway 08's
@@ -216,7 +217,7 @@ def _arrival_plan(rng: np.random.Generator, cfg: PilotModelConfig, runway: str, 
             v_base = rng.uniform(62.0, 68.0) * _KT
             v_final = rng.uniform(60.0, 65.0) * _KT
         else:
-            ext = rng.uniform(1000.0, 2400.0)
+            ext = rng.uniform(1500.0, 2600.0)
             descent_x = _L + rng.uniform(-300.0, 200.0)
             base_alt = min(_FIELD + rng.uniform(600.0, 850.0) * _FT, tpa - 30.0)
             v_base = rng.uniform(68.0, 78.0) * _KT

@@ -62,7 +62,7 @@ IntArray = NDArray[np.int64]
 #: so that a changed generator never reuses an old cache).
 DEFAULT_SEED: Final = 8026
 DEFAULT_DAYS: Final = 20
-GENERATOR_VERSION: Final = 2
+GENERATOR_VERSION: Final = 3
 MANIFEST_NAME: Final = "manifest.json"
 
 
