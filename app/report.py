@@ -47,7 +47,9 @@ TUNING_SEEDS_FROM: Final = 1000
 RESULTS_FILE: Final = "results.json"
 #: Paths drawn per cell and planner in the path plots.
 PATHS_PER_CELL: Final = 3
-#: A satisfied landing "flies a pattern" when it flew no 360 and a straight aligned final of at least this (m).
+#: A satisfied landing "flies a pattern" when it flew no 360 once in the pattern and a straight aligned final of at
+#: least this (m): the acceptance's 1 km (the rule's final_entry box, 1.1 km within 12 degrees, is where the rule
+#: wants it joined; this measure counts from where the course is within 10 degrees).
 GOOD_FINAL_M: Final = 1000.0
 
 

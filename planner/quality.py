@@ -23,8 +23,9 @@ the hysteresis; consecutive runs of one piece turn opposite ways, runs on either
 - ``pattern_full_turns``: for a landing, the circles (as ``full_turns``) flown once in the pattern: from the
   start of the first downwind leg (below) on; the whole trace's when it flew none before the end sample, and for a
   departure (which starts in the pattern). A *downwind leg* is a straight leg (as above, but lasting at least
-  ``DOWNWIND_LEG_S``) on which the course stays within ``DOWNWIND_MAX_COURSE_ERROR_DEG`` of the reciprocal of the
-  landing course, on the left-traffic side of the centre line (to the left of the landing direction). A loop
+  ``DOWNWIND_LEG_S``) every sample of which flies within ``DOWNWIND_MAX_COURSE_ERROR_DEG`` of the reciprocal of
+  the landing course, on the left-traffic side of the centre line (to the left of the landing direction,
+  ``DOWNWIND_OFFSET_M`` from it). A loop
   flown before the aircraft joined its circuit (on a straight-in it then gave up, say) counts in ``full_turns``
   but not here.
 - ``turn_reversals``: how many pairs of consecutive runs turn opposite ways and both by at least
@@ -75,8 +76,10 @@ FINAL_MAX_COURSE_ERROR_DEG: Final = 10.0
 FINAL_MAX_LATERAL_M: Final = airfield.RUNWAY_GOAL_HALF_WIDTH_M
 #: A downwind leg: a straight leg of at least this long (s) ...
 DOWNWIND_LEG_S: Final = 30.0
-#: ... within this of the reciprocal of the landing course (deg).
+#: ... every sample within this of the reciprocal of the landing course (deg) ...
 DOWNWIND_MAX_COURSE_ERROR_DEG: Final = 15.0
+#: ... and this far to the left of the landing direction from the centre line (m): where a downwind is flown.
+DOWNWIND_OFFSET_M: Final = (300.0, 3000.0)
 #: Slack for rounding when counting full turns (rad): 360 degrees less this still counts one.
 _FULL_TURN_SLACK_RAD: Final = 1e-9
 
@@ -86,10 +89,10 @@ class FlightQuality:
     """The quality measures of one flown trace (see the module docstring for the exact definitions).
 
     full_turns: 360-degree turns flown; pattern_full_turns: those flown once in the pattern (from a landing's first
-    downwind leg on); turn_reversals: changes of turning direction between turns of at least
-    REVERSAL_MIN_TURN_DEG; straight_final_m: length of the straight aligned final flown at the end (m, 0 for a
-    departure or a misaligned end); time_to_goal_s: seconds from the start to the first sample in the wanted goal
-    (None when it was not reached); path_length_m: horizontal path length (m).
+    downwind leg on; all of them when it flew none, and for a departure); turn_reversals: changes of turning
+    direction between turns of at least REVERSAL_MIN_TURN_DEG; straight_final_m: length of the straight aligned
+    final flown at the end (m, 0 for a departure or a misaligned end); time_to_goal_s: seconds from the start to
+    the first sample in the wanted goal (None when it was not reached); path_length_m: horizontal path length (m).
     """
 
     full_turns: int
@@ -245,20 +248,28 @@ def straight_final_m(trace: ArrayLike, scenario: airfield.Scenario, end: int | N
 
 
 def pattern_entry(trace: ArrayLike, scenario: airfield.Scenario, end: int | None = None) -> int:
-    """Index of the first sample of the first downwind leg (module docstring) that starts at or before sample
-    ``end`` (default the last) of a trace (T, 6) flying a landing ``scenario``; 0 when there is none or for a
-    departure."""
+    """Index of the first sample of the first downwind leg (module docstring) of a trace (T, 6) flying a landing
+    ``scenario`` that lies wholly at or before sample ``end`` (default the last); 0 when there is none or for a
+    departure. ValueError for an ``end`` outside the trace."""
     s = _check(trace)
     if not scenario.is_landing:
         return 0
     last = s.shape[0] - 1 if end is None else int(end)
+    if not 0 <= last < s.shape[0]:
+        raise ValueError(f"end must index the trace (0..{s.shape[0] - 1}), got {end}")
+    n = int(math.ceil(DOWNWIND_LEG_S / SAMPLE_DT_S - 1e-9))  # samples after the first of a leg
+    if last < n:
+        return 0
     s = s[: last + 1]
     course = airfield.landing_course_rad(scenario.goal)
     left = (s[:, X] - airfield.threshold_x_m(scenario.goal)) * -math.sin(course) + s[:, Y] * math.cos(course)
     error = np.abs(wrap_course_rad(s[:, CHI] - course - math.pi))
-    on_leg = (_straight(accumulated_course_rad(s[:, CHI]), math.radians(TURN_HYSTERESIS_DEG), DOWNWIND_LEG_S)
-              & (error <= math.radians(DOWNWIND_MAX_COURSE_ERROR_DEG)) & (left > 0.0))
-    starts = np.flatnonzero(on_leg)
+    ok = ((error <= math.radians(DOWNWIND_MAX_COURSE_ERROR_DEG)) & (left >= DOWNWIND_OFFSET_M[0])
+          & (left <= DOWNWIND_OFFSET_M[1])).astype(np.int64)
+    windows = np.lib.stride_tricks.sliding_window_view
+    straight = np.ptp(windows(accumulated_course_rad(s[:, CHI]), n + 1), axis=1) < math.radians(TURN_HYSTERESIS_DEG)
+    every = windows(ok, n + 1).sum(axis=1) == n + 1  # every sample of the window on the leg
+    starts = np.flatnonzero(straight & every)
     return int(starts[0]) if starts.size else 0
 
 

@@ -12,7 +12,7 @@ import pytest
 from app.cli import main
 from app.evaluate import EpisodeJob, EpisodeOutcome, EvaluateOptions, run_jobs, wilson_interval
 from app.output import EXIT_SIMULATION, exit_code_for
-from app.report import command_of, read_results, write_report
+from app.report import command_of, quality_rows, read_results, write_report
 from core.errors import ConfigError, DataError, WorkerError
 
 
@@ -56,6 +56,23 @@ def _outcome(scenario: str, stl: bool, seed: int, result: str, rho: float) -> Ep
                "path_length_m": 5000.0}
     return EpisodeOutcome(job, result, rho, {"landing": rho}, rho > 0, 3, "calm", quality,
                           [[0.0, 0.0], [100.0, 50.0]])
+
+
+def test_the_pattern_shares_count_satisfied_landings_with_a_long_final_and_no_360_in_the_pattern() -> None:
+    def landed(seed: int, final_m: float, full: int, in_pattern: int | None, satisfied: bool = True) -> EpisodeOutcome:
+        quality = {"full_turns": full, "turn_reversals": 0, "straight_final_m": final_m, "time_to_goal_s": 300.0,
+                   "path_length_m": 12000.0}
+        if in_pattern is not None:  # results written before pattern_full_turns: the circles anywhere count
+            quality["pattern_full_turns"] = in_pattern
+        job = EpisodeJob("W->R26", "bc", True, seed)
+        return EpisodeOutcome(job, "goal", 10.0 if satisfied else -5.0, {"landing": 10.0}, satisfied, 15, "calm",
+                              quality, [[0.0, 0.0]])
+
+    outcomes = [landed(0, 1500.0, 0, 0), landed(1, 1500.0, 1, 0), landed(2, 900.0, 0, 0), landed(3, 1500.0, 1, 1),
+                landed(4, 1500.0, 1, None), landed(5, 1500.0, 0, 0, satisfied=False)]
+    (row,) = quality_rows(outcomes)
+    # satisfied: seeds 0-4; long final and no 360 in the pattern: 0, 1; none anywhere: 0
+    assert (row["pattern_share"], row["strict_share"]) == ("2/5 (0.40)", "1/5 (0.20)")
 
 
 def test_a_report_is_rebuilt_from_its_results_alone(tmp_path: Path) -> None:

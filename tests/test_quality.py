@@ -128,12 +128,33 @@ def test_pattern_full_turns_count_the_circles_from_the_downwind_leg_on() -> None
     tight = fly(start, [(0.0, 20), (3.0, 60), (0.0, 20), (3.0, 180), (0.0, 20)])
     got = q.flight_quality(tight, LANDING)
     assert q.pattern_entry(tight, LANDING) == 0
-    assert got.pattern_full_turns == got.full_turns
+    assert got.full_turns == got.pattern_full_turns == 1
     # the downwind must be on the traffic side: the same flight mirrored north of the centre line has no entry
     mirrored = before.copy()
     mirrored[:, Y] = -before[:, Y]
     mirrored[:, CHI] = wrap_course_rad(-before[:, CHI])
     assert q.pattern_entry(mirrored, LANDING) == 0
+    # runway 08's pattern is runway 26's turned about the runway's midpoint: the same entry
+    turned = before.copy()
+    turned[:, X] = airfield.RUNWAY_LENGTH_M - before[:, X]
+    turned[:, Y] = -before[:, Y]
+    turned[:, CHI] = wrap_course_rad(before[:, CHI] + math.pi)
+    landing_08 = airfield.Scenario("NE", "R08")
+    assert q.pattern_entry(turned, landing_08) == q.pattern_entry(before, LANDING)
+    assert q.pattern_entry(turned, LANDING) == 0
+    got = q.flight_quality(turned, landing_08)
+    assert (got.full_turns, got.pattern_full_turns) == (1, 0)
+    # every sample of the leg must fly the downwind course: a straight leg drifting from 28 to 14 degrees off it
+    # is none
+    drift = fly(_state(x=0.0, y=-1200.0, chi=math.radians(28.0)), [(-14.0 / 30.0, 31), (0.0, 5)])
+    assert q.pattern_entry(drift, LANDING) == 0
+    # while one that turns onto a course 10 degrees off it and holds that is: from where the turn ends
+    onto = fly(_state(x=0.0, y=-1200.0, chi=math.radians(60.0)), [(-5.0, 10), (0.0, 40)])
+    assert 7 <= q.pattern_entry(onto, LANDING) <= 10
+    # the end must index the trace
+    for end in (-1, len(before)):
+        with pytest.raises(ValueError, match="end must index"):
+            q.pattern_entry(before, LANDING, end)
 
 
 def test_two_circles_on_final_count_two() -> None:

@@ -171,6 +171,48 @@ def test_landing_rule_accepts_the_pattern_and_refuses_shortcuts(runway: str) -> 
     assert float(rule.robustness(held)) > 0
 
 
+def _with_final(runway: str, from_m: float, course_off_deg: float = 0.0, samples: int = 10) -> np.ndarray:
+    """Downwind and base at their boxes' centres, then a final flown along the centre line from ``from_m`` before
+    the threshold to 200 m before it, ``course_off_deg`` off the landing course, level."""
+    rs = load_rules()
+    head = _pattern_trace(runway, ["downwind", "base"])
+    final = rs.regions[f"final_{runway}"]
+    alt = (final.lower[2] + final.upper[2]) / 2
+    dist = np.linspace(from_m, 200.0, samples)
+    x = airfield.threshold_x_m(f"R{runway}") - np.cos(airfield.landing_course_rad(f"R{runway}")) * dist
+    tail = _trace([(float(v), 0.0, alt) for v in x])
+    tail[:, 3] = airfield.landing_course_rad(f"R{runway}") + np.radians(course_off_deg)
+    return np.concatenate([head, tail])
+
+
+@pytest.mark.parametrize("runway", ["08", "26"])
+def test_the_landing_rule_numbers(runway: str) -> None:
+    """Each number of the pattern rule decides: a downwind of 30 s, within 15 degrees; a final within 12 degrees,
+    joined 1.1 km before the threshold (each just inside passes, just outside fails)."""
+    rule = load_rules().compile_scenario(airfield.Scenario("S", f"R{runway}")).combined
+    assert rule is not None
+    good = _pattern_trace(runway, ["downwind", "base", "final"])
+    assert float(rule.robustness(good)) > 0
+    n_dw = LEG_SAMPLES["downwind"]
+    assert float(rule.robustness(good[n_dw - 31:])) > 0  # 31 samples: 30 s
+    assert float(rule.robustness(good[n_dw - 26:])) < 0  # 25 s
+    for off, ok in ((15.5, False), (14.5, True), (-15.5, False), (-14.5, True)):
+        turned = good.copy()
+        turned[:n_dw, 3] += np.radians(off)
+        assert (float(rule.robustness(turned)) > 0) == ok, off
+    # a downwind swept at 1.5 degrees/s (25 degrees either side of its course) is no straight leg
+    swept = good.copy()
+    swept[:n_dw, 3] += np.radians(1.5) * (np.arange(n_dw) - n_dw // 2)
+    assert float(rule.robustness(swept)) < 0
+    # the final: aligned within 12 degrees, joined 1.1 km out
+    assert float(rule.robustness(_with_final(runway, 1500.0))) > 0
+    assert float(rule.robustness(_with_final(runway, 1500.0, 11.0))) > 0
+    assert float(rule.robustness(_with_final(runway, 1500.0, -13.0))) < 0
+    assert float(rule.robustness(_with_final(runway, 1150.0))) > 0
+    assert float(rule.robustness(_with_final(runway, 1050.0))) < 0
+    assert float(rule.robustness(_with_final(runway, 900.0))) < 0
+
+
 @pytest.mark.parametrize("runway", ["08", "26"])
 def test_a_360_on_downwind_breaks_the_landing_rule(runway: str) -> None:
     """A full turn flown on downwind (either way) between the downwind and the base breaks the rule, although the

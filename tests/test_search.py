@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -150,6 +151,28 @@ def test_the_logged_scores_are_the_ones_selection_maximises() -> None:
         for node in range(tree.size):
             expected = tree.q(node) + (c2 * tree.h(node) if c2 > 0 else 0.0) + tree.tiebreak[node]
             np.testing.assert_allclose(tree.base[node], expected, rtol=0, atol=1e-9)
+
+
+def test_virtual_losses_of_a_batch_are_undone_exactly() -> None:
+    """Paths selected one after another with virtual losses in between (sharing their first edges) change the
+    visits, the sums and the node visits; undoing them restores every array bit for bit."""
+    cfg = SearchConfig(simulations=200, c2=0.3)
+    search = _landing_search(cfg)
+    tree = search.run(airfield.start_state("SW")[None, :], seed=2).tree
+    names = ("visits", "fvisits", "value_sum", "h_sum", "base", "node_visits")
+    before = {n: getattr(tree, n).copy() for n in names}
+    undo: list[Any] = []
+    paths = []
+    for _ in range(8):
+        nodes, actions = search._simulate(tree)
+        assert len(set(nodes.tolist())) == nodes.size  # a path's nodes are distinct
+        paths.append((nodes, actions))
+        search._virtual_loss(tree, nodes, actions, undo)
+    assert len({(int(n[0]), int(a[0])) for n, a in paths}) < len(paths)  # some share the root edge
+    assert not np.array_equal(tree.visits, before["visits"])
+    search._undo(tree, undo)
+    for n in names:
+        assert getattr(tree, n).tobytes() == before[n].tobytes(), n
 
 
 def test_snapshot_is_plain_data_and_consistent() -> None:
