@@ -34,6 +34,7 @@ from core import airfield
 from core.airframe import CESSNA_172, ENVELOPE_PARAMS, Airframe
 from core.errors import ConfigError, LinkError
 from core.kinematic import STATE_DIM
+from core.traffic import MAX_TRAFFIC
 from core.wind import RUNWAY_IN_USE, WindSpec, resolve_runway_in_use
 from logs.live import LiveView, parse_address
 from logs.recorder import Recorder, default_log_path
@@ -78,7 +79,8 @@ class FlyOptions:
     turn (``app.setup.TURNS``); signing_key (a file) or
     signing_passphrase: MAVLink 2 signing on the vehicle link and the ground station's (``mav.signing``); a
     simulator ``fly`` starts gets the same key; foxglove: HOST:PORT to serve the flight live to Foxglove
-    (``logs.live``).
+    (``logs.live``); traffic: other aircraft the started simulator flies in the pattern (``python -m sim
+    --traffic``), recorded on /traffic as the vehicle reports them.
     """
 
     sim: str = "kinematic"
@@ -107,6 +109,7 @@ class FlyOptions:
     primitives: str = "auto"
     reposition: bool = True
     land: bool = True
+    traffic: int = 0
 
     def __post_init__(self) -> None:
         if self.metar is not None and self.wind is not None:
@@ -128,6 +131,11 @@ class FlyOptions:
         if self.gcs:
             check_url(self.gcs)  # a bad --gcs URL is a usage error, found before anything starts
         self.signing()  # a missing or bad key too
+        if not 0 <= self.traffic <= MAX_TRAFFIC:
+            raise ConfigError(f"--traffic must be 0 to {MAX_TRAFFIC} aircraft, got {self.traffic}")
+        if self.traffic and self.connect:
+            raise ConfigError("--traffic flies other aircraft in the simulator fly starts; a vehicle named by "
+                              "--connect reports its own (ADSB_VEHICLE)")
         if self.foxglove is not None:
             parse_address(self.foxglove)
 
@@ -254,6 +262,8 @@ def fly(options: FlyOptions) -> int:
                 key_file = Path(keydir.name) / "key"
                 write_key_file(key_file, signing.key)
                 extra = ["--signing-key", str(key_file)]
+            if options.traffic:
+                extra += ["--traffic", str(options.traffic)]
             sim = SimulatorProcess(options.sim, scenario.start, speedup=options.speedup, seed=options.seed,
                                    wind=str(spec), extra_args=extra)
             say(f"starting the {options.sim} simulator (speed-up {options.speedup:g})")

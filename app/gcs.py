@@ -25,6 +25,7 @@ from numpy.typing import ArrayLike
 from core import airfield
 from core.errors import LinkError
 from core.state import Telemetry
+from core.traffic import TrafficState
 from mav.link import Link
 from mav.messages import SEVERITY, MAVMessage, finite, named_value, statustext, value_names
 from mav.mission import Waypoint
@@ -155,6 +156,9 @@ class GroundStation:
                                   t_ms if t_ms is not None else int(round(record.sim_time_s * 1000))):
             self.bridge.show(msg)
         self.bridge.offer_path(path_waypoints(record.predicted))
+
+    def on_traffic(self, sim_time_s: float, aircraft: Sequence[TrafficState]) -> None:
+        pass  # the station hears the vehicle's own ADSB_VEHICLE, forwarded with the rest of its traffic
 
     def on_event(self, record: EventRecord) -> None:
         self.bridge.show(statustext(f"planner: {record.message}", event_severity(record.kind)))

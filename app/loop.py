@@ -136,6 +136,9 @@ class FlightLoop:
         self.late = 0
         self.history: FlownHistory | None = None
         self.latest: Telemetry | None = None
+        #: Simulation time at which the traffic is next handed to the sinks, and whether the last picture had any.
+        self._traffic_due_s = -math.inf
+        self._traffic_seen = False
 
     def request_stop(self, reason: str) -> None:
         """Stop commanding (thread-safe): e.g. a ground station took control. The loop ends at once with
@@ -171,6 +174,22 @@ class FlightLoop:
                 self.request_stop(f"the vehicle left GUIDED for {s.mode}")
             if self.history is not None:
                 self.history.add(s.sim_time_s, s.state.vector())
+        if samples:
+            self._traffic(samples[-1].sim_time_s)
+
+    def _traffic(self, t: float) -> None:
+        """Once a second of simulation time, the other aircraft the vehicle reports to the sinks (while there are
+        any, and once more when the last is gone); a clock set back (a reboot) starts the seconds afresh."""
+        if self._traffic_due_s - t > 1.0:
+            self._traffic_due_s = -math.inf
+        if t < self._traffic_due_s:
+            return
+        self._traffic_due_s = math.floor(t) + 1.0
+        aircraft = self.link.traffic()
+        if aircraft or self._traffic_seen:
+            for sink in self.sinks:
+                sink.on_traffic(t, aircraft)
+        self._traffic_seen = bool(aircraft)
 
     def _wait_until(self, sim_time_s: float) -> bool:
         """Ingest telemetry until it reaches ``sim_time_s``; False if an event or a stop ended the flight first."""

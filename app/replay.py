@@ -248,11 +248,11 @@ def _plural(n: int, word: str) -> str:
 
 
 def format_quality(q: FlightQuality) -> str:
-    """One line: full turns (those in the pattern), reversals, straight final (km), time to the goal (s), path
-    length (km)."""
+    """One line: full turns (and how many of them were flown in the pattern, when some were flown before it),
+    reversals, straight final (km), time to the goal (s), path length (km)."""
     goal = "goal not reached" if q.time_to_goal_s is None else f"{q.time_to_goal_s:.0f} s to the goal"
-    return (f"{_plural(q.full_turns, 'full turn')} ({q.pattern_full_turns} in the pattern), "
-            f"{_plural(q.turn_reversals, 'reversal')}, "
+    in_pattern = f" ({q.pattern_full_turns} in the pattern)" if q.pattern_full_turns != q.full_turns else ""
+    return (f"{_plural(q.full_turns, 'full turn')}{in_pattern}, {_plural(q.turn_reversals, 'reversal')}, "
             f"straight final {q.straight_final_m * _KM:.1f} km, {goal}, path {q.path_length_m * _KM:.1f} km")
 
 
@@ -450,13 +450,25 @@ def _fill_box(ax: Any) -> None:
     ax.set_aspect("equal", adjustable="box")
 
 
+def traffic_tracks(log: FlightLog) -> dict[str, np.ndarray]:
+    """The other aircraft of /traffic: callsign (or ICAO address in hex) -> (K, 3) x, y, alt MSL (m) as recorded,
+    in time order."""
+    tracks: dict[str, list[tuple[float, float, float]]] = {}
+    for picture in log.payloads(t.TRAFFIC.name):
+        for a in picture.get("aircraft", ()):
+            name = str(a.get("callsign") or f"{int(a.get('icao', 0)):06X}")
+            tracks.setdefault(name, []).append((float(a["x_m"]), float(a["y_m"]), float(a["alt_m_msl"])))
+    return {name: np.array(points) for name, points in tracks.items()}
+
+
 def plot(log: FlightLog, png: str | Path, decision: int | None = None, dpi: int = 100) -> Path:
     """Write the flight's plot to ``png`` (runway frame from above, km):
 
-    left, the whole flight: the rule regions (those the flight's rules name coloured), the runway and the
-    flown path; top right, decision K (``decision``, 1-based; default the middle one) close up: its search
-    tree coloured by visits, the chosen primitive's predicted path, the path flown before (dark) and after
-    (light); bottom right, the robustness (m) of the flown trace per rule at each decision and at the end.
+    left, the whole flight: the rule regions (those the flight's rules name coloured), the runway, the other traffic
+    the vehicle reported (/traffic, dashed grey) and the flown path; top right, decision K (``decision``, 1-based;
+    default the middle one) close up: its search tree coloured by visits, the chosen primitive's predicted path, the
+    path flown before (dark) and after (light); bottom right, the robustness (m) of the flown trace per rule at each
+    decision and at the end.
     Returns the path written; ConfigError when it cannot be written or K is out of range."""
     from matplotlib import colormaps
     from matplotlib.colors import Normalize
@@ -485,6 +497,11 @@ def plot(log: FlightLog, png: str | Path, decision: int | None = None, dpi: int 
     # the whole flight
     _draw_regions(ax, regions, labels=True)
     _draw_runway(ax)
+    traffic = traffic_tracks(log)
+    for i, (callsign, track) in enumerate(sorted(traffic.items())):
+        ax.plot(track[:, 0] * _KM, track[:, 1] * _KM, color="0.45", linewidth=0.9, linestyle=(0, (3, 1.5)),
+                zorder=4, label="other traffic (ADS-B)" if i == 0 else None)
+        ax.annotate(callsign, track[-1, :2] * _KM, fontsize=7, color="0.3", zorder=4)
     _draw_path(ax, times, path, None, legend=True)
     if tree is not None:
         tp = np.asarray(tree["position"], dtype=float)[:, :2] * _KM

@@ -48,6 +48,7 @@ from app.simproc import SimulatorProcess
 from core import airfield
 from core.errors import LinkError
 from core.state import Telemetry
+from core.traffic import TrafficState
 from mav.link import Link
 from planner.flight import (
     EVENT_DEADLINE,
@@ -224,6 +225,9 @@ class FlightProbe:
             latencies = [c.latency_s for c in sent if c.latency_s is not None]
             if latencies:
                 self.ack_latencies_s.append(max(latencies))
+
+    def on_traffic(self, sim_time_s: float, aircraft: Sequence[TrafficState]) -> None:
+        pass
 
     def on_event(self, record: EventRecord) -> None:
         if record.kind == EVENT_DEADLINE:

@@ -40,6 +40,7 @@ from foxglove_schemas_protobuf.SceneEntity_pb2 import SceneEntity
 from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 from foxglove_schemas_protobuf.TextPrimitive_pb2 import TextPrimitive
 from foxglove_schemas_protobuf.Vector3_pb2 import Vector3
+from google.protobuf.duration_pb2 import Duration
 from google.protobuf.timestamp_pb2 import Timestamp
 
 from core import airfield, jsonfloat, units
@@ -145,6 +146,56 @@ def location_fix(state: Any) -> LocationFix | None:
         fix.velocity.y = speed * math.cos(math.radians(course))
         fix.velocity.z = _finite(_get(state, "vs_m_s")) or 0.0
     return fix
+
+
+# -- /map/traffic and /scene/traffic ------------------------------------------------------------------------
+#: Size of an other aircraft's marker in the 3-D panel (m): large enough to see at the pattern's scale.
+TRAFFIC_MARKER_M: Final = 60.0
+#: A traffic marker disappears this long after its last update (s): an aircraft no longer heard fades out.
+TRAFFIC_LIFETIME_S: Final = 2.5
+_TRAFFIC_RGBA: Final = (0.85, 0.1, 0.1, 0.9)
+
+
+def traffic_fixes(traffic: Mapping[str, Any]) -> list[LocationFix]:
+    """One foxglove.LocationFix per aircraft of a ``/traffic`` message, ``frame_id`` its callsign (the Map panel
+    draws each frame in its own colour); heading and East-North-Up velocity from course and speeds when given."""
+    sim_time = float(traffic["sim_time_s"])
+    out = []
+    for a in traffic.get("aircraft", ()):
+        lat, lon, _ = airfield.runway_to_geodetic(float(a["x_m"]), float(a["y_m"]), float(a["alt_m_msl"]))
+        fix = LocationFix(timestamp=timestamp(sim_time), frame_id=str(a.get("callsign") or a["icao"]),
+                          latitude=float(lat), longitude=float(lon), altitude=float(a["alt_m_msl"]),
+                          position_covariance_type=LocationFix.UNKNOWN)
+        course, speed = _finite(a.get("course_deg")), _finite(a.get("speed_m_s"))
+        if course is not None:
+            fix.heading = math.radians(course)
+            if speed is not None:
+                fix.velocity.x = speed * math.sin(math.radians(course))
+                fix.velocity.y = speed * math.cos(math.radians(course))
+                fix.velocity.z = _finite(a.get("vs_m_s")) or 0.0
+        out.append(fix)
+    return out
+
+
+def traffic_update(traffic: Mapping[str, Any]) -> SceneUpdate:
+    """foxglove.SceneUpdate of a ``/traffic`` message: per aircraft an entity ``traffic/CALLSIGN`` in the runway
+    frame, a red cube at its position with its callsign above, living TRAFFIC_LIFETIME_S unless renewed."""
+    stamp = timestamp(float(traffic["sim_time_s"]))
+    entities = []
+    for a in traffic.get("aircraft", ()):
+        x, y, z = float(a["x_m"]), float(a["y_m"]), float(a["alt_m_msl"])
+        name = str(a.get("callsign") or a["icao"])
+        cube = CubePrimitive(pose=Pose(position=_vec(x, y, z), orientation=_IDENTITY),
+                             size=_vec(TRAFFIC_MARKER_M, TRAFFIC_MARKER_M, TRAFFIC_MARKER_M / 3),
+                             color=_rgba(_TRAFFIC_RGBA[:3], _TRAFFIC_RGBA[3]))
+        label = TextPrimitive(pose=Pose(position=_vec(x, y, z + TRAFFIC_MARKER_M), orientation=_IDENTITY),
+                              billboard=True, font_size=12.0, scale_invariant=True, color=_rgba((0.5, 0, 0), 1.0),
+                              text=name)
+        lifetime = Duration(seconds=int(TRAFFIC_LIFETIME_S), nanos=int(TRAFFIC_LIFETIME_S % 1 * 1e9))
+        entities.append(SceneEntity(timestamp=stamp, frame_id=t.RUNWAY_FRAME, id=f"traffic/{name}", cubes=[cube],
+                                    texts=[label], lifetime=lifetime,
+                                    metadata=_kv({"icao": f"{int(a['icao']):06X}", "kind": "traffic"})))
+    return SceneUpdate(entities=entities)
 
 
 # -- /scene/tree --------------------------------------------------------------------------------------------

@@ -286,6 +286,16 @@ class Recorder:
         """/link/command (``topics.command_message``)."""
         self.write(t.LINK_COMMAND.name, message)
 
+    def traffic(self, message: Any) -> None:
+        """/traffic (``topics.traffic_message``); with the Foxglove views, /map/traffic (one LocationFix per
+        aircraft) and /scene/traffic too."""
+        self.write(t.TRAFFIC.name, message)
+        if self._foxglove:
+            log_time = self._last_log_ns or 0
+            for fix in fg.traffic_fixes(message):
+                self._write_proto(t.MAP_TRAFFIC.name, fix, log_time)
+            self._write_proto(t.SCENE_TRAFFIC.name, fg.traffic_update(message), log_time)
+
     def event(self, message: Any) -> None:
         """/flight/event (``topics.event_message``); with the Foxglove views, /flight/log too; then flush."""
         self.write(t.FLIGHT_EVENT.name, message)

@@ -2,18 +2,19 @@
 
 ``RecorderSink(recorder)`` implements ``planner.flight.FlightSink``: every telemetry sample becomes a
 /vehicle/state message, every decision its /planner/tree, /rules/robustness and /planner/decision messages (in
-that order, so that the decision's flush covers all three), every command a /link/command and every event a
-/flight/event message.
+that order, so that the decision's flush covers all three), every command a /link/command, every picture of the
+other traffic a /traffic and every event a /flight/event message.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 from core import airfield
 from core.state import AircraftState, Telemetry
+from core.traffic import TrafficState
 from logs import topics
 from logs.recorder import Recorder
 from planner.flight import CommandRecord, DecisionRecord, EventRecord
@@ -75,6 +76,9 @@ class RecorderSink:
     def on_command(self, record: CommandRecord) -> None:
         self.recorder.command(topics.command_message(record.sim_time_s, record.wall_time_s, record.command,
                                                      record.params, record.result, record.latency_s))
+
+    def on_traffic(self, sim_time_s: float, aircraft: Sequence[TrafficState]) -> None:
+        self.recorder.traffic(topics.traffic_message(sim_time_s, aircraft))
 
     def on_event(self, record: EventRecord) -> None:
         self.recorder.event(topics.event_message(record.sim_time_s, record.kind, record.message, record.detail))

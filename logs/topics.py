@@ -15,8 +15,10 @@ handle every topic in that tuple.
 
 Foxglove views (``FOXGLOVE_TOPICS``) are protobuf channels of Foxglove's well-known schemas in the same file:
 ``/map/position`` (foxglove.LocationFix), ``/scene/tree`` and ``/scene/regions`` (foxglove.SceneUpdate, in the
-``RUNWAY_FRAME``), ``/tf`` (foxglove.FrameTransform, runway frame in the ``MAP_FRAME``) and ``/flight/log``
-(foxglove.Log). ``logs.foxglove`` builds their messages; the recorder writes them when its views are enabled.
+``RUNWAY_FRAME``), ``/tf`` (foxglove.FrameTransform, runway frame in the ``MAP_FRAME``), ``/flight/log``
+(foxglove.Log), and the other traffic as ``/map/traffic`` (foxglove.LocationFix per aircraft) and
+``/scene/traffic`` (foxglove.SceneUpdate). ``logs.foxglove`` builds their messages; the recorder writes them
+when its views are enabled.
 
 The configuration is MCAP metadata named ``CONFIG_METADATA`` ("config"), a string -> string map made by
 ``flatten_metadata``: nested mappings (and dataclasses) become dotted keys ("search.c1"); a string value is kept
@@ -29,7 +31,7 @@ import dataclasses
 import importlib
 import json
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Final, cast
 
@@ -37,7 +39,9 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from core import jsonfloat
+from core.airfield import course_to_bearing_deg
 from core.kinematic import X, Y, Z
+from core.traffic import TrafficState
 from planner.flight import EVENT_KINDS
 
 if TYPE_CHECKING:
@@ -197,8 +201,31 @@ FLIGHT_EVENT: Final = Topic("/flight/event", "ftr.FlightEvent", _object(
         "message": _described(_STR, "one plain sentence"),
     }))
 
+_TRAFFIC_AIRCRAFT_PROPERTIES: Final[dict[str, Any]] = {
+    "icao": _described(_INT, "ICAO 24-bit address"),
+    "callsign": _STR,
+    "report_time_s": _described(_NUM, "when its last report arrived (vehicle clock, s)"),
+    "x_m": _described(_NUM, "runway frame x (m)"),
+    "y_m": _described(_NUM, "runway frame y (m)"),
+    "alt_m_msl": _described(_NUM, "altitude (m MSL)"),
+    "course_deg": _described(_FLOAT, "course over ground, degrees true [0, 360); null when not reported"),
+    "speed_m_s": _described(_FLOAT, "ground speed (m/s); null when not reported"),
+    "vs_m_s": _described(_FLOAT, "vertical speed (m/s), climb positive; null when not reported"),
+}
+#: One other aircraft of /traffic, as last reported.
+_TRAFFIC_AIRCRAFT: Final[dict[str, Any]] = {
+    "type": "object", "properties": _TRAFFIC_AIRCRAFT_PROPERTIES, "required": list(_TRAFFIC_AIRCRAFT_PROPERTIES),
+    "additionalProperties": False,
+}
+
+TRAFFIC: Final = Topic("/traffic", "ftr.Traffic", _object(
+    "ftr.Traffic", "The other aircraft the vehicle reports (ADSB_VEHICLE), once a second while there are any.", {
+        "sim_time_s": _SIM_TIME,
+        "aircraft": _array(_TRAFFIC_AIRCRAFT, "by ICAO address; empty once the last one is no longer heard"),
+    }))
+
 TOPICS: Final[tuple[Topic, ...]] = (
-    VEHICLE_STATE, PLANNER_DECISION, PLANNER_TREE, RULES_ROBUSTNESS, LINK_COMMAND, FLIGHT_EVENT,
+    VEHICLE_STATE, PLANNER_DECISION, PLANNER_TREE, RULES_ROBUSTNESS, LINK_COMMAND, FLIGHT_EVENT, TRAFFIC,
 )
 TOPICS_BY_NAME: Final[dict[str, Topic]] = {t.name: t for t in TOPICS}
 
@@ -253,8 +280,12 @@ SCENE_REGIONS: Final = FoxgloveTopic("/scene/regions", "foxglove.SceneUpdate",
 FOXGLOVE_TRANSFORM: Final = FoxgloveTopic("/tf", "foxglove.FrameTransform",
                                           "the runway frame in the map frame, once at the start")
 FLIGHT_LOG: Final = FoxgloveTopic("/flight/log", "foxglove.Log", "every /flight/event, for the Log panel")
+MAP_TRAFFIC: Final = FoxgloveTopic("/map/traffic", "foxglove.LocationFix",
+                                   "every /traffic aircraft, frame_id its callsign, for the Map panel")
+SCENE_TRAFFIC: Final = FoxgloveTopic("/scene/traffic", "foxglove.SceneUpdate",
+                                     "the /traffic aircraft as markers in the runway frame")
 FOXGLOVE_TOPICS: Final[tuple[FoxgloveTopic, ...]] = (
-    MAP_POSITION, SCENE_TREE, SCENE_REGIONS, FOXGLOVE_TRANSFORM, FLIGHT_LOG,
+    MAP_POSITION, SCENE_TREE, SCENE_REGIONS, FOXGLOVE_TRANSFORM, FLIGHT_LOG, MAP_TRAFFIC, SCENE_TRAFFIC,
 )
 FOXGLOVE_TOPICS_BY_NAME: Final[dict[str, FoxgloveTopic]] = {t.name: t for t in FOXGLOVE_TOPICS}
 
@@ -391,6 +422,18 @@ def event_message(sim_time_s: float, kind: str, message: str,
     if kind not in EVENT_KINDS:
         raise ValueError(f"unknown event kind {kind!r}; kinds: {', '.join(EVENT_KINDS)}")
     return {"sim_time_s": float(sim_time_s), "kind": kind, "detail": dict(detail or {}), "message": message}
+
+
+def traffic_message(sim_time_s: float, aircraft: Sequence[TrafficState]) -> dict[str, Any]:
+    """/traffic: the other aircraft at ``sim_time_s`` (``core.traffic.TrafficState``, runway frame)."""
+    def num(v: float) -> float | None:
+        return float(v) if math.isfinite(v) else None
+
+    return {"sim_time_s": float(sim_time_s), "aircraft": [
+        {"icao": int(a.icao), "callsign": a.callsign, "report_time_s": float(a.time_s), "x_m": float(a.x_m),
+         "y_m": float(a.y_m), "alt_m_msl": float(a.alt_m_msl),
+         "course_deg": num(float(course_to_bearing_deg(a.course_rad))) if math.isfinite(a.course_rad) else None,
+         "speed_m_s": num(a.speed_m_s), "vs_m_s": num(a.vs_m_s)} for a in aircraft]}
 
 
 def state_message(*, sim_time_s: float, x_m: float, y_m: float, alt_m_msl: float, lat_deg: float,

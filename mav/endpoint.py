@@ -38,6 +38,7 @@ from core import airfield
 from core.angles import wrap_bearing
 from core.errors import ConfigError
 from core.state import DEFAULT_CLIMB_RATE_M_S, AircraftState, Setpoint, Telemetry
+from core.traffic import TrafficState
 from mav import plane
 from mav.messages import MAVMessage, clamp_int, codec, command_ack, finite, result_name, source, statustext
 from mav.mission import MissionItem, MissionStore, for_system
@@ -67,6 +68,8 @@ DEFAULT_RATES_HZ: Final = {
     "ATTITUDE": 4.0,
     "VFR_HUD": 4.0,
 }
+#: ADSB_VEHICLE reports per second of each other aircraft (``traffic``), as a 1 Hz ADS-B receiver forwards them.
+ADSB_RATE_HZ: Final = 1.0
 _POSITIONAL: Final = frozenset({"GPS_RAW_INT", "GLOBAL_POSITION_INT"})
 
 
@@ -107,12 +110,14 @@ class PlaneEndpoint:
     ``Signing`` allows unsigned; refusals are logged and reported as STATUSTEXT at most every
     SIGNING_REPORT_S of simulation time; reboot: called for an accepted MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, before
     its ACCEPTED ack is sent (the owner restarts the aircraft and calls ``reset(..., reboot=True)``; None: the
-    command is UNSUPPORTED).
+    command is UNSUPPORTED); traffic: the other aircraft at a simulation time (``core.traffic``), sent to every
+    peer as ADSB_VEHICLE, ADSB_RATE_HZ per aircraft (None: no ADS-B receiver, as ArduPilot without one).
     """
 
     def __init__(self, command: Callable[[Setpoint], None], params: ParamTable, *, mode: PlaneMode,
                  sim_time: Callable[[], float], signing: Signing | None = None,
-                 reboot: Callable[[], None] | None = None) -> None:
+                 reboot: Callable[[], None] | None = None,
+                 traffic: Callable[[float], Sequence[TrafficState]] | None = None) -> None:
         if mode not in SIM_MODES:
             raise ValueError(f"mode must be one of {sorted(m.name for m in SIM_MODES)}, got {mode!r}")
         self._command = command
@@ -143,6 +148,8 @@ class PlaneEndpoint:
         self._state: AircraftState | None = None
         self._prev: AircraftState | None = None
         self._heartbeat = _Stream(1.0)
+        self._traffic = traffic
+        self._adsb = _Stream(1.0 / ADSB_RATE_HZ)
         self._streams = {name: _Stream(1.0 / hz) for name, hz in DEFAULT_RATES_HZ.items()}
         self._commands: dict[int, Callable[[Command], int]] = {
             mavlink.MAV_CMD_GUIDED_CHANGE_SPEED: self._cmd_change_speed,
@@ -173,6 +180,7 @@ class PlaneEndpoint:
         self._state = self._prev = state
         self._geo_cache = None
         self._heartbeat = _Stream(1.0)
+        self._adsb = _Stream(1.0 / ADSB_RATE_HZ)
         self._streams = {name: _Stream(1.0 / hz) for name, hz in DEFAULT_RATES_HZ.items()}
         if reboot:
             self.mission.cancel_upload()
@@ -240,6 +248,10 @@ class PlaneEndpoint:
         for name, stream in self._streams.items():
             if stream.due(t) and peers:
                 self._send(peers, self._telemetry_msg(name))
+        if self._traffic is not None and self._adsb.due(t) and peers:
+            for other in self._traffic(t):
+                lat, lon, _ = airfield.runway_to_geodetic(other.x_m, other.y_m, other.alt_m_msl)
+                self._send(peers, plane.adsb_vehicle(other, float(lat), float(lon)))
 
     def _check_gcs_failsafe(self, t: float) -> None:
         """ArduPlane's GCS heartbeat failsafe: with FS_GCS_ENABL 1 or 2 (3: in AUTO only), once a ground station

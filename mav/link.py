@@ -19,8 +19,10 @@ one lock, sends are serialised by a second lock, and command transactions (``set
 
 What a flight loop uses: ``wait_heartbeat``, ``request_streams``, ``set_mode("GUIDED")``; then per decision
 ``wait_state(t)`` (blocks until telemetry reaches simulation time t), ``drain_states()`` (every sample since the
-last call) and ``send_setpoint(setpoint)``. ``wait_state`` raises LinkError once the vehicle is silent for
-``link_timeout_s`` (3 s by default) or the connection failed; ``check_alive`` does the same check on its own.
+last call) and ``send_setpoint(setpoint)``; ``traffic()`` is the other aircraft the vehicle reports as
+ADSB_VEHICLE (an ArduPilot with an ADS-B receiver, or ``python -m sim --traffic N``). ``wait_state`` raises
+LinkError once the vehicle is silent for ``link_timeout_s`` (3 s by default) or the connection failed;
+``check_alive`` does the same check on its own.
 
 Time: ``Telemetry.sim_time_s`` is the vehicle's clock (time_boot_ms: simulation time for a simulator). Stream
 rates are in vehicle time too, so at speedup K a 4 Hz stream arrives at 4 K Hz of wall time, while acks,
@@ -42,6 +44,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from core.errors import LinkError
 from core.state import Setpoint, Telemetry
+from core.traffic import TrafficPicture, TrafficState
 from mav import mission, plane
 from mav.messages import ACCEPTED_RESULT, TIMEOUT_RESULT, MAVMessage, codec, command_name, result_name, source
 from mav.signing import Signing
@@ -143,6 +146,9 @@ class Link:
         self._cond = threading.Condition()  # guards everything below, down to _closed
         self._vehicle: tuple[int, int] | None = None
         self._decoder = plane.StateDecoder()
+        #: Other aircraft the vehicle reports (ADSB_VEHICLE), on the vehicle's clock; refused reports counted.
+        self._traffic = TrafficPicture()
+        self._adsb_refused = 0
         self._latest: Telemetry | None = None
         self._queue: collections.deque[Telemetry] = collections.deque(maxlen=max_queued_states)
         self._dropped_states = 0
@@ -278,6 +284,18 @@ class Link:
             states = list(self._queue)
             self._queue.clear()
             return states
+
+    def traffic(self) -> list[TrafficState]:
+        """The other aircraft the vehicle reported (ADSB_VEHICLE) within ``core.traffic.STALE_S`` of its clock, by
+        ICAO address; each report is stamped with the vehicle's clock when it arrived."""
+        with self._cond:
+            return self._traffic.current((self._vehicle_ms or 0) * 1e-3)
+
+    @property
+    def adsb_refused(self) -> int:
+        """ADSB_VEHICLE reports dropped: no valid position or altitude, or values no aircraft near the field has."""
+        with self._cond:
+            return self._adsb_refused
 
     def check_alive(self) -> None:
         """Raise LinkError if the link is closed or failed, or nothing came from the vehicle for
@@ -647,6 +665,12 @@ class Link:
                     self._params[plane.param_name(msg)] = float(msg.param_value)
                 elif kind == "EXTENDED_SYS_STATE":
                     self._landed_state = int(msg.landed_state)
+                elif kind == "ADSB_VEHICLE":
+                    report = plane.traffic_from_adsb(msg, (self._vehicle_ms or 0) * 1e-3)
+                    if report is None:
+                        self._adsb_refused += 1
+                    else:
+                        self._traffic.update(report)
             self._cond.notify_all()
             callbacks = list(self._callbacks)
         for callback in callbacks:

@@ -10,6 +10,9 @@ planner's link (``mav.link``) and the ground-station bridge and replay (``mav.st
 - Setpoints: ``setpoint_commands`` are the three GUIDED commands (MAV_CMD_GUIDED_CHANGE_SPEED / _ALTITUDE /
   _HEADING as COMMAND_INT) that fly a ``core.state.Setpoint``; ``Command`` brings a received COMMAND_LONG or
   COMMAND_INT to one shape.
+- Traffic: ``adsb_vehicle`` encodes another aircraft (``core.traffic.TrafficState``) as ADSB_VEHICLE, as an
+  ArduPilot with an ADS-B receiver forwards it; ``traffic_from_adsb`` decodes one (None for a report without a
+  valid position and altitude, or with values no aircraft has).
 - Reboot: ``reboot_command`` (MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, param1 1) and ``reboot_forced`` (ArduPilot's rule
   for rebooting while armed: param6 must carry ``FORCE_REBOOT_MAGIC``).
 
@@ -30,6 +33,7 @@ from core import airfield
 from core.angles import wrap_bearing, wrap_pi
 from core.errors import ConfigError
 from core.state import AircraftState, Setpoint, Telemetry
+from core.traffic import TrafficState
 from mav.messages import MAVMessage, clamp_int, finite
 
 
@@ -259,6 +263,57 @@ def autopilot_version() -> MAVMessage:
     zeros8 = [0] * 8
     return mavlink.MAVLink_autopilot_version_message(CAPABILITIES, FLIGHT_SW_VERSION, 0, 0, 0, zeros8, zeros8, zeros8,
                                                      0, 0, 0, [0] * 18)
+
+
+#: ADSB_VEHICLE flags of the project's traffic: position, altitude, course, speeds and callsign valid; simulated.
+ADSB_FLAGS: Final = (mavlink.ADSB_FLAGS_VALID_COORDS | mavlink.ADSB_FLAGS_VALID_ALTITUDE
+                     | mavlink.ADSB_FLAGS_VALID_HEADING | mavlink.ADSB_FLAGS_VALID_VELOCITY
+                     | mavlink.ADSB_FLAGS_VALID_CALLSIGN | mavlink.ADSB_FLAGS_VERTICAL_VELOCITY_VALID
+                     | mavlink.ADSB_FLAGS_SIMULATED)
+#: A report needs these to be used at all.
+_ADSB_NEEDED: Final = mavlink.ADSB_FLAGS_VALID_COORDS | mavlink.ADSB_FLAGS_VALID_ALTITUDE
+#: VFR squawk.
+ADSB_SQUAWK_VFR: Final = 1200
+#: Reports further than this from the field (m, horizontally) or outside this altitude band (m MSL) are refused.
+ADSB_MAX_RANGE_M: Final = 100_000.0
+ADSB_ALT_BAND_M: Final = (-500.0, 20_000.0)
+
+
+def adsb_vehicle(traffic: TrafficState, lat_deg: float, lon_deg: float) -> MAVMessage:
+    """ADSB_VEHICLE for ``traffic`` at (lat, lon): geometric altitude (MSL, mm), course over ground (cdeg),
+    ground speed and vertical speed (cm/s, up positive), light aircraft, VFR squawk, 1 s since last contact."""
+    bearing = float(airfield.course_to_bearing_deg(traffic.course_rad))
+    return mavlink.MAVLink_adsb_vehicle_message(
+        traffic.icao & 0xFFFFFFFF, deg_e7(lat_deg, 90.0), deg_e7(lon_deg), mavlink.ADSB_ALTITUDE_TYPE_GEOMETRIC,
+        clamp_int(traffic.alt_m_msl * 1000.0, *_INT32), clamp_int(bearing * 100.0, 0, 36000) % 36000,
+        clamp_int(traffic.speed_m_s * 100.0, 0, 65535), clamp_int(traffic.vs_m_s * 100.0, *_INT16),
+        traffic.callsign.encode("ascii", "replace")[:9], mavlink.ADSB_EMITTER_TYPE_LIGHT, 1, ADSB_FLAGS,
+        ADSB_SQUAWK_VFR)
+
+
+def traffic_from_adsb(msg: MAVMessage, time_s: float) -> TrafficState | None:
+    """The ``TrafficState`` an ADSB_VEHICLE reports, received at ``time_s`` (the receiver's clock, s), in the
+    runway frame; None when it lacks a valid position or altitude, or its position or altitude is not one an
+    aircraft near the field can have. Course and speeds a report does not mark valid are NaN (the aircraft is
+    seen, but cannot be predicted)."""
+    if (int(msg.flags) & _ADSB_NEEDED) != _ADSB_NEEDED:
+        return None
+    lat, lon, alt = msg.lat * 1e-7, msg.lon * 1e-7, msg.altitude * 1e-3
+    if not (finite(lat, lon, alt) and -90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0
+            and ADSB_ALT_BAND_M[0] <= alt <= ADSB_ALT_BAND_M[1]):
+        return None
+    x, y, _ = airfield.geodetic_to_runway(lat, lon, alt)
+    cx, cy = airfield.FIELD_CENTER_XY_M
+    if not (finite(float(x), float(y)) and math.hypot(float(x) - cx, float(y) - cy) <= ADSB_MAX_RANGE_M):
+        return None
+    flags = int(msg.flags)
+    moving = flags & mavlink.ADSB_FLAGS_VALID_HEADING and flags & mavlink.ADSB_FLAGS_VALID_VELOCITY
+    course = float(airfield.bearing_deg_to_course(msg.heading * 0.01)) if moving else math.nan
+    speed = msg.hor_velocity * 0.01 if moving else math.nan
+    vs = msg.ver_velocity * 0.01 if flags & mavlink.ADSB_FLAGS_VERTICAL_VELOCITY_VALID else math.nan
+    callsign = msg.callsign if isinstance(msg.callsign, str) else bytes(msg.callsign).decode("ascii", "replace")
+    return TrafficState(int(msg.ICAO_address), callsign.rstrip("\x00").strip(), float(time_s), float(x), float(y), alt,
+                        course, speed, vs)
 
 
 class StateDecoder:

@@ -21,6 +21,7 @@ from numpy.typing import ArrayLike, NDArray
 from core import airfield
 from core.kinematic import STATE_DIM
 from core.state import Telemetry
+from core.traffic import TrafficState
 from planner.rules import ScenarioRules
 from planner.search import SearchResult
 
@@ -211,13 +212,19 @@ class EventRecord:
 
 
 class FlightSink(Protocol):
-    """Whoever watches a flight: told of every telemetry sample, decision, command and event, in order."""
+    """Whoever watches a flight: told of every telemetry sample, decision, command, traffic picture and event, in
+    order."""
 
     def on_state(self, sample: Telemetry) -> None: ...
 
     def on_decision(self, record: DecisionRecord) -> None: ...
 
     def on_command(self, record: CommandRecord) -> None: ...
+
+    def on_traffic(self, sim_time_s: float, aircraft: Sequence[TrafficState]) -> None:
+        """The other aircraft the vehicle reports (by ICAO address), once a second of simulation time while there
+        are any, and once more (empty) when the last is no longer heard."""
+        ...
 
     def on_event(self, record: EventRecord) -> None: ...
 

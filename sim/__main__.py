@@ -3,7 +3,7 @@
     python -m sim --model {kinematic,jsbsim} --listen URL [--start NAME] [--speedup K] [--seed N]
                   [--wind calm|random|SPEED_KT@DIR_DEG[Ggust] | --metar REPORT]
                   [--signing-key FILE | --signing-passphrase TEXT [--allow-unsigned-readonly]]
-                  [--param NAME=VALUE]... [--parent PID]
+                  [--param NAME=VALUE]... [--parent PID] [--traffic N]
 
 ``--wind`` (default calm; ``core.wind.WindSpec``) is drawn once from ``--seed`` (``WindSpec.draw``): a mean wind
 and its gusts. The kinematic model flies it with its Gauss-Markov gusts and the autopilot tracking error
@@ -16,6 +16,10 @@ the same as in-process evaluation flies.
 everything and refuses commands, mode changes and every other input not signed with the key (or replayed),
 counting and reporting them as STATUSTEXT; ``--allow-unsigned-readonly`` still answers unsigned read-only
 requests (heartbeats, parameter and mission reads).
+
+``--traffic N`` (0-8, default 0): N other aircraft fly left-traffic circuits of the runway the wind favours
+(``core.traffic.PatternTraffic``, drawn from ``--seed``), and the vehicle publishes each as ADSB_VEHICLE at 1 Hz,
+as an ArduPilot with an ADS-B receiver forwards what it hears.
 
 ``--parent PID``: stop (as on SIGTERM) once PID is no longer this process's parent. ``app.simproc`` passes its
 own pid, so a ``fly`` killed with SIGKILL leaves no simulator flying on.
@@ -42,7 +46,8 @@ from typing import NoReturn
 
 from core import airfield
 from core.errors import ConfigError, ProjectError
-from core.wind import WindSpec
+from core.traffic import MAX_TRAFFIC, PatternTraffic
+from core.wind import WindSpec, runway_into
 from mav.signing import READ_ONLY_MESSAGES, add_signing_arguments, signing_from
 
 MODELS = ("kinematic", "jsbsim")
@@ -66,6 +71,16 @@ def _speedup(text: str) -> float:
         raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
     if not (math.isfinite(value) and value > 0):
         raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text!r}")
+    return value
+
+
+def _traffic(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a whole number, got {text!r}") from None
+    if not 0 <= value <= MAX_TRAFFIC:
+        raise argparse.ArgumentTypeError(f"must be 0 to {MAX_TRAFFIC} aircraft, got {value}")
     return value
 
 
@@ -134,6 +149,9 @@ def _parser() -> _Parser:
                       help="calm, random or SPEED_KT@DIR_DEG[Ggust] (e.g. 12@250G18; default calm)")
     wind.add_argument("--metar", metavar="REPORT",
                       help='the wind of a METAR report, e.g. "KBTP 151953Z 25012G18KT 10SM CLR 05/M03 A3012"')
+    p.add_argument("--traffic", type=_traffic, default=0, metavar="N",
+                   help=f"other aircraft flying left-traffic circuits of the runway in use (0-{MAX_TRAFFIC}; "
+                        "published as ADSB_VEHICLE; drawn from --seed)")
     add_signing_arguments(p)
     p.add_argument("--allow-unsigned-readonly", action="store_true",
                    help="with signing: still answer unsigned parameter and mission reads (never a command)")
@@ -170,8 +188,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         initial, setpoint = initial_conditions(airfield.start_state(args.start))
         backend = make_backend(args.model, wind, args.seed)
+        traffic = PatternTraffic(args.traffic, args.seed or 0, runway_into(spec, wind).runway)
         vehicle = Vehicle(backend, initial, setpoint, listen=args.listen or [DEFAULT_LISTEN], speedup=args.speedup,
-                          signing=signing, params=params)
+                          signing=signing, params=params, traffic=traffic)
     except (ConfigError, ValueError) as exc:
         print(f"python -m sim: {exc}.", file=sys.stderr)
         return 2
@@ -189,6 +208,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     seeded = "unseeded" if args.seed is None else f"seed {args.seed}"
     asked = f"--metar {args.metar!r}" if args.metar is not None else f"--wind {args.wind}"
     print(f"python -m sim: wind {wind} ({asked}, {seeded})", file=sys.stderr, flush=True)
+    if len(traffic):
+        print(f"python -m sim: {len(traffic)} other aircraft in the {traffic.runway} pattern", file=sys.stderr,
+              flush=True)
     try:
         urls = vehicle.open()
     except OSError as exc:

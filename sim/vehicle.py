@@ -26,6 +26,7 @@ import numpy as np
 from core import airfield
 from core.errors import ConfigError
 from core.state import DEFAULT_CLIMB_RATE_M_S, AircraftState, Setpoint
+from core.traffic import PatternTraffic
 from mav.endpoint import SYSTEM_ID, PlaneEndpoint
 from mav.mission import MissionItem
 from mav.params import ParamTable, default_params
@@ -73,7 +74,8 @@ class Vehicle:
     steps per simulation second (the backend is stepped by 1 / tick_hz s, and the highest telemetry rate is
     tick_hz); mode: the ArduPlane mode it starts in; signing: MAVLink 2 signing (``mav.signing.Signing``; None:
     unsigned, as ArduPilot's default); params: parameter values to start with (``mav.params``; ConfigError for
-    an unknown name or a refused value).
+    an unknown name or a refused value); traffic: other aircraft flying the pattern (``core.traffic``), published
+    as ADSB_VEHICLE as an ArduPilot with an ADS-B receiver does.
 
     Lifecycle: ``start()`` (bind, reset the backend, serve in a thread) and ``stop()``; or ``open()`` then
     ``run()`` in the calling thread, ended by ``request_stop()`` (safe from a signal handler).
@@ -82,7 +84,8 @@ class Vehicle:
     def __init__(self, backend: AircraftBackend, initial: AircraftState, setpoint: Setpoint | None = None, *,
                  listen: str | Sequence[str] = DEFAULT_LISTEN, speedup: float = 1.0,
                  tick_hz: float = DEFAULT_TICK_HZ, mode: PlaneMode | int = PlaneMode.FBWA,
-                 signing: Signing | None = None, params: dict[str, float] | None = None) -> None:
+                 signing: Signing | None = None, params: dict[str, float] | None = None,
+                 traffic: PatternTraffic | None = None) -> None:
         if not _looks_like_backend(backend):
             raise TypeError(f"backend must implement AircraftBackend, got {type(backend).__name__}")
         if not (isinstance(speedup, int | float) and math.isfinite(speedup) and speedup > 0):
@@ -110,7 +113,8 @@ class Vehicle:
         for name, value in (params or {}).items():
             table.set(name, value)
         self.endpoint = PlaneEndpoint(backend.command, table, mode=initial_mode, sim_time=lambda: self.sim_time_s,
-                                      signing=signing, reboot=self._reboot)
+                                      signing=signing, reboot=self._reboot,
+                                      traffic=None if traffic is None or not len(traffic) else traffic.states)
         self.endpoint.reset(initial, setpoint or self.endpoint.initial_setpoint(initial))
         self._state = initial
         self._stop = threading.Event()

@@ -119,6 +119,9 @@ class _Sinks:
     def on_state(self, sample: Telemetry) -> None:
         pass
 
+    def on_traffic(self, sim_time_s: float, aircraft: Any) -> None:
+        pass
+
     def on_event(self, record: EventRecord) -> None:
         self.events.append(record)
 

@@ -177,7 +177,7 @@ def _check_flight(log: FlightLog, out: dict[str, Any], sim: str, steps: int, url
     assert not log.recovered, log.recovery_note
     _validate(log)
     counts = log.counts
-    # The six project topics (other channels, e.g. Foxglove's views, may be there too).
+    # The project topics (other channels, e.g. Foxglove's views, may be there too).
     assert {t.name for t in topics.TOPICS} <= set(counts), counts
     for name in (topics.PLANNER_DECISION.name, topics.PLANNER_TREE.name, topics.RULES_ROBUSTNESS.name):
         assert counts[name] == steps, (name, counts)

@@ -18,6 +18,7 @@ from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
 from core import airfield
+from core.traffic import TrafficState
 from logs import foxglove as fg
 from logs import topics as t
 from logs.reader import read_flight
@@ -48,14 +49,17 @@ def test_foxglove_topics_name_the_maintained_schemas() -> None:
     names = {tp.name: tp.schema_name for tp in t.FOXGLOVE_TOPICS}
     assert names == {"/map/position": "foxglove.LocationFix", "/scene/tree": "foxglove.SceneUpdate",
                      "/scene/regions": "foxglove.SceneUpdate", "/tf": "foxglove.FrameTransform",
-                     "/flight/log": "foxglove.Log"}
+                     "/flight/log": "foxglove.Log", "/map/traffic": "foxglove.LocationFix",
+                     "/scene/traffic": "foxglove.SceneUpdate"}
     assert not set(names) & {tp.name for tp in t.TOPICS}
     for tp in t.FOXGLOVE_TOPICS:
         assert (tp.message_encoding, tp.schema_encoding) == ("protobuf", "protobuf")
         assert tp.message_class.DESCRIPTOR.full_name == tp.schema_name
         assert len(tp.schema_data) > 100
-    classes = [t.MAP_POSITION, t.SCENE_TREE, t.SCENE_REGIONS, t.FOXGLOVE_TRANSFORM, t.FLIGHT_LOG]
-    assert [tp.message_class for tp in classes] == [LocationFix, SceneUpdate, SceneUpdate, FrameTransform, Log]
+    classes = [t.MAP_POSITION, t.SCENE_TREE, t.SCENE_REGIONS, t.FOXGLOVE_TRANSFORM, t.FLIGHT_LOG, t.MAP_TRAFFIC,
+               t.SCENE_TRAFFIC]
+    assert [tp.message_class for tp in classes] == [LocationFix, SceneUpdate, SceneUpdate, FrameTransform, Log,
+                                                    LocationFix, SceneUpdate]
     with pytest.raises(ValueError, match="Foxglove"):
         _ = t.FoxgloveTopic("/x", "ftr.Thing").message_class
 
@@ -185,7 +189,8 @@ def test_recorder_writes_the_views_beside_the_json_topics(enable_after_first: bo
     assert not log.recovered
     assert log.counts == {"/vehicle/state": 3, "/planner/decision": 0, "/planner/tree": 1, "/rules/robustness": 0,
                           "/link/command": 0, "/flight/event": 2, "/map/position": 1 if enable_after_first else 2,
-                          "/scene/tree": 1, "/scene/regions": 1, "/tf": 1, "/flight/log": 2}
+                          "/scene/tree": 1, "/scene/regions": 1, "/tf": 1, "/flight/log": 2, "/traffic": 0,
+                          "/map/traffic": 0, "/scene/traffic": 0}
     # the static views take the first message's time (7 s), whenever they were enabled
     for topic in ("/scene/regions", "/tf"):
         (m,) = log.messages[topic]
@@ -208,6 +213,35 @@ def test_recorder_writes_the_views_beside_the_json_topics(enable_after_first: bo
     assert [f.altitude for f in fixes] == ([686.0] if enable_after_first else [685.0, 686.0])
     assert [m.message for m in decoded["/flight/log"]] == ["flying W->R26", "flight ended: timeout"]
     assert len(decoded["/scene/tree"][0].entities[0].lines[0].points) == 2
+
+
+def test_traffic_views_place_each_aircraft_where_it_was_reported() -> None:
+    aircraft = [TrafficState(0xA00000, "TFC1", 9.0, 500.0, -900.0, 700.0, 0.0, 40.0, 1.5),
+                TrafficState(0xA00001, "TFC2", 9.5, 2500.0, 0.0, 500.0, math.pi, 35.0, math.nan)]
+    message = t.traffic_message(10.0, aircraft)
+    buf = io.BytesIO()
+    with Recorder(buf) as rec:
+        rec.enable_foxglove([Region("box", (0.0, 0.0, 400.0), (100.0, 100.0, 500.0))])
+        rec.traffic(message)
+    log = read_flight(io.BytesIO(buf.getvalue()))
+    assert log.counts["/traffic"] == 1 and log.counts["/map/traffic"] == 2 and log.counts["/scene/traffic"] == 1
+    fixes = [fg.decode("/map/traffic", m.data) for m in log.timeline if m.topic == "/map/traffic"]
+    assert [f.frame_id for f in fixes] == ["TFC1", "TFC2"]
+    for fix, a in zip(fixes, aircraft, strict=True):
+        x, y, _ = airfield.geodetic_to_runway(fix.latitude, fix.longitude, fix.altitude)
+        assert (float(x), float(y), fix.altitude) == pytest.approx((a.x_m, a.y_m, a.alt_m_msl), abs=1e-3)
+        assert fix.timestamp.seconds == 10
+    # course 0 in the runway frame is the runway's bearing; east-north velocity along it, climbing
+    bearing = math.radians(airfield.RUNWAY_BEARING_DEG)
+    assert fixes[0].heading == pytest.approx(bearing)
+    assert (fixes[0].velocity.x, fixes[0].velocity.y, fixes[0].velocity.z) == pytest.approx(
+        (40.0 * math.sin(bearing), 40.0 * math.cos(bearing), 1.5))
+    (scene,) = [fg.decode("/scene/traffic", m.data) for m in log.timeline if m.topic == "/scene/traffic"]
+    assert [e.id for e in scene.entities] == ["traffic/TFC1", "traffic/TFC2"]
+    cube = scene.entities[1].cubes[0].pose.position
+    assert (cube.x, cube.y, cube.z) == (2500.0, 0.0, 500.0)
+    assert scene.entities[0].lifetime.seconds + scene.entities[0].lifetime.nanos * 1e-9 == fg.TRAFFIC_LIFETIME_S
+    assert scene.entities[1].frame_id == t.RUNWAY_FRAME and scene.entities[1].texts[0].text == "TFC2"
 
 
 def test_static_views_of_a_flight_without_messages_land_at_zero() -> None:

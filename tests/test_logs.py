@@ -129,7 +129,7 @@ def as_written(log: FlightLog) -> Written:
 
 
 def test_every_schema_is_valid_draft_2020_12_and_named() -> None:
-    assert len({tp.name for tp in t.TOPICS}) == len(t.TOPICS) == 6
+    assert len({tp.name for tp in t.TOPICS}) == len(t.TOPICS) == 7
     for tp in t.TOPICS:
         jsonschema.Draft202012Validator.check_schema(tp.schema)
         assert tp.schema["$schema"] == "https://json-schema.org/draft/2020-12/schema"
@@ -177,7 +177,7 @@ def test_round_trip_every_topic_validates(logs_flight: tuple[bytes, Written, lis
     n_states = 1 + 20 * N_DECISIONS
     assert log.counts == {"/vehicle/state": n_states, "/planner/decision": N_DECISIONS,
                           "/planner/tree": N_DECISIONS, "/rules/robustness": N_DECISIONS,
-                          "/link/command": N_DECISIONS, "/flight/event": 2}
+                          "/link/command": N_DECISIONS, "/flight/event": 2, "/traffic": 0}
     validators = {tp.name: jsonschema.Draft202012Validator(tp.schema) for tp in t.TOPICS}
     for m in log.timeline:
         validators[m.topic].validate(m.data)

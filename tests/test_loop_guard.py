@@ -43,6 +43,9 @@ class _Events:
     def on_command(self, record: Any) -> None:
         self.commands.append(record)
 
+    def on_traffic(self, sim_time_s: float, aircraft: Any) -> None:
+        pass
+
     def on_event(self, record: EventRecord) -> None:
         self.events.append(record)
 

@@ -165,3 +165,48 @@ def iter_queue(q: queue.Queue[str]) -> list[str]:
             out.append(q.get_nowait())
         except queue.Empty:
             return out
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(importlib.util.find_spec("MAVProxy") is None, reason="MAVProxy is not installed")
+def test_mavproxy_adsb_module_sees_the_traffic(tmp_path: Path) -> None:
+    """``python -m sim --traffic 2``: MAVProxy's own adsb module decodes both aircraft's ADSB_VEHICLE (its ``adsb
+    status`` counts two, one per ICAO address; its per-aircraft lines need a distance this MAVProxy never computes)
+    and ``status ADSB_VEHICLE`` shows the last report decoded, with its callsign."""
+    home = tmp_path / "home"
+    home.mkdir()
+    sim = subprocess.Popen(
+        [sys.executable, "-m", "sim", "--model", "kinematic", "--listen", "tcp:127.0.0.1:0", "--start", "R08",
+         "--traffic", "2", "--seed", "1", "--speedup", "5"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO)
+    mavproxy: subprocess.Popen[Any] | None = None
+    try:
+        assert sim.stdout is not None
+        sim_lines: queue.Queue[str] = queue.Queue()
+        threading.Thread(target=_lines, args=(sim.stdout, sim_lines), daemon=True).start()
+        try:
+            url = sim_lines.get(timeout=15.0).split()[1]
+        except queue.Empty:
+            pytest.fail("python -m sim printed no 'listening' line within 15 s")
+        mavproxy = subprocess.Popen(
+            [sys.executable, "-m", "MAVProxy.mavproxy", f"--master={url}", "--non-interactive",
+             f"--state-basedir={tmp_path / 'state'}", f"--logfile={tmp_path / 'flight.tlog'}",
+             "--cmd=set param_ftp 0;module load adsb;repeat add 2 adsb status;repeat add 1 status ADSB_VEHICLE"],
+            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=tmp_path,
+            env=dict(os.environ, HOME=str(home)))
+        assert mavproxy.stdout is not None
+        mp_lines: queue.Queue[str] = queue.Queue()
+        threading.Thread(target=_lines, args=(mavproxy.stdout, mp_lines), daemon=True).start()
+        deadline = time.monotonic() + DEADLINE_S
+        output = ""
+        # the count is per ICAO address; status shows the last report decoded (the second aircraft's, sent last)
+        want = {"total threat count: 2", "ICAO_address : 10485761", "callsign : TFC2", "squawk : 1200"}
+        while time.monotonic() < deadline and not all(w in output for w in want):
+            time.sleep(0.5)
+            assert sim.poll() is None, "python -m sim died"
+            output += "".join(iter_queue(mp_lines))
+        assert all(w in output for w in want), output[-2000:]
+    finally:
+        if mavproxy is not None:
+            _stop(mavproxy)
+        assert _stop(sim) == 0

@@ -323,8 +323,8 @@ def test_replay_quality_line_and_json_match_flight_quality_of_the_flown_states(
     (line,) = [ln for ln in captured.err.splitlines() if ln.startswith("  quality")]
     turns = "full turn" if want.full_turns == 1 else "full turns"
     reversals = "reversal" if want.turn_reversals == 1 else "reversals"
-    assert line == (f"  quality      {want.full_turns} {turns} ({want.pattern_full_turns} in the pattern), "
-                    f"{want.turn_reversals} {reversals}, "
+    in_pattern = f" ({want.pattern_full_turns} in the pattern)" if want.pattern_full_turns != want.full_turns else ""
+    assert line == (f"  quality      {want.full_turns} {turns}{in_pattern}, {want.turn_reversals} {reversals}, "
                     f"straight final {want.straight_final_m / 1000:.1f} km, goal not reached, "
                     f"path {want.path_length_m / 1000:.1f} km")
     # a recording cut short is judged on what it holds

@@ -1,0 +1,234 @@
+"""Other traffic: the circuits ``core.traffic`` flies, ADSB_VEHICLE both ways (``mav.plane``), the vehicle
+publishing it in memory and ``python -m sim --traffic N`` over loopback TCP."""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jsonschema
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from app.simproc import SimulatorProcess
+from core import airfield
+from core.traffic import ICAO_BASE, MAX_TRAFFIC, PatternTraffic, TrafficState
+from core.units import FT_TO_M
+from core.wind import Wind, WindSpec, runway_into
+from logs import topics
+from logs.reader import read_flight
+from mav import plane
+from mav.messages import codec
+from mav.transport import MemoryPeer
+from sim.inprocess import make_backend
+from sim.vehicle import Vehicle, initial_conditions
+
+#: Wall seconds any one wait may take.
+WAIT_S = 20.0
+
+
+def _tracks(traffic: PatternTraffic, seconds: float, dt: float = 1.0) -> np.ndarray:
+    """(T, N, 7) x, y, alt, course, speed, vs, time of every aircraft every ``dt`` s."""
+    out = []
+    for t in np.arange(0.0, seconds, dt):
+        out.append([(s.x_m, s.y_m, s.alt_m_msl, s.course_rad, s.speed_m_s, s.vs_m_s, s.time_s)
+                    for s in traffic.states(float(t))])
+    return np.array(out)
+
+
+@pytest.mark.parametrize("runway", ["R26", "R08"])
+@pytest.mark.parametrize("seed", [0, 7])
+def test_circuits_are_flown_continuously_on_the_traffic_side(runway: str, seed: int) -> None:
+    traffic = PatternTraffic(MAX_TRAFFIC, seed, runway)
+    p = _tracks(traffic, 900.0)  # more than one circuit for every aircraft
+    side = -1.0 if runway == "R26" else 1.0  # runway 26's left traffic lies south (y < 0), 08's north
+    for k, circuit in enumerate(traffic.circuits):
+        track = p[:, k]
+        step = np.hypot(np.diff(track[:, 0]), np.diff(track[:, 1]))
+        # constant ground speed: each 1 s chord is the speed, a little less in the turns
+        assert np.all(step <= circuit.speed_m_s + 1e-6)
+        assert np.all(step >= circuit.speed_m_s * math.cos(circuit.speed_m_s / circuit.radius_m / 2) - 1e-6)
+        # the course is the direction of motion (to within half a second of turning)
+        direction = np.arctan2(np.diff(track[:, 1]), np.diff(track[:, 0]))
+        err = np.abs(np.angle(np.exp(1j * (direction - track[:-1, 3]))))
+        assert np.all(err <= 0.5 * circuit.speed_m_s / circuit.radius_m + 1e-6)
+        # on the centre line or on the traffic side, within the pattern's extent
+        assert np.all(side * track[:, 1] >= -1e-6)
+        assert np.all(side * track[:, 1] <= circuit.width_m + 1e-6)
+        # between the threshold height and the pattern altitude; level only on the downwind
+        assert np.all(track[:, 2] >= airfield.FIELD_ELEVATION_M + 50.0 * FT_TO_M - 1e-6)
+        assert np.all(track[:, 2] <= circuit.pattern_alt_m_msl + 1e-6)
+        assert abs(circuit.pattern_alt_m_msl - airfield.PATTERN_ALTITUDE_M_MSL) <= 100.0 * FT_TO_M
+        # the vertical speed is the slope of the altitude: a second's climb lies between the rates at its ends (a
+        # second spans at most two pieces of the profile, at the touch-and-go a descent and a climb)
+        dz, vs = np.diff(track[:, 2]), track[:, 5]
+        assert np.all(dz >= np.minimum(vs[:-1], vs[1:]) - 1e-6) and np.all(dz <= np.maximum(vs[:-1], vs[1:]) + 1e-6)
+        assert np.mean(np.abs(dz - vs[:-1]) < 1e-6) > 0.9
+        # closed: one circuit later it is where it was
+        period = circuit.length_m / circuit.speed_m_s
+        a, b = traffic.states(10.0)[k], traffic.states(10.0 + period)[k]
+        assert (a.x_m, a.y_m, a.alt_m_msl) == pytest.approx((b.x_m, b.y_m, b.alt_m_msl), abs=1e-6)
+    # every aircraft lands on the runway in use: on the centre line, flying the landing course, descending
+    course = airfield.landing_course_rad(runway)
+    on_final = (np.abs(p[..., 1]) < 1.0) & (np.abs(np.angle(np.exp(1j * (p[..., 3] - course)))) < 1e-6)
+    assert np.all(np.any(on_final & (p[..., 5] < 0), axis=0))
+
+
+def test_aircraft_are_drawn_per_index_and_seed() -> None:
+    few, many = PatternTraffic(2, 5).states(30.0), PatternTraffic(6, 5).states(30.0)
+    assert few == many[:2]
+    assert [s.icao for s in many] == [ICAO_BASE + k for k in range(6)]
+    assert [s.callsign for s in many] == [f"TFC{k}" for k in range(1, 7)]
+    assert PatternTraffic(2, 6).states(30.0) != few
+    assert len(PatternTraffic(0)) == 0 and PatternTraffic(0).states(5.0) == []
+
+
+@pytest.mark.parametrize("bad", [-1, MAX_TRAFFIC + 1, 1.5, True, "2"])
+def test_a_bad_number_of_aircraft_is_refused(bad: object) -> None:
+    with pytest.raises(ValueError, match="whole number of aircraft"):
+        PatternTraffic(bad)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="runway"):
+        PatternTraffic(1, runway="R27")
+
+
+def _wire(msg: object) -> object:
+    """``msg`` packed and parsed back, as a receiver sees it."""
+    data = msg.pack(codec(1, 1))  # type: ignore[attr-defined]
+    parser = mavlink.MAVLink(None)
+    (back,) = parser.parse_buffer(data)
+    return back
+
+
+@settings(max_examples=60, deadline=None)
+@given(x=st.floats(-20_000, 20_000), y=st.floats(-20_000, 20_000), alt=st.floats(300, 4000),
+       course=st.floats(-math.pi, math.pi), speed=st.floats(0, 120), vs=st.floats(-10, 10),
+       icao=st.integers(0, 2**24 - 1))
+def test_adsb_vehicle_round_trip(x: float, y: float, alt: float, course: float, speed: float, vs: float,
+                                 icao: int) -> None:
+    sent = TrafficState(icao, "N172SP", 3.0, x, y, alt, course, speed, vs)
+    lat, lon, _ = airfield.runway_to_geodetic(x, y, alt)
+    msg = _wire(plane.adsb_vehicle(sent, float(lat), float(lon)))
+    assert msg.get_type() == "ADSB_VEHICLE"  # type: ignore[attr-defined]
+    got = plane.traffic_from_adsb(msg, 7.5)  # type: ignore[arg-type]
+    assert got is not None
+    assert (got.icao, got.callsign, got.time_s) == (icao, "N172SP", 7.5)
+    assert math.hypot(got.x_m - x, got.y_m - y) < 0.05  # degE7 is 1 cm
+    assert got.alt_m_msl == pytest.approx(alt, abs=1e-3)
+    assert abs(math.remainder(got.course_rad - course, 2 * math.pi)) < math.radians(0.01) or speed < 1e-9
+    assert got.speed_m_s == pytest.approx(speed, abs=0.01)
+    assert got.vs_m_s == pytest.approx(vs, abs=0.01)
+
+
+def test_adsb_reports_without_a_position_or_beyond_reason_are_refused() -> None:
+    good = TrafficState(ICAO_BASE, "TFC1", 0.0, 500.0, -900.0, 700.0, 0.0, 40.0, 0.0)
+    lat, lon, _ = airfield.runway_to_geodetic(good.x_m, good.y_m, good.alt_m_msl)
+    msg = plane.adsb_vehicle(good, float(lat), float(lon))
+    assert plane.traffic_from_adsb(_wire(msg), 0.0) is not None  # type: ignore[arg-type]
+    no_coords = _wire(plane.adsb_vehicle(good, float(lat), float(lon)))
+    no_coords.flags &= ~mavlink.ADSB_FLAGS_VALID_COORDS  # type: ignore[attr-defined]
+    assert plane.traffic_from_adsb(no_coords, 0.0) is None  # type: ignore[arg-type]
+    no_alt = _wire(msg)
+    no_alt.flags &= ~mavlink.ADSB_FLAGS_VALID_ALTITUDE  # type: ignore[attr-defined]
+    assert plane.traffic_from_adsb(no_alt, 0.0) is None  # type: ignore[arg-type]
+    for field, value in (("lat", 95 * 10**7), ("lon", -181 * 10**7), ("altitude", 50_000_000),
+                         ("lat", int(float(lat) * 1e7) + 2 * 10**7)):  # 2 degrees north: 220 km away
+        bad = _wire(msg)
+        setattr(bad, field, value)
+        assert plane.traffic_from_adsb(bad, 0.0) is None, field  # type: ignore[arg-type]
+    # a report with no velocity is seen, but cannot be predicted
+    still = _wire(msg)
+    still.flags &= ~mavlink.ADSB_FLAGS_VALID_VELOCITY  # type: ignore[attr-defined]
+    got = plane.traffic_from_adsb(still, 0.0)  # type: ignore[arg-type]
+    assert got is not None and math.isnan(got.speed_m_s) and math.isnan(got.course_rad)
+
+
+def test_the_vehicle_publishes_its_traffic_once_a_second_in_memory() -> None:
+    traffic = PatternTraffic(3, 2)
+    initial, setpoint = initial_conditions(airfield.start_state("W"))
+    vehicle = Vehicle(make_backend("kinematic", Wind(0.0, 0.0), 0), initial, setpoint,
+                      listen="tcp:127.0.0.1:0", traffic=traffic)
+    vehicle.reset()
+    peer = MemoryPeer()
+    vehicle.attach(peer)
+    vehicle.advance(int(round(5.5 * vehicle.tick_hz)))
+    parser = mavlink.MAVLink(None)
+    msgs = [m for m in parser.parse_buffer(peer.take()) or [] if m.get_type() == "ADSB_VEHICLE"]
+    assert len(msgs) == 3 * 6  # t = 0, 1, ..., 5 for each of the 3 aircraft
+    for i, m in enumerate(msgs):
+        # sent at the first tick at or after each whole second (the first at the first tick, dt_s)
+        t = float(i // 3)
+        want = traffic.states(t)[i % 3]
+        got = plane.traffic_from_adsb(m, t)
+        assert got is not None and got.icao == want.icao
+        assert math.hypot(got.x_m - want.x_m, got.y_m - want.y_m) <= want.speed_m_s * vehicle.dt_s + 0.05
+        assert got.alt_m_msl == pytest.approx(want.alt_m_msl, abs=abs(want.vs_m_s) * vehicle.dt_s + 1e-3)
+    # without traffic, no ADSB_VEHICLE at all
+    quiet = Vehicle(make_backend("kinematic", Wind(0.0, 0.0), 0), initial, setpoint, listen="tcp:127.0.0.1:0")
+    quiet.reset()
+    other = MemoryPeer()
+    quiet.attach(other)
+    quiet.advance(int(round(2.5 * quiet.tick_hz)))
+    assert not [m for m in parser.parse_buffer(other.take()) or [] if m.get_type() == "ADSB_VEHICLE"]
+
+
+def test_python_m_sim_traffic_over_tcp() -> None:
+    with SimulatorProcess("kinematic", "W", speedup=10.0, seed=4, extra_args=["--traffic", "2"]) as sim:
+        conn = mavutil.mavlink_connection(sim.url, source_system=255, source_component=190)
+        try:
+            seen: set[int] = set()
+            deadline = time.monotonic() + WAIT_S
+            while len(seen) < 2 and time.monotonic() < deadline:
+                m = conn.recv_match(type="ADSB_VEHICLE", blocking=True, timeout=1.0)
+                if m is not None:
+                    got = plane.traffic_from_adsb(m, 0.0)
+                    assert got is not None
+                    # in runway 26's pattern (calm wind: the calm-wind runway)
+                    assert got.y_m <= 1e-6 and abs(got.x_m - airfield.RUNWAY_LENGTH_M / 2) < 6000
+                    seen.add(got.icao)
+            assert seen == {ICAO_BASE, ICAO_BASE + 1}
+        finally:
+            conn.close()
+        assert any("2 other aircraft in the R26 pattern" in line for line in sim.stderr_tail)
+
+
+@pytest.mark.parametrize("bad", ["9", "-1", "two"])
+def test_python_m_sim_refuses_a_bad_traffic_count(bad: str) -> None:
+    done = subprocess.run([sys.executable, "-m", "sim", "--model", "kinematic", "--listen", "tcp:127.0.0.1:0",
+                           "--traffic", bad], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2
+    assert "--traffic" in done.stderr and "Traceback" not in done.stderr
+
+
+def test_fly_with_traffic_records_what_the_vehicle_reports(tmp_path: Path) -> None:
+    """``fly --traffic 2``: the simulator it starts flies two aircraft in the pattern; /traffic holds both once a
+    second of simulation time, each where the pattern traffic of that seed is, valid against its schema."""
+    log = tmp_path / "flight.mcap"
+    done = subprocess.run([sys.executable, "-m", "app", "fly", "--traffic", "2", "--seed", "3", "--speedup", "20",
+                           "--max-steps", "2", "--simulations", "30", "--log", str(log), "--json"],
+                          capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert done.returncode in (0, 1), done.stderr
+    flight = read_flight(log)
+    pictures = flight.payloads(topics.TRAFFIC.name)
+    assert len(pictures) >= 30  # two primitives of 20 s
+    validator = jsonschema.Draft202012Validator(dict(topics.TRAFFIC.schema))
+    times = [p["sim_time_s"] for p in pictures]
+    seconds = [math.floor(t + 1e-9) for t in times]
+    assert all(b > a for a, b in zip(seconds, seconds[1:], strict=False))  # once in each second, at most
+    # the simulator flies them on the runway its wind (fly's default, random, drawn from the seed) favours
+    spec = WindSpec.parse("random")
+    truth = PatternTraffic(2, 3, runway_into(spec, spec.draw(3)).runway)
+    for p in pictures[5:]:
+        assert not list(validator.iter_errors(p))
+        assert [a["icao"] for a in p["aircraft"]] == [ICAO_BASE, ICAO_BASE + 1]
+        for a in p["aircraft"]:
+            want = truth.states(a["report_time_s"])[a["icao"] - ICAO_BASE]
+            assert p["sim_time_s"] - 2.0 <= a["report_time_s"] <= p["sim_time_s"] + 1e-6
+            # reported at the first tick of each second: within a tick's flight of the truth at that second
+            assert math.hypot(a["x_m"] - want.x_m, a["y_m"] - want.y_m) < 5.0
