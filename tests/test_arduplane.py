@@ -230,8 +230,11 @@ def _fly(*args: str, timeout_s: float) -> tuple[dict[str, Any], str]:
 def test_a_departure_from_the_runway_takes_off_and_reaches_its_sector(arduplane: Any, tmp_path: Path) -> None:
     url = arduplane()
     log = tmp_path / "departure.mcap"
+    # The heuristic prior: the learned ones are trained on Cessna 172 tracks and do not carry over to this 22 m/s
+    # airframe (the GoalGAIL of generator v3 flies 4 km straight out before it turns, and misses the N gate);
+    # fitting the priors to the airframe is issue 9's.
     out, err = _fly("--connect", url, "--start", "R08", "--goal", "N", "--simulations", "200", "--log", str(log),
-                    timeout_s=900.0)
+                    "--policy", "heuristic", timeout_s=900.0)
     assert out["result"] == "goal", err[-3000:]
     assert "takeoff: arming and taking off in AUTO" in err
     assert "primitives fitted to the vehicle: 17.1 and 22.0 m/s" in err

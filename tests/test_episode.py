@@ -38,10 +38,12 @@ class _Straight:
         return flown
 
 
-def _run(scenario: str, aircraft=None, max_steps: int = 30, sims: int = 60):  # type: ignore[no-untyped-def]
+def _run(scenario: str, aircraft=None, max_steps: int = 30, sims: int = 60,  # type: ignore[no-untyped-def]
+         lattice: bool = False):
     sc = airfield.Scenario.parse(scenario)
     rules = load_rules().compile_scenario(sc)
-    planner = Planner(sc, HeuristicPolicy(LIB), ProgressValue(), LIB, rules, SearchConfig(simulations=sims), seed=0)
+    lib = LIB.on_runway_lattice(sc) if lattice else LIB
+    planner = Planner(sc, HeuristicPolicy(lib), ProgressValue(), lib, rules, SearchConfig(simulations=sims), seed=0)
     return fly_episode(planner, max_steps=max_steps, aircraft=aircraft, keep_decisions=True)
 
 
@@ -64,7 +66,9 @@ def test_timeout_and_trace_bookkeeping() -> None:
 
 
 def test_a_landing_with_the_heuristic_reaches_the_runway_and_follows_the_pattern() -> None:
-    ep = _run("SW->R26", sims=150)
+    # on the runway's lattice, as fly flies by default: the paper's relative turns end every final 18 degrees off
+    # the runway from this start, which the pattern rule's final (within 12 degrees) refuses
+    ep = _run("SW->R26", sims=150, lattice=True)
     assert ep.result == RESULT_GOAL and ep.success
     assert ep.robustness["landing"] > 0
 

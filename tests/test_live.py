@@ -78,8 +78,9 @@ def test_a_websocket_client_watches_a_flight_live(tmp_path: Path) -> None:
     from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
     from websockets.sync.client import connect
 
-    # Long enough (40 decisions) that a slow machine's client subscribes while it flies; stopped once seen.
-    fly = subprocess.Popen([sys.executable, "-m", "app", "fly", "--sim", "kinematic", "--speedup", "10",
+    # Long enough (40 decisions at speed-up 4: minutes) that a slow machine's client subscribes while it flies
+    # (at speed-up 10 a landing could end first); stopped once seen.
+    fly = subprocess.Popen([sys.executable, "-m", "app", "fly", "--sim", "kinematic", "--speedup", "4",
                             "--policy", "heuristic", "--simulations", "30", "--max-steps", "40",
                             "--foxglove", "127.0.0.1:0", "--log", str(tmp_path / "f.mcap")],
                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO)

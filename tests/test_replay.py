@@ -99,7 +99,8 @@ def test_each_json_message_validates_against_its_recorded_schema(replay_flight: 
             jsonschema.validate(json.loads(message.data), json.loads(schema.data),
                                 cls=jsonschema.Draft202012Validator)
             seen[channel.topic] = seen.get(channel.topic, 0) + 1
-    assert set(seen) == {tp.name for tp in t.TOPICS}
+    # every project topic has messages, bar /traffic: this flight has no other aircraft
+    assert set(seen) == {tp.name for tp in t.TOPICS} - {t.TRAFFIC.name}
 
 
 def test_foxglove_views_decode_and_lie_at_kbtp(replay_flight: tuple[Path, dict[str, Any]]) -> None:
@@ -141,7 +142,9 @@ def test_replay_json_matches_the_file_and_the_flight(replay_flight: tuple[Path, 
     assert done.returncode == 0, done.stderr
     out = _last_json(done.stdout)
     summary = _summary(path)
-    file_counts = {summary.channels[cid].topic: n for cid, n in summary.statistics.channel_message_counts.items()}
+    # every channel of the file (MCAP's statistics leave out channels without messages, e.g. /traffic here)
+    stats = summary.statistics.channel_message_counts
+    file_counts = {c.topic: stats.get(cid, 0) for cid, c in summary.channels.items()}
     assert out["topics"] == file_counts
     assert out["decisions"] == flown["steps"] == STEPS
     assert out["result"] == flown["result"] and out["complete"] is True
