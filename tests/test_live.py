@@ -78,9 +78,8 @@ def test_a_websocket_client_watches_a_flight_live(tmp_path: Path) -> None:
     from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
     from websockets.sync.client import connect
 
-    # Long enough (40 decisions at speed-up 4: minutes) that a slow machine's client subscribes while it flies
-    # (at speed-up 10 a landing could end first); stopped once seen.
-    fly = subprocess.Popen([sys.executable, "-m", "app", "fly", "--sim", "kinematic", "--speedup", "4",
+    # Long enough (40 decisions) that a slow machine's client subscribes while it flies; stopped once seen.
+    fly = subprocess.Popen([sys.executable, "-m", "app", "fly", "--sim", "kinematic", "--speedup", "10",
                             "--policy", "heuristic", "--simulations", "30", "--max-steps", "40",
                             "--foxglove", "127.0.0.1:0", "--log", str(tmp_path / "f.mcap")],
                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO)
@@ -130,7 +129,13 @@ def test_a_websocket_client_watches_a_flight_live(tmp_path: Path) -> None:
         for data in got["/scene/regions"][:1]:
             scene = SceneUpdate.FromString(data)
             assert scene.entities and any(e.cubes for e in scene.entities)  # the rule regions as boxes
-        fly.send_signal(signal.SIGINT)  # Ctrl-C: the flight ends cleanly and its log is closed
+        # Ctrl-C once the flight loop runs (its first decision printed): the flight ends cleanly and its log is
+        # closed. (A Ctrl-C before the loop, while fly still sets up, is another path, not what this test checks.)
+        while True:
+            line = lines.get(timeout=max(0.1, deadline - time.monotonic()))
+            if line.lstrip().startswith("step"):
+                break
+        fly.send_signal(signal.SIGINT)
         fly.wait(timeout=60.0)
     finally:
         if fly.poll() is None:
