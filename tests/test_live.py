@@ -82,7 +82,9 @@ def test_a_websocket_client_watches_a_flight_live(tmp_path: Path) -> None:
     fly = subprocess.Popen([sys.executable, "-m", "app", "fly", "--sim", "kinematic", "--speedup", "10",
                             "--policy", "heuristic", "--simulations", "30", "--max-steps", "40",
                             "--foxglove", "127.0.0.1:0", "--log", str(tmp_path / "f.mcap")],
-                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO)
+                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO,
+                           # a child inherits an ignored SIGINT (an earlier test of the suite can leave it so)
+                           preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     lines: queue.Queue[str] = queue.Queue()
     assert fly.stdout is not None
     threading.Thread(target=lambda: [lines.put(x) for x in fly.stdout], daemon=True).start()  # type: ignore[union-attr]
@@ -135,17 +137,13 @@ def test_a_websocket_client_watches_a_flight_live(tmp_path: Path) -> None:
             line = lines.get(timeout=max(0.1, deadline - time.monotonic()))
             if line.lstrip().startswith("step"):
                 break
-        interrupted = fly.poll() is None
-        if interrupted:
-            fly.send_signal(signal.SIGINT)
+        fly.send_signal(signal.SIGINT)
         fly.wait(timeout=60.0)
     finally:
         if fly.poll() is None:
             fly.kill()
             fly.wait(timeout=10.0)
-    # Interrupted: exit 130. On a busy machine the flight can land before the client has seen every view; then
-    # it ended on its own (0 or 1) and only the live view was checked.
-    assert fly.returncode == (130 if interrupted else fly.returncode) and fly.returncode in (0, 1, 130)
+    assert fly.returncode == 130
     from logs.reader import read_flight
 
     assert not read_flight(tmp_path / "f.mcap").recovered
