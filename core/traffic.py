@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Final
 
 import numpy as np
@@ -82,7 +83,8 @@ class Circuit:
     def radius_m(self) -> float:
         return self.speed_m_s**2 / (_G * math.tan(BANK_RAD))
 
-    def _legs(self) -> list[tuple[str, float]]:
+    @cached_property
+    def legs(self) -> tuple[tuple[str, float], ...]:
         """(kind, length m) of each piece in flying order from the runway 26 threshold: straight legs and the
         four quarter turns between them."""
         r = self.radius_m
@@ -92,55 +94,46 @@ class Circuit:
         down = self.x_base_m - self.x_upwind_m - 2 * r
         base = self.width_m - 2 * r
         final = self.x_base_m - r - airfield.RUNWAY_LENGTH_M
-        return [("upwind", upwind), ("turn", arc), ("crosswind", cross), ("turn", arc), ("downwind", down),
-                ("turn", arc), ("base", base), ("turn", arc), ("final", final)]
+        return (("upwind", upwind), ("turn", arc), ("crosswind", cross), ("turn", arc), ("downwind", down),
+                ("turn", arc), ("base", base), ("turn", arc), ("final", final))
+
+    @cached_property
+    def _ends(self) -> tuple[float, ...]:
+        """Path distance (m) at the end of each piece of ``legs``."""
+        return tuple(float(e) for e in np.cumsum([length for _, length in self.legs]))
 
     @property
     def length_m(self) -> float:
-        return sum(length for _, length in self._legs())
+        return self._ends[-1]
 
     def at(self, s_m: float) -> tuple[float, float, float, float, float]:
         """(x, y, alt MSL, course, climb gradient dz/ds) at path distance ``s_m`` (taken modulo the length) from
         the threshold, in runway 26's frame."""
         s = s_m % self.length_m
         r = self.radius_m
-        length = airfield.RUNWAY_LENGTH_M
-        # the pieces, each as (start point, start course, straight or turning)
-        x, y, chi = length, 0.0, math.pi
+        x, y, chi = airfield.RUNWAY_LENGTH_M, 0.0, math.pi  # at the 26 threshold, flying the landing direction
         travelled = 0.0
-        for kind, piece in self._legs():
-            if s <= travelled + piece or kind == "final":
-                d = min(max(s - travelled, 0.0), piece)
-                if kind == "turn":
-                    a = d / r  # turned so far, left (counter-clockwise)
-                    cx, cy = x - r * math.sin(chi), y + r * math.cos(chi)  # centre, to the left
-                    px = cx + r * math.sin(chi + a)
-                    py = cy - r * math.cos(chi + a)
-                    x, y, chi = px, py, chi + a
-                else:
-                    x, y = x + d * math.cos(chi), y + d * math.sin(chi)
-                break
-            if kind == "turn":
+        for (kind, piece), end in zip(self.legs, self._ends, strict=True):
+            d = min(max(s - travelled, 0.0), piece)  # flown of this piece
+            if kind == "turn":  # a left turn about the centre to the left of the course
                 cx, cy = x - r * math.sin(chi), y + r * math.cos(chi)
-                chi += 0.5 * math.pi
+                chi += d / r
                 x, y = cx + r * math.sin(chi), cy - r * math.cos(chi)
             else:
-                x, y = x + piece * math.cos(chi), y + piece * math.sin(chi)
-            travelled += piece
+                x, y = x + d * math.cos(chi), y + d * math.sin(chi)
+            if s <= end:
+                break
+            travelled = end
         alt, grad = self._profile(s)
         return x, y, alt, chi, grad
 
     def _profile(self, s: float) -> tuple[float, float]:
         """Altitude (m MSL) and its gradient along the path at distance ``s`` (0 <= s < length)."""
-        legs = self._legs()
-        ends = np.cumsum([length for _, length in legs])
-        climb_end = float(ends[2])  # end of the crosswind
-        down_end = float(ends[4])  # end of the downwind
-        base_end = float(ends[7])  # end of the turn onto final
+        ends = self._ends
+        climb_end, down_end, base_end, total = ends[2], ends[4], ends[7], ends[-1]  # crosswind, downwind, onto final
         low = airfield.FIELD_ELEVATION_M + THRESHOLD_HEIGHT_M
         top = self.pattern_alt_m_msl
         base_low = airfield.FIELD_ELEVATION_M + BASE_END_HEIGHT_M
-        total = float(ends[-1])
         if s < climb_end:
             g = (top - low) / climb_end
             return low + g * s, g

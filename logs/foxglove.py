@@ -157,22 +157,17 @@ _TRAFFIC_RGBA: Final = (0.85, 0.1, 0.1, 0.9)
 
 
 def traffic_fixes(traffic: Mapping[str, Any]) -> list[LocationFix]:
-    """One foxglove.LocationFix per aircraft of a ``/traffic`` message, ``frame_id`` its callsign (the Map panel
-    draws each frame in its own colour); heading and East-North-Up velocity from course and speeds when given."""
-    sim_time = float(traffic["sim_time_s"])
+    """One foxglove.LocationFix per aircraft of a ``/traffic`` message (``location_fix`` of its position, course
+    and speeds), ``frame_id`` its callsign: the Map panel draws each frame in its own colour."""
     out = []
     for a in traffic.get("aircraft", ()):
         lat, lon, _ = airfield.runway_to_geodetic(float(a["x_m"]), float(a["y_m"]), float(a["alt_m_msl"]))
-        fix = LocationFix(timestamp=timestamp(sim_time), frame_id=str(a.get("callsign") or a["icao"]),
-                          latitude=float(lat), longitude=float(lon), altitude=float(a["alt_m_msl"]),
-                          position_covariance_type=LocationFix.UNKNOWN)
-        course, speed = _finite(a.get("course_deg")), _finite(a.get("speed_m_s"))
-        if course is not None:
-            fix.heading = math.radians(course)
-            if speed is not None:
-                fix.velocity.x = speed * math.sin(math.radians(course))
-                fix.velocity.y = speed * math.cos(math.radians(course))
-                fix.velocity.z = _finite(a.get("vs_m_s")) or 0.0
+        fix = location_fix({"sim_time_s": traffic["sim_time_s"], "lat_deg": float(lat), "lon_deg": float(lon),
+                            "alt_m_msl": a["alt_m_msl"], "course_deg": a.get("course_deg"),
+                            "groundspeed_m_s": a.get("speed_m_s"), "vs_m_s": a.get("vs_m_s")})
+        if fix is None:  # no finite position
+            continue
+        fix.frame_id = str(a.get("callsign") or a["icao"])
         out.append(fix)
     return out
 

@@ -432,7 +432,7 @@ def traffic_message(sim_time_s: float, aircraft: Sequence[TrafficState]) -> dict
     return {"sim_time_s": float(sim_time_s), "aircraft": [
         {"icao": int(a.icao), "callsign": a.callsign, "report_time_s": float(a.time_s), "x_m": float(a.x_m),
          "y_m": float(a.y_m), "alt_m_msl": float(a.alt_m_msl),
-         "course_deg": num(float(course_to_bearing_deg(a.course_rad))) if math.isfinite(a.course_rad) else None,
+         "course_deg": num(float(course_to_bearing_deg(a.course_rad))),
          "speed_m_s": num(a.speed_m_s), "vs_m_s": num(a.vs_m_s)} for a in aircraft]}
 
 

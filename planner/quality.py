@@ -222,6 +222,14 @@ def time_to_goal_s(trace: ArrayLike, scenario: airfield.Scenario) -> float | Non
     return None if k is None else k * SAMPLE_DT_S
 
 
+def _end_index(s: FloatArray, end: int | None) -> int:
+    """The sample index ``end`` names in trace ``s`` (None: the last); ValueError outside the trace."""
+    last = s.shape[0] - 1 if end is None else int(end)
+    if not 0 <= last < s.shape[0]:
+        raise ValueError(f"end must index the trace (0..{s.shape[0] - 1}), got {end}")
+    return last
+
+
 def straight_final_m(trace: ArrayLike, scenario: airfield.Scenario, end: int | None = None,
                      to_threshold: bool = False) -> float:
     """Length (m, horizontal path) of the straight aligned final ending at sample ``end`` (default the last) of a
@@ -231,9 +239,7 @@ def straight_final_m(trace: ArrayLike, scenario: airfield.Scenario, end: int | N
     s = _check(trace)
     if not scenario.is_landing:
         return 0.0
-    last = s.shape[0] - 1 if end is None else int(end)
-    if not 0 <= last < s.shape[0]:
-        raise ValueError(f"end must index the trace (0..{s.shape[0] - 1}), got {end}")
+    last = _end_index(s, end)
     course = airfield.landing_course_rad(scenario.goal)
     error = np.abs(wrap_course_rad(s[: last + 1, CHI] - course))
     on_final = (error <= math.radians(FINAL_MAX_COURSE_ERROR_DEG)) & (np.abs(s[: last + 1, Y]) <= FINAL_MAX_LATERAL_M)
@@ -254,9 +260,7 @@ def pattern_entry(trace: ArrayLike, scenario: airfield.Scenario, end: int | None
     s = _check(trace)
     if not scenario.is_landing:
         return 0
-    last = s.shape[0] - 1 if end is None else int(end)
-    if not 0 <= last < s.shape[0]:
-        raise ValueError(f"end must index the trace (0..{s.shape[0] - 1}), got {end}")
+    last = _end_index(s, end)
     n = int(math.ceil(DOWNWIND_LEG_S / SAMPLE_DT_S - 1e-9))  # samples after the first of a leg
     if last < n:
         return 0

@@ -71,56 +71,49 @@ def _stop(proc: subprocess.Popen[Any]) -> int:
     return proc.wait(timeout=10.0)
 
 
+def _serve(*args: str) -> tuple[subprocess.Popen[str], str]:
+    """``python -m sim --model kinematic --listen tcp:127.0.0.1:0 ARGS``: the process and the URL it serves."""
+    sim = subprocess.Popen([sys.executable, "-m", "sim", "--model", "kinematic", "--listen", "tcp:127.0.0.1:0", *args],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO)
+    assert sim.stdout is not None
+    sim_lines: queue.Queue[str] = queue.Queue()
+    threading.Thread(target=_lines, args=(sim.stdout, sim_lines), daemon=True).start()
+    try:
+        line = sim_lines.get(timeout=15.0).strip()
+    except queue.Empty:
+        _stop(sim)
+        pytest.fail("python -m sim printed no 'listening' line within 15 s")
+    assert line.startswith("listening tcp:127.0.0.1:"), line
+    return sim, line.split()[1]
+
+
+def _mavproxy(url: str, tmp_path: Path, tlog: Path, commands: str) -> tuple[subprocess.Popen[str], queue.Queue[str]]:
+    """MAVProxy on ``url``, non-interactive, running ``commands`` (its --cmd), logging to ``tlog``, with a home of
+    its own under ``tmp_path``: the process and a queue of its output lines."""
+    home = tmp_path / "home"
+    home.mkdir(exist_ok=True)
+    mavproxy = subprocess.Popen(
+        [sys.executable, "-m", "MAVProxy.mavproxy", f"--master={url}", "--non-interactive",
+         f"--state-basedir={tmp_path / 'state'}", f"--logfile={tlog}", f"--cmd={commands}"],
+        stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=tmp_path,
+        env=dict(os.environ, HOME=str(home)))
+    assert mavproxy.stdout is not None
+    lines: queue.Queue[str] = queue.Queue()
+    threading.Thread(target=_lines, args=(mavproxy.stdout, lines), daemon=True).start()
+    return mavproxy, lines
+
+
 @pytest.mark.slow
 @pytest.mark.skipif(importlib.util.find_spec("MAVProxy") is None, reason="MAVProxy is not installed")
 def test_mavproxy_sees_guided_vehicle_at_kbtp(tmp_path: Path) -> None:
-    home = tmp_path / "home"
-    home.mkdir()
     tlog = tmp_path / "flight.tlog"
-    sim = subprocess.Popen(
-        [sys.executable, "-m", "sim", "--model", "kinematic", "--listen", "tcp:127.0.0.1:0", "--start", "R08"],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        cwd=REPO,
-    )
+    sim, url = _serve("--start", "R08")
     mavproxy: subprocess.Popen[Any] | None = None
     try:
-        assert sim.stdout is not None
-        sim_lines: queue.Queue[str] = queue.Queue()
-        threading.Thread(target=_lines, args=(sim.stdout, sim_lines), daemon=True).start()
-        try:
-            line = sim_lines.get(timeout=15.0).strip()
-        except queue.Empty:
-            pytest.fail("python -m sim printed no 'listening' line within 15 s")
-        assert line.startswith("listening tcp:127.0.0.1:"), line
-        url = line.split()[1]
-
-        env = dict(os.environ, HOME=str(home))
-        mavproxy = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "MAVProxy.mavproxy",
-                f"--master={url}",
-                "--non-interactive",
-                f"--state-basedir={tmp_path / 'state'}",
-                f"--logfile={tlog}",
-                # The vehicle has no MAVFTP: fetch parameters with PARAM_REQUEST_LIST at once instead of after
-                # MAVProxy's FTP timeout. Until the first HEARTBEAT MAVProxy does not know the vehicle's modes:
-                # repeat the mode command until it does.
-                "--cmd=set param_ftp 0;repeat add 1 mode GUIDED;wp list",
-            ],
-            stdin=subprocess.DEVNULL,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
-            cwd=tmp_path,
-            env=env,
-        )
-        assert mavproxy.stdout is not None
-        mp_lines: queue.Queue[str] = queue.Queue()
-        threading.Thread(target=_lines, args=(mavproxy.stdout, mp_lines), daemon=True).start()
+        # The vehicle has no MAVFTP: fetch parameters with PARAM_REQUEST_LIST at once instead of after MAVProxy's
+        # FTP timeout. Until the first HEARTBEAT MAVProxy does not know the vehicle's modes: repeat the mode
+        # command until it does.
+        mavproxy, mp_lines = _mavproxy(url, tmp_path, tlog, "set param_ftp 0;repeat add 1 mode GUIDED;wp list")
 
         deadline = time.monotonic() + DEADLINE_S
         found: dict[str, Any] = {}
@@ -173,30 +166,12 @@ def test_mavproxy_adsb_module_sees_the_traffic(tmp_path: Path) -> None:
     """``python -m sim --traffic 2``: MAVProxy's own adsb module decodes both aircraft's ADSB_VEHICLE (its ``adsb
     status`` counts two, one per ICAO address; its per-aircraft lines need a distance this MAVProxy never computes)
     and ``status ADSB_VEHICLE`` shows the last report decoded, with its callsign."""
-    home = tmp_path / "home"
-    home.mkdir()
-    sim = subprocess.Popen(
-        [sys.executable, "-m", "sim", "--model", "kinematic", "--listen", "tcp:127.0.0.1:0", "--start", "R08",
-         "--traffic", "2", "--seed", "1", "--speedup", "5"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO)
+    sim, url = _serve("--start", "R08", "--traffic", "2", "--seed", "1", "--speedup", "5")
     mavproxy: subprocess.Popen[Any] | None = None
     try:
-        assert sim.stdout is not None
-        sim_lines: queue.Queue[str] = queue.Queue()
-        threading.Thread(target=_lines, args=(sim.stdout, sim_lines), daemon=True).start()
-        try:
-            url = sim_lines.get(timeout=15.0).split()[1]
-        except queue.Empty:
-            pytest.fail("python -m sim printed no 'listening' line within 15 s")
-        mavproxy = subprocess.Popen(
-            [sys.executable, "-m", "MAVProxy.mavproxy", f"--master={url}", "--non-interactive",
-             f"--state-basedir={tmp_path / 'state'}", f"--logfile={tmp_path / 'flight.tlog'}",
-             "--cmd=set param_ftp 0;module load adsb;repeat add 2 adsb status;repeat add 1 status ADSB_VEHICLE"],
-            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=tmp_path,
-            env=dict(os.environ, HOME=str(home)))
-        assert mavproxy.stdout is not None
-        mp_lines: queue.Queue[str] = queue.Queue()
-        threading.Thread(target=_lines, args=(mavproxy.stdout, mp_lines), daemon=True).start()
+        mavproxy, mp_lines = _mavproxy(url, tmp_path, tmp_path / "flight.tlog",
+                                       "set param_ftp 0;module load adsb;repeat add 2 adsb status;"
+                                       "repeat add 1 status ADSB_VEHICLE")
         deadline = time.monotonic() + DEADLINE_S
         output = ""
         # the count is per ICAO address; status shows the last report decoded (the second aircraft's, sent last)
