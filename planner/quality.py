@@ -25,9 +25,8 @@ the hysteresis; consecutive runs of one piece turn opposite ways, runs on either
   departure (which starts in the pattern). A *downwind leg* is a straight leg (as above, but lasting at least
   ``DOWNWIND_LEG_S``) every sample of which flies within ``DOWNWIND_MAX_COURSE_ERROR_DEG`` of the reciprocal of
   the landing course, on the left-traffic side of the centre line (to the left of the landing direction,
-  ``DOWNWIND_OFFSET_M`` from it). A loop
-  flown before the aircraft joined its circuit (on a straight-in it then gave up, say) counts in ``full_turns``
-  but not here.
+  ``DOWNWIND_OFFSET_M`` from it). A loop flown before the aircraft joined its circuit (on a straight-in it then
+  gave up, say) counts in ``full_turns`` but not here.
 - ``turn_reversals``: how many pairs of consecutive runs turn opposite ways and both by at least
   ``REVERSAL_MIN_TURN_DEG`` (an S-turn; a right turn, a straight leg and a left turn count one too).
 - ``time_to_goal_s``: the time (s, = index at 1 Hz) of the first sample with an event
