@@ -114,8 +114,10 @@ def test_usage_errors_exit_2() -> None:
 @pytest.mark.slow
 def test_fly_json_last_line_and_exit_code(tmp_path: Path) -> None:
     log = tmp_path / "f.mcap"
+    # speed-up 10, as the other timed flights: at 20 a busy 2-core machine let a flight end 2.2 s short of this
+    # window (seen twice in a full CI run, never alone)
     proc = _run("fly", "--json", "--start", "SW", "--goal", "R26", "--simulations", "80", "--max-steps", "2",
-                "--speedup", "20", "--log", str(log))
+                "--speedup", "10", "--log", str(log))
     assert proc.returncode == 1  # did not reach the goal in 2 decisions
     out = json.loads(proc.stdout.strip().splitlines()[-1])
     assert out["result"] == "timeout" and out["steps"] == 2 and out["start"] == "SW" and out["goal"] == "R26"

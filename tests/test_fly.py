@@ -270,7 +270,9 @@ def test_a_killed_fly_takes_its_simulator_along(tmp_path: Path) -> None:
 
 @pytest.mark.slow
 def test_fly_kinematic_times_out_and_records_everything(tmp_path: Path) -> None:
-    _check_default_timeout(tmp_path, "kinematic", 3)
+    # at speed-up 10 a primitive is 2 s of wall time: the default search (GoalGAIL, the pattern rules' stage
+    # prefixes) finishes before its boundary (no "deadline" event) on a busy 2-core machine too; at 20 it did not
+    _check_default_timeout(tmp_path, "kinematic", 3, speedup=10.0)
 
 
 @pytest.mark.slow
