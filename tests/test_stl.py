@@ -238,3 +238,30 @@ def test_batched_summaries_equal_one_by_one(text: str, seed: int, n: int) -> Non
         full = {k: np.concatenate([np.repeat(np.concatenate([sig[k][b], seg[k][b]])[None], kids, 0),
                                    child[k][b]], axis=1) for k in SIGNALS}
         assert np.allclose(compiled.robustness(full), together[b], atol=1e-9, rtol=0)
+
+
+@settings(max_examples=60, deadline=None)
+@given(m=st.integers(1, MAX_SUMMARY_VARIABLES), seed=st.integers(0, 2**31 - 1),
+       density=st.sampled_from([0.05, 0.2, 1.0]))
+def test_lattice_products_and_composition_agree_with_their_definition(m: int, seed: int, density: float) -> None:
+    """min and composition of max-min polynomials, dense or sparse (a search's have a handful of their 2**M
+    coefficients, and the fast paths multiply only those), against the definitions evaluated at random points."""
+    from planner.stl.incremental import _Lattice
+
+    lat = _Lattice(m)
+    rng = np.random.default_rng(seed)
+
+    def poly(shape: tuple[int, ...]) -> np.ndarray:
+        coef = rng.normal(size=shape + (lat.k,))
+        coef[rng.random(coef.shape) > density] = -np.inf
+        return coef
+
+    f, g = poly((3, 4)), poly((3, 4))
+    x = rng.normal(size=(3, 4, 7, m))  # 7 points per polynomial
+    np.testing.assert_array_equal(lat.evaluate(lat.dmin(f, g), x),
+                                  np.minimum(lat.evaluate(f, x), lat.evaluate(g, x)))
+    # f(g_1(Y), ..., g_M(Y)) with g_u polynomials in Y: evaluate the inner ones, then the outer one.
+    inner = poly((3, m))
+    y = rng.normal(size=(3, 7, m))
+    g_at_y = np.stack([lat.evaluate(inner[:, u], y) for u in range(m)], axis=-1)  # (3, 7, M)
+    np.testing.assert_array_equal(lat.evaluate(lat.compose(f[:, 0], inner), y), lat.evaluate(f[:, 0], g_at_y))

@@ -132,18 +132,20 @@ def _rev_cummin(a: Array) -> Array:
 
 
 def _window(a: Array, lo: int, hi: int, fill: float, reduce: Any) -> Array:
-    """out[..., t] = reduce(a[..., t+lo .. min(t+hi, T-1)]), ``fill`` when the window is empty."""
+    """out[..., t] = reduce(a[..., t+lo .. min(t+hi, T-1)]), ``fill`` when the window is empty.
+
+    By doubling: after k steps m[i] reduces the 2**k samples from i on, and a window of ``width`` samples is the
+    reduction of two such spans that overlap (exact for min and max, which are idempotent): about log2(width)
+    array operations instead of width."""
     t_len = a.shape[-1]
     width = hi - lo + 1
-    pad = np.full(a.shape[:-1] + (hi + 1,), fill)
-    padded = np.concatenate([a, pad], axis=-1)
-    if width <= 32:
-        out = padded[..., lo:lo + t_len].copy()
-        for k in range(1, width):
-            reduce(out, padded[..., lo + k:lo + k + t_len], out=out)
-        return out
-    view = np.lib.stride_tricks.sliding_window_view(padded, width, axis=-1)[..., lo:lo + t_len, :]
-    return reduce.reduce(view, axis=-1)
+    m = np.concatenate([a, np.full(a.shape[:-1] + (hi + 1,), fill)], axis=-1)
+    span = 1
+    while 2 * span <= width:
+        m = reduce(m[..., :-span], m[..., span:])
+        span *= 2
+    second = lo + width - span
+    return reduce(m[..., lo:lo + t_len], m[..., second:second + t_len])
 
 
 def _until_bounded(c: Array, d: Array, lo: int, hi: int, release: bool) -> Array:

@@ -22,7 +22,7 @@ still exact, just not incremental.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -46,6 +46,8 @@ Array = NDArray[np.float64]
 
 #: Above this many unbounded temporal operators the prefix summary (2**M coefficients) is not used.
 MAX_SUMMARY_VARIABLES = 6
+#: From this many coefficients (2**M) on, ``_Lattice.dmin`` multiplies only the subsets in use.
+_SPARSE_FROM = 16
 
 # --------------------------------------------------------------------------------------------------------------
 # Lattice polynomials in disjunctive normal form: arrays (..., K) with K = 2**M coefficients
@@ -67,14 +69,6 @@ class _Lattice:
         self.offsets = np.searchsorted(union[order], ks)
         #: the variables of each subset S
         self.subset_vars = [tuple(u for u in range(m) if (int(k) >> u) & 1) for k in ks]
-        # Subsets grouped by size, each with the subset minus its lowest variable and that variable, so that
-        # compose() builds all products of one size in one batched call.
-        sizes = np.array([bin(int(k)).count("1") for k in ks])
-        self.levels = []
-        for p in range(1, m + 1):
-            subsets = ks[sizes == p]
-            low = np.array([(int(x) & -int(x)).bit_length() - 1 for x in subsets], dtype=int)
-            self.levels.append((subsets, subsets & (subsets - 1), low))
 
     def const(self, value: Array) -> Array:
         out = np.full(np.shape(value) + (self.k,), -INF)
@@ -87,6 +81,24 @@ class _Lattice:
         return out
 
     def dmin(self, f: Array, g: Array) -> Array:
+        """min(f, g): the coefficient of U is the max over S | T = U of min(f_S, g_T).
+
+        Over the pairs of subsets with a finite coefficient somewhere in f and in g only, when that saves work:
+        the polynomials of a search hold a handful of their 2**M coefficients."""
+        if self.k >= _SPARSE_FROM:
+            fa = np.flatnonzero((f > -INF).reshape(-1, self.k).any(axis=0))
+            ga = np.flatnonzero((g > -INF).reshape(-1, self.k).any(axis=0))
+            if fa.size * ga.size * 4 <= self.k * self.k:
+                s = np.repeat(fa, ga.size)
+                t = np.tile(ga, fa.size)
+                union = s | t
+                order = np.argsort(union, kind="stable")
+                subsets, starts = np.unique(union[order], return_index=True)
+                out = np.full(np.broadcast_shapes(f.shape, g.shape), -INF)
+                if s.size:
+                    prod = np.minimum(f[..., s[order]], g[..., t[order]])
+                    out[..., subsets] = np.maximum.reduceat(prod, starts, axis=-1)
+                return out
         prod = np.minimum(f[..., self.pair_s], g[..., self.pair_t])
         return np.maximum.reduceat(prod, self.offsets, axis=-1)
 
@@ -125,12 +137,30 @@ class _Lattice:
         return out
 
     def compose(self, coef: Array, g: Array) -> Array:
-        """f(g_1(Y), ..., g_M(Y)) for f = coef (..., K) and g (..., M, K) polynomials in new variables Y."""
-        prods = np.full(coef.shape[:-1] + (self.k, self.k), -INF)
-        prods[..., 0, 0] = INF
-        for subsets, rest, low in self.levels:
-            prods[..., subsets, :] = self.dmin(prods[..., rest, :], g[..., low, :])
-        return np.minimum(prods, coef[..., :, None]).max(axis=-2)
+        """f(g_1(Y), ..., g_M(Y)) for f = coef (..., K) and g (..., M, K) polynomials in new variables Y.
+
+        f = max_S min(c_S, min_{u in S} g_u): only the subsets S with a finite coefficient somewhere in the batch
+        contribute (a search node's polynomial has a handful of its 2**M), and the products min_{u in S} g_u are
+        built from their subsets without the lowest variable, each once."""
+        active = np.flatnonzero((coef > -INF).reshape(-1, self.k).any(axis=0))
+        products: dict[int, Array] = {}
+
+        def product(subset: int) -> Array:
+            got = products.get(subset)
+            if got is None:
+                low = (subset & -subset).bit_length() - 1
+                rest = subset & (subset - 1)
+                got = g[..., low, :] if rest == 0 else self.dmin(product(rest), g[..., low, :])
+                products[subset] = got
+            return got
+
+        out = np.full(coef.shape, -INF)
+        for subset in active:
+            if subset == 0:  # the constant term: min(c_0, +inf) at the empty product
+                np.maximum(out[..., 0], coef[..., 0], out=out[..., 0])
+            else:
+                np.maximum(out, np.minimum(product(int(subset)), coef[..., subset, None]), out=out)
+        return out
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -265,16 +295,13 @@ class CompiledFormula:
         missing = [s for s in self.signal_names if s not in signals]
         if missing:
             raise RulesError(f"formula '{self.text}': no values for signal(s) {', '.join(missing)}")
-        values = [np.asarray(_eval_expr(lf.expr_pos, signals), dtype=float) for lf in self._leaves]
-        shape = np.broadcast_shapes(*[v.shape for v in values])
-        out = np.empty((len(values),) + shape)
-        for i, (lf, v) in enumerate(zip(self._leaves, values, strict=True)):
-            if lf.is_eq:
-                np.abs(v, out=out[i])
-                out[i] *= lf.sign
-            else:
-                np.multiply(v, lf.sign, out=out[i])
-        return out
+        return leaf_values(self._leaves, signals)
+
+    @property
+    def leaves(self) -> tuple[_Leaf, ...]:
+        """The formula's comparisons in leaf order (``leaf_values`` rows); equal comparisons of two formulas are
+        equal (hashable) leaves, so that callers evaluating several formulas can compute shared ones once."""
+        return tuple(self._leaves)
 
     # -- whole traces -------------------------------------------------------------------------------------------
     def robustness_signal(self, signals: Mapping[str, Array]) -> Array:
@@ -402,6 +429,20 @@ class CompiledFormula:
         if record is not None:
             record[id(node)] = val
         return val
+
+
+def leaf_values(leaves: Sequence[_Leaf], signals: Mapping[str, Array]) -> Array:
+    """(L, ..., T) robustness of the comparisons ``leaves`` from signal arrays (..., T) keyed by name."""
+    values = [np.asarray(_eval_expr(lf.expr_pos, signals), dtype=float) for lf in leaves]
+    shape = np.broadcast_shapes(*[v.shape for v in values])
+    out = np.empty((len(values),) + shape)
+    for i, (lf, v) in enumerate(zip(leaves, values, strict=True)):
+        if lf.is_eq:
+            np.abs(v, out=out[i])
+            out[i] *= lf.sign
+        else:
+            np.multiply(v, lf.sign, out=out[i])
+    return out
 
 
 def _rev_cummax_rows(a: Array) -> Array:
