@@ -447,9 +447,11 @@ class LearnedPolicy:
             raise ValueError(f"history must be (T, 3 or 6), got shape {h.shape}")
         return self.predict_batch(h[None], goal)[0]
 
-    def prior_for_goal(self, histories: ArrayLike, goals: ArrayLike | str | int) -> Array:
+    def prior_for_goal(self, histories: ArrayLike, goals: ArrayLike | str | int,
+                       relative: Array | None = None) -> Array:
         """Prior (B, A) over the library's primitives after histories (B, T, 6) (state layout; CHI is the
-        course the primitives start from) for ``goals``."""
+        course the primitives start from) for ``goals``; ``relative``: the library's ``relative`` samples from
+        the histories' last states, when the caller has them."""
         h = np.asarray(histories, dtype=float)
         if h.ndim != 3 or h.shape[-1] <= CHI:
             raise ValueError(f"histories must be (B, T, 6) states, got shape {h.shape}")
@@ -459,7 +461,7 @@ class LearnedPolicy:
         c, s = np.cos(delta)[:, None], np.sin(delta)[:, None]
         px = c * local[..., 0] - s * local[..., 1]
         py = s * local[..., 0] + c * local[..., 1]
-        rel = self.library.relative(h[:, -1, :])  # (A, 20, 6) or (B, A, 20, 6), in the frame of the start course
+        rel = self.library.relative(h[:, -1, :]) if relative is None else relative  # (A, 20, 6) or (B, A, 20, 6)
         if rel.ndim == 3:
             rel = rel[None]
         dx = px[:, None, :] - rel[..., 0]
@@ -471,9 +473,10 @@ class LearnedPolicy:
         p /= p.sum(axis=1, keepdims=True)
         return (1.0 - self.epsilon) * p + self.epsilon / p.shape[1]
 
-    def prior(self, histories: Array, scenario: airfield.Scenario, ends: Array | None = None) -> Array:
+    def prior(self, histories: Array, scenario: airfield.Scenario, ends: Array | None = None,
+              relative: Array | None = None) -> Array:
         """``planner.policy.Policy``: prior (B, A) after histories (B, T, 6) for the scenario's goal."""
-        return self.prior_for_goal(histories, scenario.goal_index)
+        return self.prior_for_goal(histories, scenario.goal_index, relative)
 
 
 # --- checkpoints -------------------------------------------------------------------------------------------

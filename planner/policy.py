@@ -25,15 +25,18 @@ Array = NDArray[np.float64]
 
 @runtime_checkable
 class Policy(Protocol):
-    """``prior(histories (B, T, 6), scenario, ends) -> (B, A)`` probabilities, one row per history.
+    """``prior(histories (B, T, 6), scenario, ends, relative) -> (B, A)`` probabilities, one row per history.
 
     A history is 1 Hz samples of one aircraft, newest last (T >= 1). ``ends`` (B, A, 6), when given, are the end
-    states of every primitive flown from each history's last state, which the search has computed anyway; a
-    policy may use them or ignore them. Batched so that the search can ask for several nodes in one call."""
+    states of every primitive flown from each history's last state, and ``relative`` the primitives' samples from
+    those states in the frame of their start (``PrimitiveLibrary.relative``), which the search has computed
+    anyway; a policy may use them or ignore them. Batched so that the search can ask for several nodes in one
+    call."""
 
     name: str
 
-    def prior(self, histories: Array, scenario: airfield.Scenario, ends: Array | None = None) -> Array: ...
+    def prior(self, histories: Array, scenario: airfield.Scenario, ends: Array | None = None,
+              relative: Array | None = None) -> Array: ...
 
 
 @runtime_checkable
@@ -54,7 +57,8 @@ class UniformPolicy:
         self.library = library or build_library()
         self._p = np.full(self.library.n_actions, 1.0 / self.library.n_actions)
 
-    def prior(self, histories: Array, scenario: airfield.Scenario, ends: Array | None = None) -> Array:
+    def prior(self, histories: Array, scenario: airfield.Scenario, ends: Array | None = None,
+              relative: Array | None = None) -> Array:
         return np.broadcast_to(self._p, (np.shape(histories)[0], self._p.size)).copy()
 
 
@@ -76,7 +80,8 @@ class HeuristicPolicy:
         self.epsilon = epsilon
         self._slow = self.library.airspeed_m_s <= self.library.airspeed_m_s.min() + 1e-9
 
-    def prior(self, histories: Array, scenario: airfield.Scenario, ends: Array | None = None) -> Array:
+    def prior(self, histories: Array, scenario: airfield.Scenario, ends: Array | None = None,
+              relative: Array | None = None) -> Array:
         states = np.asarray(histories, dtype=float)[:, -1, :]  # (B, 6)
         if ends is None:
             ends = self.library.rollout(states)[:, :, -1, :]  # (B, A, 6)

@@ -282,16 +282,18 @@ class PrimitiveLibrary:
         return primitive_setpoint(state, float(self.airspeed_m_s[a]), float(self.vs_m_s[a]),
                                   float(self.heading_changes(state.vector())[a]), float(DURATION_S))
 
-    def rollout(self, states: ArrayLike, wind: ArrayLike | None = None) -> FloatArray:
+    def rollout(self, states: ArrayLike, wind: ArrayLike | None = None,
+                relative: FloatArray | None = None) -> FloatArray:
         """Every primitive from every state: states (B, 6) -> (B, A, N_SAMPLES, 6).
 
         Equal (to rounding) to
         ``core.kinematic.propagate(states[b], controls[a], N_SAMPLES, SAMPLE_DT_S, wind)`` for each b, a,
         with CHI wrapped to [-pi, pi). Any leading shape works: (..., 6) -> (..., A, T, 6).
-        ``wind``: optional constant wind velocity (m/s, runway frame), (2,) or (B, 2).
+        ``wind``: optional constant wind velocity (m/s, runway frame), (2,) or (B, 2). ``relative``: this
+        library's ``relative(states)``, when the caller has it already.
         """
         s = np.asarray(states, dtype=float)
-        return self._place(s, self.relative(s), self._wind(wind))
+        return self._place(s, self.relative(s) if relative is None else relative, self._wind(wind))
 
     def rollout_one(self, state: ArrayLike, action: SupportsIndex, wind: ArrayLike | None = None) -> FloatArray:
         """Primitive ``action`` from ``state`` (6,) -> (N_SAMPLES, 6) (or (..., 6) -> (..., N_SAMPLES, 6))."""

@@ -48,6 +48,7 @@ from core import airfield, units
 from core.errors import RulesError
 from core.kinematic import CHI, VS, V, X, Y, Z
 from planner.stl import CompiledFormula, Formula, Summary, compile_formula
+from planner.stl.incremental import leaf_values
 from planner.stl.stages import stage_prefixes
 from planner.stl.syntax import RESERVED_NAMES
 
@@ -338,6 +339,42 @@ class CompiledRule:
     def children(self, summary: Summary, samples: Array) -> Array:
         """Robustness of prefix + each child, children (B, m, 6) -> (B,)."""
         return self.compiled.children(summary, self.leaves(samples))
+
+
+class LeafBank:
+    """The leaf values of several compiled rules from one batch of samples, each distinct comparison computed
+    once: a rule's stage prefixes (``CompiledRule.stages``) repeat most of the rule's comparisons, and the search
+    scores them all on the same children. ``values(samples)[k]`` is rule k's (L_k, ..., T), exactly its
+    ``CompiledRule.leaves(samples)``."""
+
+    def __init__(self, rules: Sequence[CompiledRule]) -> None:
+        self._rulesets: list[RuleSet] = []
+        self._signals: list[set[str]] = []
+        self._leaves: list[list[Any]] = []  # per rule set, its distinct leaves
+        self._picks: list[tuple[int, NDArray[np.int64]]] = []  # per rule: (rule set, rows of its leaves)
+        index: dict[tuple[int, Any], int] = {}
+        for rule in rules:
+            rs = next((k for k, r in enumerate(self._rulesets) if r is rule.ruleset), None)
+            if rs is None:
+                rs = len(self._rulesets)
+                self._rulesets.append(rule.ruleset)
+                self._signals.append(set())
+                self._leaves.append([])
+            self._signals[rs].update(rule.compiled.signal_names)
+            rows = []
+            for leaf in rule.compiled.leaves:
+                row = index.get((rs, leaf))
+                if row is None:
+                    row = index[(rs, leaf)] = len(self._leaves[rs])
+                    self._leaves[rs].append(leaf)
+                rows.append(row)
+            self._picks.append((rs, np.array(rows, dtype=np.int64)))
+
+    def values(self, samples: Array) -> list[Array]:
+        """Every rule's (L_k, ..., T) leaf values for state samples (..., T, 6)."""
+        distinct = [leaf_values(leaves, ruleset.signals(samples, sorted(names)))
+                    for ruleset, names, leaves in zip(self._rulesets, self._signals, self._leaves, strict=True)]
+        return [distinct[rs][rows] for rs, rows in self._picks]
 
 
 @dataclass(frozen=True)

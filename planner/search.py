@@ -36,7 +36,7 @@ from core.errors import ConfigError
 from core.kinematic import STATE_DIM, X, Y, Z
 from planner.policy import Policy, ValueFunction
 from planner.primitives import PrimitiveLibrary
-from planner.rules import CompiledRule
+from planner.rules import CompiledRule, LeafBank
 from planner.shaping import Shaping
 from planner.stl import Summary
 from planner.stl.stages import exact_when_padded
@@ -135,28 +135,32 @@ class RuleTrack:
     def _batch(self, idx: NDArray[np.int64]) -> Summary:
         return Summary(0, self.coef[idx], self.tail[:, idx])
 
-    def extend(self, parents: NDArray[np.int64], idx: NDArray[np.int64], segments: Array) -> None:
-        """Summaries of the new nodes ``idx`` (B,): their parents' followed by ``segments`` (B, T, 6)."""
+    def extend(self, parents: NDArray[np.int64], idx: NDArray[np.int64], leaves: Array) -> None:
+        """Summaries of the new nodes ``idx`` (B,): their parents' followed by segments whose leaf values are
+        ``leaves`` (L, B, T)."""
+        compiled = self.rule.compiled
         if self.arrays:
-            new = self.rule.compiled.extend(self._batch(parents), self.rule.leaves(segments))
+            new = compiled.extend(self._batch(parents), leaves)
             assert new.coef is not None
             self.coef[idx] = new.coef
             self.tail[:, idx] = new.leaves
             return
-        for p, i, seg in zip(parents, idx, segments, strict=True):
+        for b, (p, i) in enumerate(zip(parents, idx, strict=True)):
             parent = self.objects[int(p)]
             assert parent is not None
-            self.objects[int(i)] = self.rule.extend(parent, seg)
+            self.objects[int(i)] = compiled.extend(parent, leaves[:, b])
 
-    def children(self, idx: NDArray[np.int64], kids: Array) -> Array:
-        """(B, A) robustness of each node's trace followed by each child's samples ``kids`` (B, A, T, 6)."""
+    def children(self, idx: NDArray[np.int64], leaves: Array) -> Array:
+        """(B, A) robustness of each node's trace followed by each child's samples, whose leaf values are
+        ``leaves`` (L, B, A, T)."""
+        compiled = self.rule.compiled
         if self.arrays:
-            return self.rule.compiled.children(self._batch(idx), self.rule.leaves(kids))
-        out = np.empty(kids.shape[:2])
+            return compiled.children(self._batch(idx), leaves)
+        out = np.empty(leaves.shape[1:3])
         for b, i in enumerate(idx):
             summary = self.objects[int(i)]
             assert summary is not None
-            out[b] = self.rule.children(summary, kids[b])
+            out[b] = compiled.children(summary, leaves[:, b])
         return out
 
 
@@ -170,9 +174,10 @@ class Tree:
     h_sum (N, A), rho (N, A) (raw robustness of each child's trace, metres), rules_kept (N, A) (every rule the
     flown history has not already decided violated holds on the child's trace), child (N, A) (node index or
     UNEXPANDED), child_event (N, A) (event code of the child's samples, airfield.EVENT_NONE when none),
-    child_state (N, A, 6); tiebreak (N, A): tiny seeded noise that breaks ties in U; fvisits (N, A): visits as
-    floats and base (N, A) = Q + c2 * H + tiebreak, both kept up to date by the backup so that selection is a
-    few vector operations. ``tracks`` keep, per rule, the prefix summary of the trace ending at each node.
+    child_state (N, A, 6); tiebreak (N, A): tiny seeded noise that breaks ties in U; base (N, A) = Q + c2 * H +
+    tiebreak and explore (N, A) = c1 * P / (1 + N(s, a)), both kept up to date by the backup (and the virtual
+    loss) so that selection is two vector operations. ``tracks`` keep, per rule, the prefix summary of the trace
+    ending at each node.
     """
 
     state: Array
@@ -192,8 +197,8 @@ class Tree:
     child_event: NDArray[np.int64]
     child_state: Array
     tiebreak: Array
-    fvisits: Array
     base: Array
+    explore: Array
     tracks: list[RuleTrack] = field(default_factory=list)
     size: int = 0
 
@@ -218,8 +223,8 @@ class Tree:
             child_event=np.full(na, airfield.EVENT_NONE, dtype=np.int64),
             child_state=np.zeros(na + (STATE_DIM,)),
             tiebreak=np.zeros(na),
-            fvisits=np.zeros(na),
             base=np.zeros(na),
+            explore=np.zeros(na),
         )
 
     def q(self, node: int) -> Array:
@@ -305,8 +310,8 @@ class SearchResult:
 
 
 #: What a virtual loss changed on one path, to undo it: nodes, actions, and the edges' visits, value sums, robustness
-#: sums and selection bases before it.
-_Undo = tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64], Array, Array, Array]
+#: sums, selection bases and exploration terms before it.
+_Undo = tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64], Array, Array, Array, Array]
 
 
 def _up_to_event(kids: Array, at: NDArray[np.int64]) -> Array:
@@ -325,10 +330,10 @@ def _up_to_event(kids: Array, at: NDArray[np.int64]) -> Array:
 def selection_scores(tree: Tree, node: int, config: SearchConfig) -> Array:
     """U(s, a) for every action of ``node``, exactly as selection maximises it: (A,).
 
-    ``tree.base`` holds Q + c2 H + tiebreak per edge (kept up to date by the backup, see ``Tree``), so this is
-    base + c1 P sqrt(N(s)) / (1 + N(s, a)); ``Search`` selects with this function and the snapshot logs it."""
-    k = config.c1 * math.sqrt(max(int(tree.node_visits[node]), 1))
-    return tree.base[node] + k * tree.prior[node] / (1.0 + tree.fvisits[node])
+    ``tree.base`` holds Q + c2 H + tiebreak and ``tree.explore`` c1 P / (1 + N(s, a)) per edge (kept up to date
+    by the backup, see ``Tree``), so this is base + c1 P sqrt(N(s)) / (1 + N(s, a)); ``Search`` selects with
+    this function and the snapshot logs it."""
+    return tree.base[node] + math.sqrt(max(int(tree.node_visits[node]), 1)) * tree.explore[node]
 
 
 class Search:
@@ -350,6 +355,7 @@ class Search:
         self.clock = clock
         self.goal_code = scenario.goal_index
         self.shaping = Shaping.of(self.rules, config.robustness_scale_m)
+        self._bank = LeafBank(self.shaping.terms)
         #: Children meeting an event are scored up to it only where that is exact (see ``_up_to_event``); a rule
         #: with a delayed interval ("eventually[5,10]") is scored on all the child's samples instead.
         self._cut_at_events = all(exact_when_padded(r.compiled.formula) for r in self.rules)
@@ -372,7 +378,8 @@ class Search:
         robustness (from the nodes' prefix summaries in ``tree.tracks``, one per shaping term), the prior from
         ``histories`` (B, T, 6) and the value. Returns the (R, B, A) robustness per rule when ``use_stl``."""
         cfg = self.config
-        kids = self.library.rollout(states)  # (B, A, T, 6)
+        relative = self.library.relative(states)  # shared by the rollout and the prior
+        kids = self.library.rollout(states, relative=relative)  # (B, A, T, 6)
         events, at = airfield.first_event(kids)
         tree.state[idx] = states
         tree.child_event[idx] = events
@@ -381,14 +388,16 @@ class Search:
         by_rule = None
         if use_stl and tree.tracks:
             scored = _up_to_event(kids, at) if self._cut_at_events else kids
-            by_term = np.stack([track.children(idx, scored) for track in tree.tracks])  # (T, B, A)
+            by_term = np.stack([track.children(idx, leaves) for track, leaves
+                                in zip(tree.tracks, self._bank.values(scored), strict=True)])  # (T, B, A)
             by_rule = by_term[self.shaping.full]
             tree.rho[idx] = by_rule.min(axis=0)
             tree.rules_kept[idx] = np.all((by_rule > 0) | ~self._open[:, None, None], axis=0)
             tree.h_init[idx] = self.shaping.h(by_term)
         else:
             tree.rho[idx] = np.nan
-        tree.prior[idx] = self.policy.prior(histories, self.scenario, ends=ends)
+        tree.prior[idx] = self.policy.prior(histories, self.scenario, ends=ends, relative=relative)
+        tree.explore[idx] = cfg.c1 * tree.prior[idx]
         tree.node_value[idx] = cfg.value_scale * self.value_fn.value(states, self.scenario)
         tree.tiebreak[idx] = rng.random((idx.size, self.library.n_actions)) * 1e-9
         base = tree.node_value[idx][:, None] + tree.tiebreak[idx]
@@ -423,7 +432,7 @@ class Search:
         distinct, so the edges can be updated as one vector)."""
         n = tree.visits[nodes, acts] + 1
         tree.visits[nodes, acts] = n
-        tree.fvisits[nodes, acts] = n
+        tree.explore[nodes, acts] = self.config.c1 * tree.prior[nodes, acts] / (1.0 + n)
         vs = tree.value_sum[nodes, acts] + value
         hs = tree.h_sum[nodes, acts] + h
         tree.value_sum[nodes, acts] = vs
@@ -437,21 +446,21 @@ class Search:
         n = tree.visits[nodes, acts]
         vs = tree.value_sum[nodes, acts]
         hs = tree.h_sum[nodes, acts]
-        undo.append((nodes, acts, n, vs, hs, tree.base[nodes, acts]))
+        undo.append((nodes, acts, n, vs, hs, tree.base[nodes, acts], tree.explore[nodes, acts]))
         seen = n > 0
         grow = (n + 1) / np.where(seen, n, 1)
         # an unvisited edge keeps the values it is selected with (node value, own robustness)
         tree.value_sum[nodes, acts] = np.where(seen, vs * grow, tree.node_value[nodes])
         tree.h_sum[nodes, acts] = np.where(seen, hs * grow, tree.h_init[nodes, acts])
         tree.visits[nodes, acts] = n + 1
-        tree.fvisits[nodes, acts] = n + 1
+        tree.explore[nodes, acts] = self.config.c1 * tree.prior[nodes, acts] / (2.0 + n)
         tree.node_visits[nodes] += 1
 
     @staticmethod
     def _undo(tree: Tree, undo: list[_Undo]) -> None:
-        for nodes, acts, n, vs, hs, base in reversed(undo):
+        for nodes, acts, n, vs, hs, base, explore in reversed(undo):
             tree.visits[nodes, acts] = n
-            tree.fvisits[nodes, acts] = n
+            tree.explore[nodes, acts] = explore
             tree.value_sum[nodes, acts] = vs
             tree.h_sum[nodes, acts] = hs
             tree.base[nodes, acts] = base
@@ -524,8 +533,8 @@ class Search:
             tree.depth[idx] = tree.depth[parents] + 1
             segments = self.library.rollout_each(tree.state[parents], actions)  # (B, T, 6)
             if use_stl:
-                for track in tree.tracks:
-                    track.extend(parents, idx, segments)
+                for track, leaves in zip(tree.tracks, self._bank.values(segments), strict=True):
+                    track.extend(parents, idx, leaves)
             self._expand(tree, idx, tree.child_state[parents, actions], segments, rng, use_stl)
         for nodes, acts in paths:
             node, a = int(nodes[-1]), int(acts[-1])

@@ -159,7 +159,7 @@ def test_virtual_losses_of_a_batch_are_undone_exactly() -> None:
     cfg = SearchConfig(simulations=200, c2=0.3)
     search = _landing_search(cfg)
     tree = search.run(airfield.start_state("SW")[None, :], seed=2).tree
-    names = ("visits", "fvisits", "value_sum", "h_sum", "base", "node_visits")
+    names = ("visits", "explore", "value_sum", "h_sum", "base", "node_visits")
     before = {n: getattr(tree, n).copy() for n in names}
     undo: list[Any] = []
     paths = []
