@@ -250,7 +250,7 @@ class PrimitiveLibrary:
         safe = np.where(small, 1.0, w)
         out = np.empty(delta.shape + (N_SAMPLES, STATE_DIM))
         out[..., X] = v2d * np.where(small, t, np.sin(wt) / safe)
-        out[..., Y] = v2d * np.where(small, wt * t / 2.0, (1.0 - np.cos(wt)) / safe)
+        out[..., Y] = v2d * np.where(small, wt * t / 2.0, 2.0 * np.sin(wt / 2.0) ** 2 / safe)  # 1 - cos, unrounded
         out[..., Z] = self.vs_m_s[actions][:, None] * t
         out[..., CHI] = wt
         out[..., V] = self.airspeed_m_s[actions][:, None]
