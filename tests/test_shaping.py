@@ -251,3 +251,21 @@ def test_a_rule_the_history_already_broke_does_not_keep_the_planner_from_the_goa
     visited = goal[res.visits[goal] > 0]
     assert visited.size and np.all(res.rho[visited] < 0)
     np.testing.assert_allclose(res.q[visited], 1.0)
+
+
+@pytest.mark.parametrize("scenario", ["SW->R26", "E->R08", "R26->N"])
+def test_the_leaf_bank_gives_every_term_exactly_its_own_leaves(scenario: str) -> None:
+    """The search computes the comparisons shared by a rule's stage prefixes once (``planner.rules.LeafBank``);
+    each term must still get exactly the leaf values it would compute itself, in its own order."""
+    from planner.rules import LeafBank
+
+    scen = airfield.Scenario.parse(scenario)
+    rules = load_rules().compile_scenario(scen).rules
+    terms = Shaping.of(rules, 1000.0).terms
+    rng = np.random.default_rng(5)
+    start = airfield.start_state(scen.start)
+    kids = LIB.rollout(start + rng.normal(scale=[800, 800, 60, 1.0, 3, 1], size=(4, 6)))  # (4, A, T, 6)
+    bank = LeafBank(terms)
+    assert len(terms) > len(rules) or not scen.is_landing  # a landing's prefixes are there
+    for term, got in zip(terms, bank.values(kids), strict=True):
+        np.testing.assert_array_equal(got, term.leaves(kids))
