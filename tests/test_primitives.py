@@ -345,9 +345,17 @@ def test_lattice_rollouts_fly_each_primitives_own_turn_and_end_on_the_lattice(st
     assert_states_close(got, _lattice_reference(lib, states), tol=1e-6)  # a micrometre: courses within 1e-9 rad of
     # the lattice are taken as on it
     delta = lib.heading_changes(states)
-    # within half a lattice step of the nominal change, and an end course on the lattice (no intercept here)
-    assert np.all(np.abs(delta - lib.heading_change_rad) <= LATTICE_RAD / 2 + 1e-9)
-    if lib.final is None:
+    # on the lattice alone within half a lattice step of the nominal change; a final's intercept adds at most
+    # INTERCEPT_MAX_DEG, and only to the primitives aiming at the landing course (a state on the centre line near
+    # the threshold, say)
+    lattice = dataclasses.replace(lib, final=None).heading_changes(states)
+    assert np.all(np.abs(lattice - lib.heading_change_rad) <= LATTICE_RAD / 2 + 1e-9)
+    extra = delta - lattice
+    assert np.all(np.abs(extra) <= math.radians(pr.INTERCEPT_MAX_DEG) + 1e-9)
+    if lib.final is not None:
+        aiming = np.abs(wrap_course_rad(states[:, None, CHI] + lattice - lib.final[0])) < 1e-6
+        assert np.all(extra[~aiming] == 0.0)
+    else:  # an end course on the lattice
         ends = (states[:, None, CHI] + delta) / LATTICE_RAD
         np.testing.assert_allclose(ends, np.round(ends), atol=1e-9)
         # the straight primitives go to the nearest lattice course; the turns 45 / 90 degrees on from it
