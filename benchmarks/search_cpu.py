@@ -33,11 +33,12 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--policy", nargs="+", default=["goalgail", "bc", "heuristic"])
     parser.add_argument("--simulations", type=int, default=2000)
-    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--repeats", type=int, default=5,
+                        help="timed searches after the warm-up (0: the warm-up only, for search_instructions.py)")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
-    if args.simulations < 1 or args.repeats < 1:
-        parser.error("--simulations and --repeats must be at least 1")
+    if args.simulations < 1 or args.repeats < 0:
+        parser.error("--simulations must be at least 1 and --repeats at least 0")
     import torch
 
     torch.set_num_threads(1)
@@ -57,7 +58,7 @@ def main(argv: list[str] | None = None) -> int:
             res = search.run(history, seed=r + 1)
             best = max(best, res.simulations / max(time.process_time() - t0, 1e-9))
         rates[name] = best
-        if not args.json:
+        if not args.json and args.repeats:
             print(f"{name}: {best:,.0f} simulations per CPU second", flush=True)
     if args.json:
         print(json.dumps({"checkout": str(Path.cwd()), "simulations": args.simulations,

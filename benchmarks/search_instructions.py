@@ -3,8 +3,8 @@
     python benchmarks/search_instructions.py [--policy goalgail bc] [--searches 2] [CHECKOUT ...]
 
 Wall-clock and even CPU-time rates of the same search vary by 20-30 % from run to run on a shared machine, too much
-to compare two commits that differ by a few per cent. This script runs ``benchmarks/search_cpu.py``'s search
-(``app.bench``'s 301-sample history, landing SW->R26, the checkout's default rules and weights, STL term on, 2000
+to compare two commits that differ by a few per cent. This script runs ``benchmarks/search_cpu.py`` (its search:
+``app.bench``'s 301-sample history, landing SW->R26, the checkout's default rules and weights, STL term on, 2000
 simulations, one thread) under ``valgrind --tool=callgrind`` twice per checkout and policy, once with the warm-up
 search only and once with ``--searches`` more, and reports the difference divided by ``--searches``: instructions
 per search, with imports, set-up and warm-up cancelled out. Each checkout's code is imported from its own
@@ -23,29 +23,14 @@ import sys
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-DRIVER = """
-import os, sys
-for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ[var] = "1"
-sys.path.insert(0, os.getcwd())
-import torch
-torch.set_num_threads(1)
-from app.bench import BENCH_SCENARIO, bench_history
-from app.setup import build_setup
-from planner.search import Search
-name, n = sys.argv[1], int(sys.argv[2])
-history = bench_history()
-setup = build_setup(BENCH_SCENARIO, name, simulations=2000)
-search = Search(setup.scenario, setup.policy, setup.value, setup.library, setup.rules.rules, setup.config)
-for k in range(n + 1):
-    search.run(history, seed=k)
-"""
+#: ``search_cpu.py``'s search (warm-up seed 0, then seeds 1, 2, ...), run in the checkout being measured.
+SEARCH_CPU = Path(__file__).with_name("search_cpu.py")
 
 
 def instructions(checkout: Path, policy: str, searches: int) -> int:
     """Instructions of one process running the warm-up and ``searches`` more searches in ``checkout``."""
-    cmd = ["valgrind", "--tool=callgrind", "--callgrind-out-file=/dev/null", sys.executable, "-c", DRIVER, policy,
-           str(searches)]
+    cmd = ["valgrind", "--tool=callgrind", "--callgrind-out-file=/dev/null", sys.executable, str(SEARCH_CPU),
+           "--policy", policy, "--simulations", "2000", "--repeats", str(searches), "--json"]
     proc = subprocess.run(cmd, cwd=checkout, capture_output=True, text=True, timeout=3600)
     found = re.search(r"Collected\s*:\s*(\d+)", proc.stderr)
     if proc.returncode != 0 or found is None:

@@ -369,11 +369,12 @@ class LeafBank:
                     self._leaves[rs].append(leaf)
                 rows.append(row)
             self._picks.append((rs, np.array(rows, dtype=np.int64)))
+        self._names = [tuple(sorted(names)) for names in self._signals]  # per rule set, the signals its leaves read
 
     def values(self, samples: Array) -> list[Array]:
         """Every rule's (L_k, ..., T) leaf values for state samples (..., T, 6)."""
-        distinct = [leaf_values(leaves, ruleset.signals(samples, sorted(names)))
-                    for ruleset, names, leaves in zip(self._rulesets, self._signals, self._leaves, strict=True)]
+        distinct = [leaf_values(leaves, ruleset.signals(samples, names))
+                    for ruleset, names, leaves in zip(self._rulesets, self._names, self._leaves, strict=True)]
         return [distinct[rs][rows] for rs, rows in self._picks]
 
 

@@ -16,7 +16,7 @@ from planner.demos import store
 from planner.demos.tracks import read_tracks
 from planner.policy import HeuristicPolicy, ProgressValue
 from planner.primitives import build_library
-from planner.rules import load_rules, parse_rules
+from planner.rules import LeafBank, load_rules, parse_rules
 from planner.search import Search, SearchConfig, _up_to_event
 from planner.shaping import Shaping, credit
 from planner.stl import compile_formula, parse_formula, rtamt_robustness
@@ -257,8 +257,6 @@ def test_a_rule_the_history_already_broke_does_not_keep_the_planner_from_the_goa
 def test_the_leaf_bank_gives_every_term_exactly_its_own_leaves(scenario: str) -> None:
     """The search computes the comparisons shared by a rule's stage prefixes once (``planner.rules.LeafBank``);
     each term must still get exactly the leaf values it would compute itself, in its own order."""
-    from planner.rules import LeafBank
-
     scen = airfield.Scenario.parse(scenario)
     rules = load_rules().compile_scenario(scen).rules
     terms = Shaping.of(rules, 1000.0).terms

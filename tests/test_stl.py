@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 
 from core.errors import RulesError
 from planner.stl import MAX_SUMMARY_VARIABLES, compile_formula, parse_formula, rtamt_robustness
+from planner.stl.incremental import _Lattice
 
 SIGNALS = ("a", "b", "c")
 
@@ -246,8 +247,6 @@ def test_batched_summaries_equal_one_by_one(text: str, seed: int, n: int) -> Non
 def test_lattice_products_and_composition_agree_with_their_definition(m: int, seed: int, density: float) -> None:
     """min and composition of max-min polynomials, dense or sparse (a search's have a handful of their 2**M
     coefficients, and the fast paths multiply only those), against the definitions evaluated at random points."""
-    from planner.stl.incremental import _Lattice
-
     lat = _Lattice(m)
     rng = np.random.default_rng(seed)
 
