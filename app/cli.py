@@ -145,6 +145,11 @@ def build_parser() -> argparse.ArgumentParser:
                          "(calm,10@0,10@90) or compass:10 (10 kt from each of 8 directions) make a wind axis; a "
                          "fixed wind is told to the planner")
     ev.add_argument("--metar", metavar="REPORT", help="the wind of a METAR report (instead of --wind)")
+    ev.add_argument("--traffic", default="0", metavar="N[,N...]",
+                    help="other aircraft flying the pattern of the runway in use, per episode (default 0); several "
+                         "counts (1,2,3) make a traffic axis")
+    ev.add_argument("--separation", choices=("both", "on", "off"), default="both",
+                    help="with traffic: the planner with the rules' separation rule, without it, or both (default)")
     ev.add_argument("--seed", type=_nonneg_int, default=0, help="first seed (episode k uses seed + k)")
     where = ev.add_mutually_exclusive_group()
     where.add_argument("--workers", type=_positive_int, default=2, help="parallel processes (default 2)")
@@ -235,7 +240,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         episodes=args.episodes, cells=args.cells, policies=args.policy, value=args.value, rules=args.rules,
         stl=args.stl, simulations=args.simulations, max_steps=args.max_steps, temperature=args.temperature,
         c1=args.c1, c2=args.c2, turns=args.turns, sim=args.sim,
-        wind=str(WindSpec.from_metar(args.metar)) if args.metar is not None else args.wind, seed=args.seed,
+        wind=str(WindSpec.from_metar(args.metar)) if args.metar is not None else args.wind,
+        traffic=args.traffic, separation=args.separation, seed=args.seed,
         workers=args.workers, ray=args.ray,
         report=args.report, json=args.json))
 

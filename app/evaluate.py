@@ -20,10 +20,11 @@ import numpy as np
 from app.setup import DEFAULT_TURNS, DEFAULT_VALUE, build_setup, check_turns
 from core import airfield
 from core.errors import ConfigError, ProjectError, WorkerError
+from core.traffic import MAX_TRAFFIC, PatternTraffic
 from core.wind import WindSpec, resolve_runway_in_use
 from planner.episode import fly_episode
 from planner.flight import DEFAULT_MAX_STEPS, RESULT_GOAL
-from planner.quality import flight_quality
+from planner.quality import flight_quality, traffic_separation
 from planner.search import SearchConfig
 from sim.inprocess import MODELS, make_aircraft
 
@@ -63,6 +64,10 @@ class EpisodeJob:
     turns: str = DEFAULT_TURNS
     #: The cell as asked ("SW->R": the runway in use) when ``scenario`` is what it resolved to; "" otherwise.
     cell: str = ""
+    #: Other aircraft flying the pattern of the runway in use (``core.traffic.PatternTraffic``, drawn from the
+    #: seed), and whether the planner keeps the rules' separation rule with them (False: it ignores the traffic).
+    traffic: int = 0
+    separation: bool = True
 
 
 @dataclass(frozen=True)
@@ -94,12 +99,16 @@ def run_job(job: EpisodeJob) -> EpisodeOutcome:
     wind = spec.draw(job.seed)
     setup = build_setup(scenario, job.policy, job.rules, job.stl, simulations=job.simulations, value=job.value,
                         temperature=job.temperature, c1=job.c1, c2=job.c2, wind=wind if spec.reported else None,
-                        turns=job.turns)
+                        turns=job.turns, traffic=job.traffic > 0 and job.separation)
+    traffic = (PatternTraffic(job.traffic, job.seed, "R" + airfield.runway_in_use(scenario)) if job.traffic
+               else None)
     ep = fly_episode(setup.planner(job.seed), max_steps=job.max_steps,
-                     aircraft=make_aircraft(job.sim, wind, job.seed))
+                     aircraft=make_aircraft(job.sim, wind, job.seed), traffic=traffic)
+    quality = flight_quality(ep.trace, scenario).to_dict()
+    if traffic is not None:
+        quality.update(traffic_separation(ep.trace, ep.traffic))
     return EpisodeOutcome(job, ep.result, ep.combined_robustness, ep.robustness, ep.satisfied, ep.steps, str(wind),
-                          flight_quality(ep.trace, scenario).to_dict(),
-                          np.round(ep.trace[::PATH_STEP_S, :2], 1).tolist())
+                          quality, np.round(ep.trace[::PATH_STEP_S, :2], 1).tolist())
 
 
 def wilson_interval(successes: int, n: int) -> tuple[float, float]:
@@ -177,9 +186,24 @@ def parse_winds(text: str) -> list[str]:
     return specs
 
 
-def planner_name(policy: str, stl: bool) -> str:
-    """The table's name of a planner: "goalgail+MCTS+STL"."""
-    return f"{policy}+MCTS" + ("+STL" if stl else "")
+#: The separation modes of ``--separation`` with traffic: the planner with the separation rule, without it, or both.
+SEPARATION_MODES: Final = {"both": (True, False), "on": (True,), "off": (False,)}
+
+
+def planner_name(policy: str, stl: bool, separation: bool = False) -> str:
+    """The table's name of a planner: "goalgail+MCTS+STL", "+sep" when it keeps the separation rule in traffic."""
+    return f"{policy}+MCTS" + ("+STL" if stl else "") + ("+sep" if separation else "")
+
+
+def parse_traffic(text: str) -> list[int]:
+    """The traffic axis: aircraft counts separated by commas ("0", "1,2,3"), each 0..MAX_TRAFFIC."""
+    counts: list[int] = []
+    for part in text.split(","):
+        part = part.strip()
+        if not part.isdigit() or not 0 <= int(part) <= MAX_TRAFFIC:
+            raise ConfigError(f"--traffic takes aircraft counts 0-{MAX_TRAFFIC} separated by commas, got {text!r}")
+        counts.append(int(part))
+    return list(dict.fromkeys(counts))
 
 
 @dataclass(frozen=True)
@@ -199,35 +223,53 @@ class CellResult:
     mean_robustness: float
     mean_robustness_ci95: tuple[float, float]
     results: dict[str, int]
+    #: With traffic: whether the planner kept the separation rule, and the share of the episodes that lost
+    #: separation at least once (``planner.quality.traffic_separation``), with its interval; nan without traffic.
+    separation: bool = False
+    loss_of_separation_rate: float = math.nan
+    loss_of_separation_ci95: tuple[float, float] = (math.nan, math.nan)
 
 
-def cell_result(outcomes: Sequence[EpisodeOutcome], policy: str, stl: bool, scenario: str) -> CellResult:
+def cell_result(outcomes: Sequence[EpisodeOutcome], policy: str, stl: bool, scenario: str,
+                separation: bool = False) -> CellResult:
     n = len(outcomes)
     succ = sum(o.success for o in outcomes)
     sat = sum(o.satisfied for o in outcomes)
     mean, lo, hi = mean_interval([o.robustness for o in outcomes])
+    in_traffic = [o for o in outcomes if o.job.traffic > 0]
+    lost = sum(o.quality.get("loss_of_separation_s", 0) > 0 for o in in_traffic)
     return CellResult(
-        planner=planner_name(policy, stl), policy=policy, stl=stl, scenario=scenario, episodes=n,
+        planner=planner_name(policy, stl, separation), policy=policy, stl=stl, scenario=scenario, episodes=n,
         success_rate=succ / n if n else math.nan, success_ci95=wilson_interval(succ, n),
         stl_score=sat / n if n else math.nan, stl_score_ci95=wilson_interval(sat, n),
         mean_robustness=mean, mean_robustness_ci95=(lo, hi),
-        results={r: sum(o.result == r for o in outcomes) for r in sorted({o.result for o in outcomes})})
+        results={r: sum(o.result == r for o in outcomes) for r in sorted({o.result for o in outcomes})},
+        separation=separation,
+        loss_of_separation_rate=lost / len(in_traffic) if in_traffic else math.nan,
+        loss_of_separation_ci95=wilson_interval(lost, len(in_traffic)) if in_traffic else (math.nan, math.nan))
 
 
 def summarise(outcomes: Sequence[EpisodeOutcome]) -> list[CellResult]:
-    """Per planner (in the order met), its rows per cell and then its total."""
+    """Per planner (in the order met; with traffic, with and without the separation rule apart), its rows per
+    cell and then its total."""
     rows: list[CellResult] = []
-    planners = list(dict.fromkeys((o.job.policy, o.job.stl) for o in outcomes))
+
+    def sep(o: EpisodeOutcome) -> bool:
+        return o.job.traffic > 0 and o.job.separation
+
+    planners = list(dict.fromkeys((o.job.policy, o.job.stl, sep(o)) for o in outcomes))
     several_winds = len({o.job.wind for o in outcomes}) > 1
+    several_traffic = len({o.job.traffic for o in outcomes}) > 1
 
-    def key(o: EpisodeOutcome) -> str:  # with a wind axis, a cell is a scenario in one wind
-        return f"{o.job.scenario} {o.job.wind}" if several_winds else o.job.scenario
+    def key(o: EpisodeOutcome) -> str:  # with a wind or traffic axis, a cell is a scenario in one wind / traffic
+        return (o.job.scenario + (f" {o.job.wind}" if several_winds else "")
+                + (f" {o.job.traffic} tfc" if several_traffic else ""))
 
-    for policy, stl in planners:
-        mine = [o for o in outcomes if (o.job.policy, o.job.stl) == (policy, stl)]
+    for policy, stl, separation in planners:
+        mine = [o for o in outcomes if (o.job.policy, o.job.stl, sep(o)) == (policy, stl, separation)]
         for sc in dict.fromkeys(key(o) for o in mine):
-            rows.append(cell_result([o for o in mine if key(o) == sc], policy, stl, sc))
-        rows.append(cell_result(mine, policy, stl, "total"))
+            rows.append(cell_result([o for o in mine if key(o) == sc], policy, stl, sc, separation))
+        rows.append(cell_result(mine, policy, stl, "total", separation))
     return rows
 
 
@@ -255,6 +297,8 @@ class EvaluateOptions:
     turns: str = DEFAULT_TURNS
     sim: str = "kinematic"
     wind: str = "random"
+    traffic: str = "0"
+    separation: str = "both"
     seed: int = 0
     workers: int = 2
     ray: str | None = None
@@ -277,21 +321,28 @@ class EvaluateOptions:
             raise ConfigError("--policy names no policy")
         parse_winds(self.wind)  # a bad --wind is found before any work
         parse_cells(self.cells)  # and a bad cell
+        parse_traffic(self.traffic)
+        if self.separation not in SEPARATION_MODES:
+            raise ConfigError(f"--separation must be one of {', '.join(SEPARATION_MODES)}, got {self.separation!r}")
 
     @property
     def policy_list(self) -> list[str]:
         return [p.strip() for p in self.policies.split(",") if p.strip()]
 
     def jobs(self) -> list[EpisodeJob]:
-        """Every episode, planner by planner (without the STL term first), cell by cell, wind by wind, seed by
-        seed; a cell with the runway in use (``R``) becomes the runway its episode's wind picks."""
+        """Every episode, planner by planner (without the STL term first; with traffic, with the separation rule
+        first), cell by cell, wind by wind, traffic by traffic, seed by seed; a cell with the runway in use
+        (``R``) becomes the runway its episode's wind picks."""
         cells = parse_cells(self.cells)
         winds = {text: WindSpec.parse(text) for text in parse_winds(self.wind)}
+        counts = parse_traffic(self.traffic)
+        modes = SEPARATION_MODES[self.separation] if any(counts) else (True,)
         return [EpisodeJob(resolve_cell(cell, spec, self.seed + k), policy, stl, self.seed + k, self.simulations,
                            self.max_steps, self.rules, self.value, self.sim, wind, self.temperature, self.c1,
-                           self.c2, self.turns, cell=cell)
-                for policy in self.policy_list for stl in STL_MODES[self.stl] for cell in cells
-                for wind, spec in winds.items() for k in range(self.episodes)]
+                           self.c2, self.turns, cell=cell, traffic=n, separation=separation)
+                for policy in self.policy_list for stl in STL_MODES[self.stl] for separation in modes
+                for cell in cells for wind, spec in winds.items() for n in counts
+                for k in range(self.episodes) if n > 0 or separation == modes[0]]
 
 
 def run_jobs(jobs: Sequence[EpisodeJob], workers: int, ray: str | None = None,

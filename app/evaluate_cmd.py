@@ -31,11 +31,14 @@ def run_evaluate(options: EvaluateOptions) -> int:
     wall_s = time.monotonic() - t0
     bar.close()
     rows = summarise(outcomes)
-    print(f"{'planner':<22} {'scenario':<16} {'n':>4} {'success':>8} {'STL score':>10} {'mean rho (m)':>13}")
+    traffic = any(o.job.traffic for o in outcomes)
+    print(f"{'planner':<26} {'scenario':<22} {'n':>4} {'success':>8} {'STL score':>10} {'mean rho (m)':>13}"
+          + (f" {'lost sep.':>9}" if traffic else ""))
     for r in rows:
-        print(f"{r.planner:<22} {r.scenario:<16} {r.episodes:>4} {r.success_rate:>8.2f} {r.stl_score:>10.2f} "
-              f"{r.mean_robustness:>13.1f}")
-    print(f"{len(outcomes)} episodes in {wall_s:.0f} s ({options.sim}, wind {options.wind})", file=sys.stderr)
+        print(f"{r.planner:<26} {r.scenario:<22} {r.episodes:>4} {r.success_rate:>8.2f} {r.stl_score:>10.2f} "
+              f"{r.mean_robustness:>13.1f}" + (f" {r.loss_of_separation_rate:>9.2f}" if traffic else ""))
+    print(f"{len(outcomes)} episodes in {wall_s:.0f} s ({options.sim}, wind {options.wind}"
+          + (f", traffic {options.traffic}" if traffic else "") + ")", file=sys.stderr)
     if options.report:
         path = write_report(options.report, options, outcomes, wall_s)
         print(f"report written to {path}", file=sys.stderr)

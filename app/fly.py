@@ -236,7 +236,7 @@ def fly(options: FlyOptions) -> int:
     told = spec.draw(options.seed) if spec.reported else None  # the planner knows a reported wind's mean
     setup = build_setup(scenario, options.policy, options.rules, options.stl, simulations=simulations,
                         budget_s=options.budget, value=options.value, temperature=options.temperature, wind=told,
-                        turns=options.turns)
+                        turns=options.turns, traffic=options.traffic > 0)
     out_stream = sys.stderr if options.json else sys.stdout
 
     def say(message: str) -> None:
@@ -278,7 +278,7 @@ def fly(options: FlyOptions) -> int:
                 setup = build_setup(scenario, options.policy, options.rules, options.stl, simulations=simulations,
                                     budget_s=options.budget, value=options.value,
                                     temperature=options.temperature, library=library, wind=told,
-                                    turns=options.turns)
+                                    turns=options.turns, traffic=options.traffic > 0)
             max_steps = options.max_steps or scaled_steps(DEFAULT_MAX_STEPS, library)
             sinks: list[FlightSink] = [RecorderSink(rec)]
             station = None

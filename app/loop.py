@@ -41,6 +41,7 @@ import numpy as np
 from core.errors import LinkError
 from core.kinematic import STATE_DIM
 from core.state import DEFAULT_CLIMB_RATE_M_S, Setpoint, Telemetry
+from core.traffic import TrafficForecast, TrafficHistory
 from mav.link import CommandResult, Link
 from mav.plane import ALTITUDE_RATE_AS_ALLOWED, PlaneMode, with_altitude_lead
 from planner.decision import Decision, InFlight, Planner
@@ -139,6 +140,8 @@ class FlightLoop:
         #: Simulation time at which the traffic is next handed to the sinks, and whether the last picture had any.
         self._traffic_due_s = -math.inf
         self._traffic_seen = False
+        #: The other aircraft's reports over the flight, for the separation rules (``core.traffic``).
+        self.seen_traffic = TrafficHistory()
 
     def request_stop(self, reason: str) -> None:
         """Stop commanding (thread-safe): e.g. a ground station took control. The loop ends at once with
@@ -186,6 +189,8 @@ class FlightLoop:
             return
         self._traffic_due_s = math.floor(t) + 1.0
         aircraft = self.link.traffic()
+        if self.history is not None:
+            self.seen_traffic.add(aircraft, clock_offset_s=self.history.t0_s)
         if aircraft or self._traffic_seen:
             for sink in self.sinks:
                 sink.on_traffic(t, aircraft)
@@ -247,7 +252,8 @@ class FlightLoop:
             return latest is not None and latest.sim_time_s >= boundary - DEADLINE_MARGIN_S
 
         try:
-            decision = self.planner.decide(flown, in_flight, stop=lambda: self.stopped or cut())
+            decision = self.planner.decide(flown, in_flight, stop=lambda: self.stopped or cut(),
+                                           traffic=self._known_traffic())
         except Exception as exc:
             raise PlannerFailed.of(exc) from exc
         wanted = self.planner.config.simulations
@@ -257,6 +263,12 @@ class FlightLoop:
                         f"{decision.result.simulations} simulations",
                         {"step": decision.step + 1, "simulations": decision.result.simulations})
         return decision
+
+    def _known_traffic(self) -> TrafficForecast | None:
+        """The other aircraft as known now, on the flight's clock; None before the flight or with none heard."""
+        if self.history is None or not len(self.seen_traffic) or self.latest is None:
+            return None
+        return self.seen_traffic.forecast(self.latest.sim_time_s - self.history.t0_s)
 
     def _hold(self, reason: str) -> None:
         """Leave the aircraft flying its current heading, altitude and airspeed, and say why. Nothing here may
@@ -313,7 +325,7 @@ class FlightLoop:
             assert self.latest is not None
             start = self.latest.state.vector()
             flown = self.history.upto(sent_at)
-            record = self.planner.record(decision, boundary, start, flown)
+            record = self.planner.record(decision, boundary, start, flown, self._known_traffic())
             for sink in self.sinks:
                 sink.on_decision(record)
             res = decision.result
@@ -344,7 +356,8 @@ class FlightLoop:
             self._hold(str(exc))
             stopped = (RESULT_PLANNER_ERROR, str(exc))
         if self.history is not None:
-            ep = episode_of(scenario, self.history, self.steps, self.planner.rules, stopped=stopped)
+            ep = episode_of(scenario, self.history, self.steps, self.planner.rules, stopped=stopped,
+                            traffic=self._known_traffic())
             outcome = FlightOutcome(ep.scenario, ep.result, ep.steps, ep.trace, ep.event, ep.robustness, [],
                                     ep.message, late_boundaries=self.late)
         else:  # the link failed before the first telemetry sample: nothing was flown

@@ -110,12 +110,13 @@ def build_setup(scenario: airfield.Scenario, policy: str = DEFAULT_POLICY, rules
                 stl: bool = True, simulations: int | None = DEFAULT_SIMULATIONS, budget_s: float | None = None,
                 temperature: float = 0.0, c1: float = SearchConfig.c1, c2: float = SearchConfig.c2,
                 value: str = DEFAULT_VALUE, library: PrimitiveLibrary | None = None,
-                wind: Wind | None = None, turns: str = DEFAULT_TURNS) -> PlannerSetup:
+                wind: Wind | None = None, turns: str = DEFAULT_TURNS, traffic: bool = False) -> PlannerSetup:
     """Everything the planner needs for ``scenario``; ``library`` the primitives (default: the paper's);
     ``wind`` the reported wind the planner predicts its primitives in (its mean, not its gusts; None: calm);
     ``turns`` (TURNS): "runway" snaps the primitives' target courses to the runway lattice and intercepts the
     landing centre line (``PrimitiveLibrary.on_runway_lattice``), "relative" turns them from the current course
-    as the paper's do."""
+    as the paper's do; ``traffic``: the flight has other traffic, so the rules that read a separation signal
+    apply."""
     check_turns(turns)
     library = library or build_library()
     if turns == "runway":
@@ -123,7 +124,7 @@ def build_setup(scenario: airfield.Scenario, policy: str = DEFAULT_POLICY, rules
     if wind is not None and not wind.calm:
         library = library.with_wind(wind.vector_m_s)
     ruleset = load_rules(rules_path)
-    rules = ruleset.compile_scenario(scenario)
+    rules = ruleset.compile_scenario(scenario, traffic=traffic)
     config = SearchConfig(simulations=simulations, budget_s=budget_s, c1=c1, c2=c2 if stl else 0.0,
                           temperature=temperature)
     return PlannerSetup(scenario, library, load_policy(policy, library), load_value(value), ruleset, rules, config)

@@ -1,6 +1,7 @@
 """Other aircraft in KBTP's traffic pattern: flown live by the simulator (``PatternTraffic``), and as a receiver
-of their ADS-B reports knows them (``TrafficPicture``: the latest report per aircraft, stale ones forgotten,
-constant-velocity prediction).
+of their ADS-B reports knows them (``TrafficPicture``: the latest report per aircraft, stale ones forgotten), and
+as the planner sees them over a flight (``TrafficHistory`` of the reports, ``TrafficForecast``: where each was and
+where it is predicted to be).
 
 Each aircraft flies closed left-traffic circuits of the runway in use, touch-and-go after touch-and-go, as a
 student in the pattern does: upwind from the threshold, a climbing left turn onto the crosswind, downwind at
@@ -194,7 +195,7 @@ MAX_TRACKED: Final = 32
 
 class TrafficPicture:
     """The other aircraft as last heard, by ICAO address: ``update`` with each decoded report, ``current(now)``
-    for those heard within ``stale_s``, ``predict`` to extrapolate them (not thread-safe: the owner locks).
+    for those heard within ``stale_s`` (not thread-safe: the owner locks).
 
     A report older than the one kept for its address is ignored (out of order); beyond ``max_tracked``
     addresses the one heard longest ago is dropped.
@@ -225,20 +226,145 @@ class TrafficPicture:
         self._latest = keep
         return [keep[a] for a in sorted(keep)]
 
-    def predict(self, now_s: float, times_s: np.ndarray) -> np.ndarray:
-        """Constant-velocity positions (N, T, 3) (x, y, alt MSL) of the ``current(now_s)`` aircraft at the times
-        ``times_s`` (T,) (same clock), each extrapolated from its own report; an aircraft whose report carries no
-        velocity stays where it was reported."""
-        aircraft = self.current(now_s)
+
+#: Prediction models of ``TrafficForecast``: "cv" flies each aircraft's last report straight on (constant
+#: velocity); "pattern" goes on with the turn it is in (its turn rate over the last two reports) until it flies along
+#: or across the runway (a multiple of 90 degrees in the runway frame: the next leg of a circuit), then straight.
+PREDICTIONS: Final = ("pattern", "cv")
+#: A turn slower than this (rad/s) is flown straight on.
+TURN_MIN_RAD_S: Final = math.radians(1.0)
+#: The predicted horizontal position is uncertain by this much per second of lead time (m/s), up to
+#: UNCERTAINTY_MAX_M: an aircraft may start a turn at any moment, which no prediction from its reports knows.
+UNCERTAINTY_M_S: Final = 10.0
+UNCERTAINTY_MAX_M: Final = 300.0
+#: Predictions are tabulated every second this far ahead (s); beyond it they go straight on.
+_TABLE_S: Final = 900
+
+
+def _predicted_path(x: float, y: float, alt: float, vx: float, vy: float, vz: float, turn_rad_s: float,
+                    model: str) -> np.ndarray:
+    """(_TABLE_S + 1, 3) positions 0, 1, ... s after a report (``PREDICTIONS``)."""
+    speed = math.hypot(vx, vy)
+    chi = math.atan2(vy, vx)
+    lead = np.arange(_TABLE_S + 1, dtype=float)
+    if model == "cv" or abs(turn_rad_s) < TURN_MIN_RAD_S or speed <= 0.0:
+        return np.stack([x + vx * lead, y + vy * lead, alt + vz * lead], axis=1)
+    quarter = math.pi / 2
+    q = chi / quarter
+    target = (math.floor(q + 1e-9) + 1) * quarter if turn_rad_s > 0 else (math.ceil(q - 1e-9) - 1) * quarter
+    turn_s = (target - chi) / turn_rad_s  # > 0: until the course reaches the next leg's
+    t_turn = np.minimum(lead, turn_s)
+    course = chi + turn_rad_s * t_turn
+    radius = speed / turn_rad_s  # signed: left turns positive
+    px = x + radius * (np.sin(course) - math.sin(chi)) + speed * math.cos(target) * (lead - t_turn)
+    py = y - radius * (np.cos(course) - math.cos(chi)) + speed * math.sin(target) * (lead - t_turn)
+    return np.stack([px, py, alt + vz * lead], axis=1)
+
+
+class TrafficForecast:
+    """Where the other aircraft were and will be, on one flight's clock (seconds since its start: the index of a
+    sample of its 1 Hz history), as known at ``now_s``. ``positions(times)`` gives, per aircraft and time, x, y,
+    alt MSL and the uncertainty of the horizontal position (m): up to now, dead-reckoned from the latest report at
+    or before that time (the reports come every second), uncertainty 0; after now, predicted from the last report
+    at or before now by ``model`` (``PREDICTIONS``), uncertain by ``uncertainty_m_s`` per second of lead time up
+    to ``uncertainty_max_m``. Nothing (nan) before an aircraft's first report or once its report is more than
+    ``stale_s`` older than min(t, now). Immutable: a search reads it while the flight records more.
+    """
+
+    def __init__(self, reports: list[np.ndarray], now_s: float, stale_s: float = STALE_S, model: str = "pattern",
+                 uncertainty_m_s: float = UNCERTAINTY_M_S, uncertainty_max_m: float = UNCERTAINTY_MAX_M) -> None:
+        if model not in PREDICTIONS:
+            raise ValueError(f"prediction must be one of {', '.join(PREDICTIONS)}, got {model!r}")
+        #: per aircraft, (n, 7) reports sorted by time: t, x, y, alt, vx, vy, vz
+        self._reports = [np.array(r, dtype=float) for r in reports]
+        self.now_s = float(now_s)
+        self.stale_s = float(stale_s)
+        self.model = model
+        self.uncertainty_m_s = float(uncertainty_m_s)
+        self.uncertainty_max_m = float(uncertainty_max_m)
+        #: per aircraft, the time of its last report at or before now and its predicted path from there
+        self._paths: list[tuple[float, np.ndarray] | None] = []
+        for r in self._reports:
+            r.setflags(write=False)
+            last = r[-1]
+            if self.now_s - last[0] > self.stale_s:
+                self._paths.append(None)
+                continue
+            turn = 0.0
+            if len(r) >= 2 and 0.0 < last[0] - r[-2, 0] <= 2.0 + 1e-9:
+                before = math.atan2(r[-2, 5], r[-2, 4])
+                turn = math.remainder(math.atan2(last[5], last[4]) - before, math.tau) / (last[0] - r[-2, 0])
+            x, y, alt, vx, vy, vz = (float(v) for v in last[1:7])
+            self._paths.append((float(last[0]), _predicted_path(x, y, alt, vx, vy, vz, turn, model)))
+
+    def __len__(self) -> int:
+        return len(self._reports)
+
+    def positions(self, times_s: np.ndarray) -> np.ndarray:
+        """(K, *times.shape, 4) x, y, alt MSL and the horizontal uncertainty (m) of each aircraft at ``times_s``
+        (flight clock), nan where it is not known."""
         t = np.asarray(times_s, dtype=float)
-        out = np.empty((len(aircraft), t.size, 3))
-        for k, s in enumerate(aircraft):
-            dt = t - s.time_s
+        out = np.full((len(self._reports),) + t.shape + (4,), np.nan)
+        known = np.minimum(t, self.now_s)
+        ahead = t > self.now_s
+        for k, (r, path) in enumerate(zip(self._reports, self._paths, strict=True)):
+            i = np.searchsorted(r[:, 0], known, side="right") - 1
+            ok = (i >= 0) & (known - r[np.maximum(i, 0), 0] <= self.stale_s)
+            rep = r[np.maximum(i, 0)]  # (*times, 7)
+            dt = (t - rep[..., 0])[..., None]
+            pos = rep[..., 1:4] + rep[..., 4:7] * dt
+            radius = np.zeros(t.shape)
+            if path is not None and np.any(ahead):
+                t_last, table = path
+                lead = np.clip(t - t_last, 0.0, _TABLE_S - 1e-9)
+                j = lead.astype(np.int64)
+                frac = (lead - j)[..., None]
+                predicted = table[j] * (1.0 - frac) + table[j + 1] * frac
+                beyond = np.maximum(t - t_last - _TABLE_S, 0.0)[..., None] * (table[-1] - table[-2])
+                pos = np.where(ahead[..., None], predicted + beyond, pos)
+                radius = np.where(ahead, np.minimum(self.uncertainty_m_s * (t - self.now_s),
+                                                    self.uncertainty_max_m), 0.0)
+            out[k, ..., :3] = np.where(ok[..., None], pos, np.nan)
+            out[k, ..., 3] = np.where(ok, radius, np.nan)
+        return out
+
+
+class TrafficHistory:
+    """The other aircraft's reports over one flight, on its clock (see ``TrafficForecast``), by ICAO address:
+    ``add`` each picture as it comes (a report already kept, or older than the last kept, is skipped),
+    ``forecast(now)`` for a search. At most MAX_TRACKED aircraft (the first heard) and one report per second each
+    are kept, so a flight's history stays small whatever the link brings."""
+
+    def __init__(self, stale_s: float = STALE_S) -> None:
+        self.stale_s = float(stale_s)
+        self._reports: dict[int, list[tuple[float, ...]]] = {}
+
+    def __len__(self) -> int:
+        return len(self._reports)
+
+    def add(self, aircraft: list[TrafficState], clock_offset_s: float = 0.0) -> None:
+        """Take reports whose ``time_s`` is on a clock ``clock_offset_s`` ahead of the flight's (the simulation time
+        of the flight's start, for a receiver on simulation time)."""
+        for s in aircraft:
+            t = s.time_s - clock_offset_s
+            kept = self._reports.get(s.icao)
+            if kept is None:
+                if len(self._reports) >= MAX_TRACKED:
+                    continue
+                kept = self._reports[s.icao] = []
+            elif t < kept[-1][0] + 1.0 - 1e-9:
+                continue
             moving = math.isfinite(s.speed_m_s) and math.isfinite(s.course_rad)
             vx = s.speed_m_s * math.cos(s.course_rad) if moving else 0.0
             vy = s.speed_m_s * math.sin(s.course_rad) if moving else 0.0
             vz = s.vs_m_s if math.isfinite(s.vs_m_s) else 0.0
-            out[k, :, 0] = s.x_m + vx * dt
-            out[k, :, 1] = s.y_m + vy * dt
-            out[k, :, 2] = s.alt_m_msl + vz * dt
-        return out
+            kept.append((t, s.x_m, s.y_m, s.alt_m_msl, vx, vy, vz))
+
+    def forecast(self, now_s: float, model: str = "pattern") -> TrafficForecast:
+        """What is known at ``now_s`` (flight clock): every report up to then, predicted by ``model``."""
+        reports = []
+        for icao in sorted(self._reports):
+            rows = [r for r in self._reports[icao] if r[0] <= now_s + 1e-9]
+            if rows:
+                reports.append(np.array(rows))
+        return TrafficForecast(reports, now_s, self.stale_s, model)

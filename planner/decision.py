@@ -21,6 +21,7 @@ from numpy.typing import NDArray
 
 from core import airfield
 from core.state import AircraftState, Setpoint
+from core.traffic import TrafficForecast
 from planner.flight import DecisionRecord, judge
 from planner.policy import Policy, ValueFunction
 from planner.primitives import PrimitiveLibrary
@@ -70,14 +71,15 @@ class Planner:
         self._rng = np.random.default_rng(seed)
         self.steps = 0
 
-    def decide(self, flown: Array, in_flight: InFlight | None = None,
-               stop: Callable[[], bool] | None = None) -> Decision:
+    def decide(self, flown: Array, in_flight: InFlight | None = None, stop: Callable[[], bool] | None = None,
+               traffic: TrafficForecast | None = None) -> Decision:
         """The next primitive after ``flown`` (T, 6) 1 Hz samples and, when given, the primitive in flight.
-        ``stop``, checked between batches, ends the search early (someone else took control)."""
+        ``stop``, checked between batches, ends the search early (someone else took control); ``traffic``: the
+        other aircraft on the flight's clock (sample k of ``flown`` at k s), for the separation rules."""
         history = np.asarray(flown, dtype=float)
         if in_flight is not None:
             history = np.concatenate([history, self.library.rollout_one(in_flight.start, in_flight.action)])
-        result = self.search.run(history, seed=int(self._rng.integers(2**63)), stop=stop)
+        result = self.search.run(history, seed=int(self._rng.integers(2**63)), stop=stop, traffic=traffic)
         decision = Decision(self.steps, result, self.library.names[result.action], history[-1].copy())
         self.steps += 1
         return decision
@@ -86,9 +88,11 @@ class Planner:
         """The GUIDED setpoint that flies ``decision``'s primitive from where the aircraft really is."""
         return self.library.setpoint(decision.action, state)
 
-    def record(self, decision: Decision, sim_time_s: float, start: Array, flown: Array) -> DecisionRecord:
-        """``decision`` as flown: its primitive from ``start`` (6,) at ``sim_time_s``, after ``flown`` (T, 6)."""
+    def record(self, decision: Decision, sim_time_s: float, start: Array, flown: Array,
+               traffic: TrafficForecast | None = None) -> DecisionRecord:
+        """``decision`` as flown: its primitive from ``start`` (6,) at ``sim_time_s``, after ``flown`` (T, 6) (and
+        ``traffic``, the other aircraft along it)."""
         predicted = self.library.rollout_one(start, decision.action)
         return DecisionRecord(decision.step, float(sim_time_s), decision.result, decision.name,
-                              np.array(start, dtype=float), predicted, judge(self.rules, flown),
+                              np.array(start, dtype=float), predicted, judge(self.rules, flown, traffic),
                               dict(decision.result.rho_by_rule))

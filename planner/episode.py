@@ -18,6 +18,7 @@ from numpy.typing import NDArray
 from core import airfield
 from core.errors import ConfigError
 from core.state import AircraftState, Setpoint
+from core.traffic import PatternTraffic, TrafficForecast, TrafficHistory
 from planner.decision import Planner
 from planner.flight import (
     DEFAULT_MAX_STEPS,
@@ -54,10 +55,13 @@ class Aircraft(Protocol):
 
 
 def fly_episode(planner: Planner, max_steps: int = DEFAULT_MAX_STEPS, aircraft: Aircraft | None = None,
-                sinks: Sequence[FlightSink] = (), keep_decisions: bool = False) -> Episode:
+                sinks: Sequence[FlightSink] = (), keep_decisions: bool = False,
+                traffic: PatternTraffic | None = None) -> Episode:
     """Fly ``planner.scenario`` in-process from its start state. Success is judged on the flown samples only;
     with ``config.c2 == 0`` the search ignores the rules but the flown trace is still judged by them. The sinks
-    hear every decision and the start and end events (in-process flights have no telemetry or commands)."""
+    hear every decision, the traffic once a second and the start and end events (in-process flights have no
+    telemetry or commands). ``traffic``: other aircraft flying the pattern, reported to the planner every second
+    (as ADS-B would: where each is, its velocity) and predicted by it (``core.traffic.TrafficForecast``)."""
     if max_steps < 1:
         raise ConfigError(f"max_steps must be at least 1, got {max_steps}")
     scenario = planner.scenario
@@ -68,11 +72,27 @@ def fly_episode(planner: Planner, max_steps: int = DEFAULT_MAX_STEPS, aircraft: 
     for sink in sinks:
         sink.on_event(EventRecord(0.0, EVENT_START, f"flying {scenario}", {"scenario": str(scenario)}))
     decisions: list[DecisionRecord] = []
+    seen = TrafficHistory()
+    heard = 0  # seconds of the flight whose traffic the planner has heard
+
+    def hear() -> TrafficForecast | None:
+        nonlocal heard
+        if traffic is None:
+            return None
+        while heard < len(history):
+            aircraft = traffic.states(float(heard))
+            seen.add(aircraft)
+            for sink in sinks:
+                sink.on_traffic(float(heard), aircraft)
+            heard += 1
+        return seen.forecast(history.duration_s)
+
     steps = 0
     for _ in range(max_steps):
-        decision = planner.decide(history.samples)
+        known = hear()
+        decision = planner.decide(history.samples, traffic=known)
         here = history.samples[-1]
-        record = planner.record(decision, history.duration_s, here, history.samples)
+        record = planner.record(decision, history.duration_s, here, history.samples, known)
         if aircraft is None:
             flown = planner.library.rollout_one(here, decision.action)
         else:
@@ -84,7 +104,7 @@ def fly_episode(planner: Planner, max_steps: int = DEFAULT_MAX_STEPS, aircraft: 
             sink.on_decision(record)
         if history.extend(flown):
             break
-    episode = episode_of(scenario, history, steps, planner.rules, decisions)
+    episode = episode_of(scenario, history, steps, planner.rules, decisions, traffic=hear())
     for sink in sinks:
         sink.on_event(EventRecord(history.duration_s, EVENT_END, f"flight ended: {episode.result}",
                                   {"result": episode.result, "event": episode.event, "steps": steps}))

@@ -21,7 +21,7 @@ from numpy.typing import ArrayLike, NDArray
 from core import airfield
 from core.kinematic import STATE_DIM
 from core.state import Telemetry
-from core.traffic import TrafficState
+from core.traffic import TrafficForecast, TrafficState
 from planner.rules import ScenarioRules
 from planner.search import SearchResult
 
@@ -151,11 +151,15 @@ class FlownHistory:
         return self.samples[: max(1, min(n, len(self._rows)))]
 
 
-def judge(scenario_rules: ScenarioRules, trace: Array) -> dict[str, float]:
-    """Robustness of the flown trace (T, 6) under each rule of the scenario, by rule name (metres)."""
+def judge(scenario_rules: ScenarioRules, trace: Array, traffic: TrafficForecast | None = None) -> dict[str, float]:
+    """Robustness of the flown trace (T, 6) under each rule of the scenario, by rule name (metres); ``traffic``:
+    the other aircraft on the trace's clock, for the rules that read a separation signal."""
     if trace.shape[0] < 1:
         return {}
-    return {r.name: float(r.robustness(trace)) for r in scenario_rules.rules}
+    past = None
+    if traffic is not None and any(r.reads_traffic for r in scenario_rules.rules):
+        past = traffic.positions(np.arange(trace.shape[0]))
+    return {r.name: float(r.robustness(trace, past if r.reads_traffic else None)) for r in scenario_rules.rules}
 
 
 def combined_robustness(by_rule: Mapping[str, float]) -> float:
@@ -242,6 +246,8 @@ class Episode:
     robustness: dict[str, float] = field(default_factory=dict)
     decisions: list[DecisionRecord] = field(default_factory=list)
     message: str = ""
+    #: (K, T, 3) the other aircraft along the trace (x, y, alt MSL; nan where not known), None without traffic.
+    traffic: Array | None = None
 
     @property
     def success(self) -> bool:
@@ -261,9 +267,11 @@ class Episode:
 
 
 def episode_of(scenario: airfield.Scenario, history: FlownHistory, steps: int, rules: ScenarioRules,
-               decisions: Sequence[DecisionRecord] = (), *, stopped: tuple[str, str] | None = None) -> Episode:
+               decisions: Sequence[DecisionRecord] = (), *, stopped: tuple[str, str] | None = None,
+               traffic: TrafficForecast | None = None) -> Episode:
     """The finished flight: its result is the event that ended ``history`` (or a timeout), unless ``stopped``
-    = (result, message) says it stopped for another reason first; the rules are judged on the flown trace."""
+    = (result, message) says it stopped for another reason first; the rules are judged on the flown trace (and
+    ``traffic``, the other aircraft along it)."""
     trace = history.samples
     event = airfield.event_name(history.event)
     if history.ended:
@@ -272,4 +280,6 @@ def episode_of(scenario: airfield.Scenario, history: FlownHistory, steps: int, r
         result, message = stopped
     else:
         result, message = RESULT_TIMEOUT, ""
-    return Episode(scenario, result, steps, np.array(trace), event, judge(rules, trace), list(decisions), message)
+    along = None if traffic is None else traffic.positions(np.arange(trace.shape[0]))[..., :3]
+    return Episode(scenario, result, steps, np.array(trace), event, judge(rules, trace, traffic), list(decisions),
+                   message, along)

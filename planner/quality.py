@@ -292,3 +292,30 @@ def flight_quality(trace: ArrayLike, scenario: airfield.Scenario) -> FlightQuali
                          straight_final_m=straight_final_m(s, scenario, goal, to_threshold=goal is not None),
                          time_to_goal_s=None if goal is None else goal * SAMPLE_DT_S,
                          path_length_m=path_length_m(s))
+
+
+#: A loss of separation from other traffic: closer than this horizontally and vertically at once (m); the default
+#: rules' separation minima (``[separation.traffic_sep]``), which the measure keeps even when a run leaves that
+#: rule out, so that runs with and without it are measured alike.
+LOS_HORIZONTAL_M: Final = 500.0
+LOS_VERTICAL_M: Final = 150.0
+
+
+def traffic_separation(trace: ArrayLike, traffic: ArrayLike | None) -> dict[str, Any]:
+    """How close a flown trace (T, 6) came to the other aircraft ``traffic`` (K, T, 3) (x, y, alt MSL at the
+    trace's samples, nan where one was not known): ``closest_m`` the smallest horizontal distance to any of them at
+    a sample where it was also within LOS_VERTICAL_M vertically (None when none ever was), ``loss_of_separation_s``
+    the samples (s) with some aircraft closer than LOS_HORIZONTAL_M and LOS_VERTICAL_M at once, and
+    ``traffic`` the number of aircraft."""
+    s = _check(trace)
+    if traffic is None or np.shape(traffic)[0] == 0:
+        return {"traffic": 0, "closest_m": None, "loss_of_separation_s": 0}
+    q = np.asarray(traffic, dtype=float)
+    h = np.hypot(q[..., 0] - s[:, X], q[..., 1] - s[:, Y])  # (K, T)
+    v = np.abs(q[..., 2] - s[:, 2])
+    near = np.isfinite(q).all(axis=-1) & (v < LOS_VERTICAL_M)  # an aircraft not known is not near
+    close = np.where(near, h, np.inf)
+    closest = float(close.min()) if np.isfinite(close).any() else None
+    loss = int(np.any(near & (h < LOS_HORIZONTAL_M), axis=0).sum())
+    return {"traffic": int(q.shape[0]), "closest_m": None if closest is None else round(closest, 1),
+            "loss_of_separation_s": loss}

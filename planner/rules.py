@@ -10,6 +10,7 @@ File format (see ``planner/data/kbtp_rules.toml``, the default)::
     [rules.landing]
     description = "..."
     robustness_scale = 200           # optional: a meaningful margin in the robustness' units (m here)
+    hard = false                     # optional: true ends a search path that violates it, as a failure
     applies_to = "landing"           # "landing", "takeoff", "all", or a list of scenarios like ["W->R26", "*->R08"]
     formula = "eventually(downwind_{runway} and eventually(base_{runway} and eventually(always(final_{runway}))))"
 
@@ -20,6 +21,19 @@ of the landing or departure direction).
 
 A region's signal is its signed margin in metres: the minimum over its bounds of (value - lower) and
 (upper - value), which is the robustness of the conjunction of its inequalities.
+
+Separation from other traffic is declared like a region, by its minima::
+
+    [separation.traffic_sep]
+    horizontal_m = 500               # also horizontal_ft
+    vertical_m = 150                 # also vertical_ft
+
+Its signal is the margin of "every other aircraft is at least horizontal_m away horizontally or vertical_m
+vertically": the minimum over the aircraft of max(horizontal distance - horizontal_m, vertical distance -
+vertical_m), metres, which is the robustness of the conjunction over the aircraft of (h >= H or v >= V). It needs
+the other aircraft's positions at the samples' times (``signals(..., traffic=)``); with none known it is
+NO_TRAFFIC_MARGIN_M. A rule that reads a separation signal applies only to flights with traffic
+(``compile_scenario(..., traffic=True)``), so that a flight alone is scored exactly as without the rule.
 
 Bounds on what a file may cost, each far above what the shipped files need (in brackets): at most
 MAX_RULES_FILE_BYTES bytes (6.4 kB), MAX_REGIONS regions (18) and MAX_RULES rules (3); region bounds within
@@ -72,6 +86,15 @@ _BOUND_KEYS: dict[str, tuple[str, float, float]] = {
 #: Regions bound x, y and altitude MSL (height above the field is altitude less the field elevation).
 _REGION_AXES = ("x", "y", "alt")
 _PLACEHOLDERS = ("runway", "goal", "start", "runway_heading_deg", "downwind_sign")
+#: Separation keys -> (minimum, metres per unit).
+_SEPARATION_KEYS: dict[str, tuple[str, float]] = {
+    "horizontal_m": ("horizontal", 1.0),
+    "horizontal_ft": ("horizontal", units.FT_TO_M),
+    "vertical_m": ("vertical", 1.0),
+    "vertical_ft": ("vertical", units.FT_TO_M),
+}
+#: A separation signal's value where no other aircraft is known (m): farther than anything at an airfield.
+NO_TRAFFIC_MARGIN_M = 100_000.0
 
 #: Bounds on a rules file (see the module docstring).
 MAX_RULES_FILE_BYTES = 1_000_000
@@ -106,6 +129,33 @@ class Region:
 
 
 @dataclass(frozen=True)
+class Separation:
+    """Separation minima from other traffic (m): the signal is the margin described in the module docstring."""
+
+    name: str
+    horizontal_m: float
+    vertical_m: float
+
+    def margins(self, samples: Array, traffic: Array | None) -> Array:
+        """(..., T) margin of state samples (..., T, 6) from the other aircraft at ``traffic`` (K, ..., T, 3 or 4)
+        (x, y, alt MSL at the samples' times, broadcastable; nan for an aircraft not known then; a fourth column is
+        the uncertainty of a predicted position, m, taken off the horizontal distance: an aircraft that may be
+        anywhere within it is as near as its nearest point)."""
+        s = np.asarray(samples, dtype=float)
+        shape = s.shape[:-1]
+        if traffic is None or traffic.shape[0] == 0:
+            return np.full(shape, NO_TRAFFIC_MARGIN_M)
+        q = np.asarray(traffic, dtype=float)
+        horizontal = np.hypot(q[..., 0] - s[..., X], q[..., 1] - s[..., Y])
+        if q.shape[-1] > 3:
+            horizontal = horizontal - q[..., 3]
+        vertical = np.abs(q[..., 2] - s[..., Z])
+        each = np.maximum(horizontal - self.horizontal_m, vertical - self.vertical_m)  # (K, ..., T)
+        each = np.where(np.isnan(each), NO_TRAFFIC_MARGIN_M, each)
+        return np.minimum(np.broadcast_to(each.min(axis=0), shape), NO_TRAFFIC_MARGIN_M)
+
+
+@dataclass(frozen=True)
 class Rule:
     """One rule of a rules file, before its placeholders are filled."""
 
@@ -116,6 +166,8 @@ class Rule:
     #: A meaningful margin in the units of the formula's robustness (m for regions, degrees for headings): the
     #: search normalises the rule's robustness as tanh(rho / robustness_scale). None: the search's default.
     robustness_scale: float | None = None
+    #: A hard rule: in the search, a path whose trace violates it ends there as a failure (``planner.search``).
+    hard: bool = False
 
     def applies(self, scenario: airfield.Scenario) -> bool:
         for pattern in self.applies_to:
@@ -148,12 +200,17 @@ class RuleSet:
     source: str
     regions: Mapping[str, Region]
     rules: Mapping[str, Rule]
+    separations: Mapping[str, Separation] = field(default_factory=dict)
     _box_cache: dict[tuple[str, ...], tuple[Array, Array]] = field(default_factory=dict, repr=False,
                                                                     compare=False)
 
     @property
     def signal_names(self) -> tuple[str, ...]:
-        return STATE_SIGNALS + tuple(self.regions)
+        return STATE_SIGNALS + tuple(self.regions) + tuple(self.separations)
+
+    def reads_traffic(self, rule: CompiledRule) -> bool:
+        """Whether ``rule`` reads a separation signal (it then applies only to flights with traffic)."""
+        return any(n in self.separations for n in rule.compiled.signal_names)
 
     def instantiate(self, rule: Rule, scenario: airfield.Scenario) -> str:
         """The rule's formula with the scenario's placeholders filled."""
@@ -171,15 +228,17 @@ class RuleSet:
         text = self.instantiate(rule, scenario)
         where = f"{self.source}, rule '{rule.name}' for {scenario}"
         return CompiledRule(rule.name, text, compile_formula(text, self.signal_names, where), self,
-                            rule.robustness_scale)
+                            rule.robustness_scale, rule.hard)
 
     def compile_formula_text(self, text: str, name: str = "formula") -> CompiledRule:
         """A user's formula over the state signals and this file's regions."""
         return CompiledRule(name, text, compile_formula(text, self.signal_names, name), self)
 
-    def compile_scenario(self, scenario: airfield.Scenario) -> ScenarioRules:
-        """Every rule that applies to ``scenario``, compiled, and their conjunction for the search."""
+    def compile_scenario(self, scenario: airfield.Scenario, traffic: bool = False) -> ScenarioRules:
+        """Every rule that applies to ``scenario``, compiled, and their conjunction for the search; the rules that
+        read a separation signal only for a flight with ``traffic``."""
         rules = [self.compile_rule(r, scenario) for r in self.rules_for(scenario)]
+        rules = [r for r in rules if traffic or not self.reads_traffic(r)]
         if not rules:
             return ScenarioRules(scenario, (), None)
         self._check_summaries(scenario, rules)
@@ -221,14 +280,19 @@ class RuleSet:
         return counts
 
     # -- signals --------------------------------------------------------------------------------------------
-    def signals(self, samples: Array, names: Iterable[str] | None = None) -> dict[str, Array]:
-        """Signal arrays (..., T) from state samples (..., T, 6), for ``names`` (default: all)."""
+    def signals(self, samples: Array, names: Iterable[str] | None = None,
+                traffic: Array | None = None) -> dict[str, Array]:
+        """Signal arrays (..., T) from state samples (..., T, 6), for ``names`` (default: all); ``traffic`` (K, ...,
+        T, 3): the other aircraft at the samples' times, for the separation signals (``Separation.margins``)."""
         wanted = list(self.signal_names if names is None else names)
         out = state_signals(samples, [n for n in wanted if n in STATE_SIGNALS])
         region_names = [n for n in wanted if n in self.regions]
         if region_names:
             margins = self.region_margins(samples, region_names)
             out.update(zip(region_names, margins, strict=True))
+        for n in wanted:
+            if n in self.separations:
+                out[n] = self.separations[n].margins(samples, traffic)
         unknown = [n for n in wanted if n not in out]
         if unknown:
             raise RulesError(f"{self.source}: unknown signal(s) {', '.join(unknown)}")
@@ -300,6 +364,7 @@ class CompiledRule:
     compiled: CompiledFormula
     ruleset: RuleSet
     robustness_scale: float | None = None
+    hard: bool = False
 
     @cached_property
     def stages(self) -> tuple[CompiledRule, ...]:
@@ -317,20 +382,25 @@ class CompiledRule:
         atoms = self.compiled.atom_signals
         return atoms if atoms is not None and all(a in self.ruleset.regions for a in atoms) else None
 
-    def leaves(self, samples: Array) -> Array:
-        """(L, ..., T) leaf values for state samples (..., T, 6)."""
+    @cached_property
+    def reads_traffic(self) -> bool:
+        """Whether the rule reads a separation signal (it needs the other aircraft's positions)."""
+        return self.ruleset.reads_traffic(self)
+
+    def leaves(self, samples: Array, traffic: Array | None = None) -> Array:
+        """(L, ..., T) leaf values for state samples (..., T, 6) (``traffic``: see ``RuleSet.signals``)."""
         atoms = self._region_atoms
         if atoms is not None:
             return self.ruleset.region_margins(samples, atoms)
-        return self.compiled.leaf_values(self.ruleset.signals(samples, self.compiled.signal_names))
+        return self.compiled.leaf_values(self.ruleset.signals(samples, self.compiled.signal_names, traffic))
 
-    def robustness(self, samples: Array) -> Array:
+    def robustness(self, samples: Array, traffic: Array | None = None) -> Array:
         """Robustness (metres for region terms) at time 0 of each trace (..., T, 6) -> (...)."""
-        return self.compiled.robustness_leaves(self.leaves(samples))
+        return self.compiled.robustness_leaves(self.leaves(samples, traffic))
 
-    def summarize(self, samples: Array) -> Summary:
+    def summarize(self, samples: Array, traffic: Array | None = None) -> Summary:
         """Prefix summary of one trace (T, 6)."""
-        return self.compiled.summarize(self.leaves(samples))
+        return self.compiled.summarize(self.leaves(samples, traffic))
 
     def extend(self, summary: Summary, samples: Array) -> Summary:
         """Summary after appending samples (m, 6)."""
@@ -371,9 +441,15 @@ class LeafBank:
             self._picks.append((rs, np.array(rows, dtype=np.int64)))
         self._names = [tuple(sorted(names)) for names in self._signals]  # per rule set, the signals its leaves read
 
-    def values(self, samples: Array) -> list[Array]:
-        """Every rule's (L_k, ..., T) leaf values for state samples (..., T, 6)."""
-        distinct = [leaf_values(leaves, ruleset.signals(samples, names))
+    @property
+    def reads_traffic(self) -> bool:
+        """Whether any leaf reads a separation signal (``values`` then wants the traffic)."""
+        return any(n in rs.separations for rs, names in zip(self._rulesets, self._names, strict=True) for n in names)
+
+    def values(self, samples: Array, traffic: Array | None = None) -> list[Array]:
+        """Every rule's (L_k, ..., T) leaf values for state samples (..., T, 6) (``traffic``: see
+        ``RuleSet.signals``)."""
+        distinct = [leaf_values(leaves, ruleset.signals(samples, names, traffic))
                     for ruleset, names, leaves in zip(self._rulesets, self._names, self._leaves, strict=True)]
         return [distinct[rs][rows] for rs, rows in self._picks]
 
@@ -453,15 +529,43 @@ def _parse_region(source: str, name: str, table: Any) -> Region:
     return Region(name, (lower[0], lower[1], lower[2]), (upper[0], upper[1], upper[2]))
 
 
+def _parse_separation(source: str, name: str, table: Any) -> Separation:
+    _check_name(f"{source}, separation", "separation", name)
+    where = f"{source}, separation '{name}'"
+    if not isinstance(table, dict):
+        raise RulesError(f"{where}: must be a table of minima like horizontal_m = 500, vertical_m = 150")
+    if name in STATE_SIGNALS:
+        raise RulesError(f"{where}: the name is taken by a state signal")
+    minima: dict[str, tuple[str, float]] = {}
+    for key, value in table.items():
+        if key not in _SEPARATION_KEYS:
+            raise RulesError(f"{where}: unknown key {_short(key)} (use one of {', '.join(_SEPARATION_KEYS)})")
+        which, scale = _SEPARATION_KEYS[key]
+        if which in minima:
+            raise RulesError(f"{where}: '{key}' and '{minima[which][0]}' both give the {which} minimum")
+        number = _number(value)
+        if number is None or not math.isfinite(number) or number <= 0 or number * scale > airfield.MAX_COORDINATE_M:
+            raise RulesError(f"{where}: '{key}' must be a positive distance, got {_short(value)}")
+        minima[which] = (key, number * scale)
+    missing = [w for w in ("horizontal", "vertical") if w not in minima]
+    if missing:
+        raise RulesError(f"{where}: gives no {' and no '.join(missing)} minimum (e.g. horizontal_m = 500, "
+                         "vertical_m = 150)")
+    return Separation(name, minima["horizontal"][1], minima["vertical"][1])
+
+
 def _parse_rule(source: str, name: str, table: Any) -> Rule:
     _check_name(f"{source}, rules", "rule", name)
     where = f"{source}, rule '{name}'"
     if not isinstance(table, dict):
         raise RulesError(f"{where}: must be a table with 'formula' and 'applies_to'")
-    unknown = set(table) - {"formula", "applies_to", "description", "robustness_scale"}
+    unknown = set(table) - {"formula", "applies_to", "description", "robustness_scale", "hard"}
     if unknown:
         raise RulesError(f"{where}: unknown key(s) {', '.join(_short(k, 30) for k in sorted(unknown)[:5])} "
-                         "(use formula, applies_to, description, robustness_scale)")
+                         "(use formula, applies_to, description, robustness_scale, hard)")
+    hard = table.get("hard", False)
+    if not isinstance(hard, bool):
+        raise RulesError(f"{where}: 'hard' must be true or false, got {_short(hard)}")
     raw_scale = table.get("robustness_scale")
     scale = _number(raw_scale)
     if raw_scale is not None and (scale is None or not math.isfinite(scale) or scale <= 0):
@@ -495,7 +599,7 @@ def _parse_rule(source: str, name: str, table: Any) -> Rule:
     description = table.get("description", "")
     if not isinstance(description, str):
         raise RulesError(f"{where}: 'description' must be a string")
-    return Rule(name, formula, tuple(patterns), description, scale)
+    return Rule(name, formula, tuple(patterns), description, scale, hard)
 
 
 def parse_rules(text: str, source: str) -> RuleSet:
@@ -511,24 +615,30 @@ def parse_rules(text: str, source: str) -> RuleSet:
         raise RulesError(f"{source}: not valid TOML (arrays or tables nested too deeply)") from None
     except ValueError:  # tomllib's ValueError for an integer of more digits than Python converts (4300)
         raise RulesError(f"{source}: not valid TOML (an integer has too many digits to be read)") from None
-    unknown = set(doc) - {"regions", "rules", "meta"}
+    unknown = set(doc) - {"regions", "rules", "separation", "meta"}
     if unknown:
         names = ", ".join(_short(k, 30) for k in sorted(unknown)[:5])
-        raise RulesError(f"{source}: unknown top-level table(s) {names} (use [regions.NAME] and [rules.NAME])")
+        raise RulesError(f"{source}: unknown top-level table(s) {names} (use [regions.NAME], [separation.NAME] "
+                         "and [rules.NAME])")
     regions_doc = doc.get("regions", {})
     rules_doc = doc.get("rules", {})
-    if not isinstance(regions_doc, dict) or not isinstance(rules_doc, dict):
-        raise RulesError(f"{source}: 'regions' and 'rules' must be tables")
+    separation_doc = doc.get("separation", {})
+    if not isinstance(regions_doc, dict) or not isinstance(rules_doc, dict) or not isinstance(separation_doc, dict):
+        raise RulesError(f"{source}: 'regions', 'separation' and 'rules' must be tables")
     if not rules_doc:
         raise RulesError(f"{source}: defines no rules")
-    if len(regions_doc) > MAX_REGIONS:
-        raise RulesError(f"{source}: {len(regions_doc):,} regions, more than the {MAX_REGIONS:,} a rules file may "
-                         "have")
+    if len(regions_doc) + len(separation_doc) > MAX_REGIONS:
+        raise RulesError(f"{source}: {len(regions_doc) + len(separation_doc):,} regions and separations, more than "
+                         f"the {MAX_REGIONS:,} a rules file may have")
     if len(rules_doc) > MAX_RULES:
         raise RulesError(f"{source}: {len(rules_doc):,} rules, more than the {MAX_RULES:,} a rules file may have")
     regions = {name: _parse_region(source, name, t) for name, t in regions_doc.items()}
+    separations = {name: _parse_separation(source, name, t) for name, t in separation_doc.items()}
+    taken = sorted(set(regions) & set(separations))
+    if taken:
+        raise RulesError(f"{source}: '{taken[0]}' names both a region and a separation")
     rules = {name: _parse_rule(source, name, t) for name, t in rules_doc.items()}
-    return RuleSet(source, regions, rules)
+    return RuleSet(source, regions, rules, separations)
 
 
 def load_rules(path: str | Path | None = None) -> RuleSet:

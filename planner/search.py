@@ -13,7 +13,15 @@ scenario's rules), in (-1, 1] whatever the trace, so that c2 weighs the rules ag
 the ground, the boundary) is scored on its samples up to the event; in STL mode (c2 > 0) reaching the wanted
 goal with a rule violated backs up ``violated_goal_value``, not the goal value, unless the flown history has
 already violated that rule whatever follows (``CompiledFormula.best_case``): then no path can mend it and the
-goal is worth its full value again, so a planner that broke a rule still lands instead of wandering.
+goal is worth its full value again, so a planner that broke a rule still lands instead of wandering. A hard rule
+(``hard = true`` in the rules file: the separation from other traffic) is more than a term: in STL mode a child
+whose trace violates it (while the flown history has not) is a terminal failure, ``BROKE_HARD_RULE``, backing
+up the fail value as the ground does, so the search treats a predicted loss of separation as it treats a crash.
+
+Rules that read a separation signal (``planner.rules.Separation``) are scored against the other traffic's
+positions at each sample's time (``core.traffic.TrafficForecast``, on the history's clock: sample k of the history
+is at k s, and a node at depth d ends at len(history) - 1 + d * (samples per primitive) s): where they were along
+the history, where their reports predict them along the tree.
 
 The tree is preallocated arrays (mctx-style), per node (N,) and per edge (N, A); node 0 is the root and nodes are
 numbered in the order they are created (a batch's new nodes get consecutive numbers), so with ``batch=1`` node i
@@ -34,6 +42,7 @@ from numpy.typing import NDArray
 from core import airfield
 from core.errors import ConfigError
 from core.kinematic import STATE_DIM, X, Y, Z
+from core.traffic import TrafficForecast
 from planner.policy import Policy, ValueFunction
 from planner.primitives import PrimitiveLibrary
 from planner.rules import CompiledRule, LeafBank
@@ -48,6 +57,8 @@ NO_PARENT: Final = -1
 UNEXPANDED: Final = -1
 #: Node count used when only a wall-clock budget bounds the search.
 DEFAULT_MAX_NODES: Final = 100_001
+#: The tree's event code of a child whose trace violates a hard rule (beside ``core.airfield``'s codes).
+BROKE_HARD_RULE: Final = 100
 
 
 @dataclass(frozen=True)
@@ -116,9 +127,9 @@ class RuleTrack:
     ``planner.stl.Summary`` with the node as batch axis) when the formula is incremental and the history long
     enough, else one Summary object per node."""
 
-    def __init__(self, rule: CompiledRule, history: Array, n_nodes: int) -> None:
+    def __init__(self, rule: CompiledRule, history: Array, n_nodes: int, traffic: Array | None = None) -> None:
         self.rule = rule
-        root = rule.summarize(history)
+        root = rule.summarize(history, traffic)
         #: the highest robustness any continuation of the history can reach (<= 0: decided violated)
         self.best_case = float(rule.compiled.best_case(root))
         self.arrays = root.coef is not None
@@ -314,17 +325,18 @@ class SearchResult:
 _Undo = tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64], Array, Array, Array, Array]
 
 
-def _up_to_event(kids: Array, at: NDArray[np.int64]) -> Array:
+def _up_to_event(kids: Array, at: NDArray[np.int64]) -> tuple[Array, NDArray[np.int64] | None]:
     """Children's samples (B, A, T, 6) scored up to their first event: each sample after index ``at`` (B, A) (-1
     for no event) repeats the event sample. For formulas whose intervals all start at 0 this gives exactly the
     robustness of the trace cut at the event (``planner.stl.stages.exact_when_padded``); the shipped rules are
-    such formulas, and ``Search`` does not cut when a rule is not."""
+    such formulas, and ``Search`` does not cut when a rule is not. Also returns which sample each one repeats
+    (B, A, T), None when nothing was cut (the traffic is taken at the same times)."""
     if not np.any(at >= 0):
-        return kids
+        return kids, None
     t = np.arange(kids.shape[2])
     last = np.where(at >= 0, at, kids.shape[2] - 1)
     src = np.minimum(t[None, None, :], last[..., None])  # (B, A, T)
-    return np.take_along_axis(kids, src[..., None], axis=2)
+    return np.take_along_axis(kids, src[..., None], axis=2), src
 
 
 def selection_scores(tree: Tree, node: int, config: SearchConfig) -> Array:
@@ -361,6 +373,21 @@ class Search:
         self._cut_at_events = all(exact_when_padded(r.compiled.formula) for r in self.rules)
         #: (R,) rules still open at the root of the current search (not decided violated by the history).
         self._open = np.ones(len(self.rules), dtype=bool)
+        #: (R,) the hard rules (``CompiledRule.hard``).
+        self._hard = np.array([r.hard for r in self.rules], dtype=bool)
+        #: The other traffic of the current search (when a rule reads it), and the time the root's history ends at.
+        self._traffic: TrafficForecast | None = None
+        self._t_root = 0
+
+    def _traffic_at(self, tree: Tree, nodes: NDArray[np.int64], n_samples: int,
+                    src: NDArray[np.int64] | None = None) -> Array | None:
+        """(K, B, 1 or A, T, 3) the traffic at the times of the samples that follow each of ``nodes`` (B,) (``src``
+        (B, A, T): the sample each one repeats, see ``_up_to_event``); None when no rule reads it."""
+        if self._traffic is None:
+            return None
+        end = self._t_root + n_samples * tree.depth[nodes]  # (B,) the time each node's trace ends at
+        offset = np.arange(n_samples)[None, None, :] if src is None else src
+        return self._traffic.positions(end[:, None, None] + 1 + offset)
 
     # -- the steps ------------------------------------------------------------------------------------------
     def _leaf_value(self, event: int, rules_kept: bool, use_stl: bool) -> float:
@@ -387,10 +414,14 @@ class Search:
         tree.child_state[idx] = ends
         by_rule = None
         if use_stl and tree.tracks:
-            scored = _up_to_event(kids, at) if self._cut_at_events else kids
+            scored, src = _up_to_event(kids, at) if self._cut_at_events else (kids, None)
+            traffic = self._traffic_at(tree, idx, kids.shape[2], src)
             by_term = np.stack([track.children(idx, leaves) for track, leaves
-                                in zip(tree.tracks, self._bank.values(scored), strict=True)])  # (T, B, A)
+                                in zip(tree.tracks, self._bank.values(scored, traffic), strict=True)])  # (T, B, A)
             by_rule = by_term[self.shaping.full]
+            if self.config.c2 > 0 and np.any(self._hard & self._open):
+                broke = np.any((by_rule <= 0) & (self._hard & self._open)[:, None, None], axis=0)  # (B, A)
+                tree.child_event[idx] = np.where(broke & (events == airfield.EVENT_NONE), BROKE_HARD_RULE, events)
             tree.rho[idx] = by_rule.min(axis=0)
             tree.rules_kept[idx] = np.all((by_rule > 0) | ~self._open[:, None, None], axis=0)
             tree.h_init[idx] = self.shaping.h(by_term)
@@ -467,10 +498,12 @@ class Search:
             tree.node_visits[nodes] -= 1
 
     # -- the loop -------------------------------------------------------------------------------------------
-    def run(self, history: Array, seed: int | None = None,
-            stop: Callable[[], bool] | None = None) -> SearchResult:
+    def run(self, history: Array, seed: int | None = None, stop: Callable[[], bool] | None = None,
+            traffic: TrafficForecast | None = None) -> SearchResult:
         """Search from the last state of ``history`` (T, 6) 1 Hz flown samples (T >= 1). ``stop``, checked
-        between batches, ends the search early (e.g. when someone else takes control of the aircraft)."""
+        between batches, ends the search early (e.g. when someone else takes control of the aircraft);
+        ``traffic``: the other aircraft on the history's clock, for the rules that read a separation signal
+        (without it they see none)."""
         history = np.asarray(history, dtype=float)
         if history.ndim != 2 or history.shape[1] != STATE_DIM or history.shape[0] < 1:
             raise ConfigError(f"history must be (T >= 1, {STATE_DIM}) samples, got shape {history.shape}")
@@ -482,7 +515,11 @@ class Search:
         limit = min(limit, cfg.n_nodes - 1)
         tree = Tree.allocate(cfg.n_nodes, self.library.n_actions)
         use_stl_inside = cfg.c2 > 0 and bool(self.rules)
-        tree.tracks = [RuleTrack(term, history, cfg.n_nodes) for term in self.shaping.terms]
+        self._traffic = traffic if self._bank.reads_traffic else None
+        self._t_root = history.shape[0] - 1
+        past = None if self._traffic is None else self._traffic.positions(np.arange(history.shape[0]))
+        tree.tracks = [RuleTrack(term, history, cfg.n_nodes, past if term.reads_traffic else None)
+                       for term in self.shaping.terms]
         self._open = np.array([tree.tracks[i].best_case > 0 for i in self.shaping.full], dtype=bool)
         # The root's children are always scored, so that a run without the STL term still reports robustness.
         root_rho = self._expand(tree, np.array([ROOT_INDEX]), history[-1][None], history[None, -20:], rng,
@@ -533,7 +570,10 @@ class Search:
             tree.depth[idx] = tree.depth[parents] + 1
             segments = self.library.rollout_each(tree.state[parents], actions)  # (B, T, 6)
             if use_stl:
-                for track, leaves in zip(tree.tracks, self._bank.values(segments), strict=True):
+                traffic = self._traffic_at(tree, parents, segments.shape[1])
+                if traffic is not None:
+                    traffic = traffic[:, :, 0]  # (K, B, T, 3), like the segments
+                for track, leaves in zip(tree.tracks, self._bank.values(segments, traffic), strict=True):
                     track.extend(parents, idx, leaves)
             self._expand(tree, idx, tree.child_state[parents, actions], segments, rng, use_stl)
         for nodes, acts in paths:

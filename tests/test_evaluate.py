@@ -154,3 +154,31 @@ def test_turns_reach_every_episode_and_the_planner_and_a_bad_choice_is_refused()
     base = EpisodeJob("W->R26", "heuristic", True, 3, simulations=16, max_steps=4, wind="calm")
     a, b = run_job(base), run_job(dataclasses.replace(base, turns="relative"))
     assert a.path != b.path
+
+
+def test_traffic_reaches_the_episode_and_the_separation_rule_is_kept_only_when_asked() -> None:
+    from app.evaluate import run_job, summarise
+
+    on = run_job(_job("W->R26", 3, traffic=2))
+    off = run_job(_job("W->R26", 3, traffic=2, separation=False))
+    alone = run_job(_job("W->R26", 3))
+    assert set(on.robustness_by_rule) == {"landing", "separation"}
+    assert set(off.robustness_by_rule) == set(alone.robustness_by_rule) == {"landing"}
+    assert on.quality["traffic"] == off.quality["traffic"] == 2 and "traffic" not in alone.quality
+    assert on.quality["loss_of_separation_s"] >= 0
+    assert run_job(_job("W->R26", 3, traffic=2)) == on  # the same seed flies the same traffic
+    rows = {r.planner: r for r in summarise([on, off]) if r.scenario == "total"}
+    assert set(rows) == {"heuristic+MCTS+STL+sep", "heuristic+MCTS+STL"}
+    assert rows["heuristic+MCTS+STL+sep"].loss_of_separation_rate in (0.0, 1.0)
+
+
+def test_the_traffic_axis_and_the_separation_modes_make_the_jobs() -> None:
+    jobs = EvaluateOptions(cells="W->R26", policies="heuristic", stl="on", traffic="0,2", episodes=2).jobs()
+    # traffic 0 once; traffic 2 with and without the separation rule
+    assert sorted((j.traffic, j.separation) for j in jobs) == [(0, True)] * 2 + [(2, False)] * 2 + [(2, True)] * 2
+    assert all(not j.separation for j in EvaluateOptions(cells="W->R26", traffic="1", separation="off").jobs())
+    for bad in ("9", "one", "1,,2"):
+        with pytest.raises(ConfigError, match="--traffic"):
+            EvaluateOptions(traffic=bad)
+    with pytest.raises(ConfigError, match="--separation"):
+        EvaluateOptions(separation="maybe")

@@ -62,7 +62,7 @@ class _Planner:
     def __getattr__(self, name: str) -> Any:
         return getattr(self._inner, name)
 
-    def decide(self, flown: np.ndarray, in_flight: Any = None, stop: Any = None) -> Decision:
+    def decide(self, flown: np.ndarray, in_flight: Any = None, stop: Any = None, traffic: Any = None) -> Decision:
         if self.fail_at is not None and self._inner.steps == self.fail_at:
             raise RuntimeError("the prior's weights are NaN")
 
@@ -70,7 +70,7 @@ class _Planner:
             time.sleep(self.batch_s)
             return bool(stop is not None and stop())
 
-        decision = self._inner.decide(flown, in_flight, stop=slow_stop)
+        decision = self._inner.decide(flown, in_flight, stop=slow_stop, traffic=traffic)
         self.simulations.append(decision.result.simulations)
         return decision
 

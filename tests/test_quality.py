@@ -335,3 +335,22 @@ def test_to_dict_and_bad_traces() -> None:
     nan[2, X] = np.nan
     with pytest.raises(ValueError, match="finite"):
         q.flight_quality(nan, LANDING)
+
+
+def test_traffic_separation_counts_the_seconds_closer_than_both_minima() -> None:
+    trace = np.zeros((5, STATE_DIM))
+    trace[:, 0] = [0, 100, 200, 300, 400]
+    trace[:, 2] = 600.0
+    traffic = np.zeros((2, 5, 3))
+    traffic[0, :, 0] = 750.0  # 750..350 m ahead at the same height: below 500 m from sample 3 on
+    traffic[0, :, 2] = 600.0
+    traffic[1, :, 0] = trace[:, 0]  # right overhead, 200 m above: vertically separated
+    traffic[1, :, 2] = 800.0
+    traffic[1, 4] = np.nan  # not known at the last sample
+    got = q.traffic_separation(trace, traffic)
+    assert got == {"traffic": 2, "closest_m": 350.0, "loss_of_separation_s": 2}
+    traffic[1, :, 2] = 700.0  # now 100 m above: a loss at every sample it is known (0-3), with 3-4 from the other
+    traffic[1, 4, 0] = np.nan  # a position only partly known is not known
+    assert q.traffic_separation(trace, traffic)["loss_of_separation_s"] == 5
+    assert q.traffic_separation(trace, traffic)["closest_m"] == 0.0
+    assert q.traffic_separation(trace, None) == {"traffic": 0, "closest_m": None, "loss_of_separation_s": 0}

@@ -34,10 +34,17 @@ def _trace(points: list[tuple[float, float, float]]) -> np.ndarray:
     return out
 
 
+SEP = """
+[separation.sep]
+horizontal_m = 500
+vertical_m = 150
+"""
+
+
 def test_default_rules_compile_for_every_scenario() -> None:
     rs = load_rules()
     counts = rs.check(all_scenarios())
-    assert counts == {"landing": 16, "departure": 16, "straight_out": 16}
+    assert counts == {"landing": 16, "departure": 16, "straight_out": 16, "separation": 32}
     landing = rs.compile_scenario(airfield.Scenario("W", "R26"))
     assert [r.name for r in landing.rules] == ["landing"]
     assert "downwind_26" in landing.combined.text  # type: ignore[union-attr]
@@ -63,6 +70,13 @@ def test_default_rules_compile_for_every_scenario() -> None:
         (GOOD + "\n[rules.inside2\n", r"r.toml: not valid TOML"),
         ("[regions.box]\nx_m = [0, 1]\n", r"r.toml: defines no rules"),
         (GOOD.replace("[regions.box]", "[regions.x]"), r"region 'x': the name is taken by a state signal"),
+        (GOOD + SEP.replace("vertical_m = 150", "vertical_m = -1"), r"separation 'sep': 'vertical_m' must be a "
+         "positive distance"),
+        (GOOD + SEP.replace("vertical_m = 150", ""), r"separation 'sep': gives no vertical minimum"),
+        (GOOD + SEP.replace("vertical_m = 150", "vertical_m = 150\nvertical_ft = 500"), r"both give the vertical"),
+        (GOOD + SEP.replace("horizontal_m", "horizontal_km"), r"separation 'sep': unknown key 'horizontal_km'"),
+        (GOOD + SEP.replace("[separation.sep]", "[separation.box]"), r"'box' names both a region and a separation"),
+        (GOOD.replace('applies_to = "all"', 'applies_to = "all"\nhard = "yes"'), r"'hard' must be true or false"),
     ],
 )
 def test_broken_rules_files_name_file_rule_and_cause(tmp_path: Path, text: str, message: str) -> None:
@@ -260,3 +274,42 @@ def test_robustness_scale_is_read_and_checked(tmp_path: Path) -> None:
     with pytest.raises(RulesError, match="'robustness_scale' must be a positive number"):
         parse_rules(GOOD.replace('applies_to = "all"', 'applies_to = "all"\nrobustness_scale = -1'), "r.toml")
     assert load_rules().rules["straight_out"].robustness_scale == 10.0
+
+
+def test_the_separation_rule_applies_only_to_flights_with_traffic() -> None:
+    rs = load_rules()
+    for scenario in (airfield.Scenario("W", "R26"), airfield.Scenario("R08", "S")):
+        alone = rs.compile_scenario(scenario)
+        busy = rs.compile_scenario(scenario, traffic=True)
+        assert "separation" not in {r.name for r in alone.rules}
+        assert [r.name for r in busy.rules] == [r.name for r in alone.rules] + ["separation"]
+        assert busy.rules[-1].reads_traffic and not any(r.reads_traffic for r in alone.rules)
+    assert "separation" not in load_rules("paper").rules
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(1, 4), st.integers(2, 25), st.integers(0, 2**31 - 1))
+def test_separation_signal_is_the_conjunction_over_aircraft_in_rtamt(aircraft: int, length: int, seed: int) -> None:
+    """``always(sep)`` with K aircraft is rtamt's always(and_k (h_k >= H or v_k >= V)), the distances computed
+    from the same positions; an aircraft not known (nan) drops out."""
+    rs = parse_rules(GOOD + SEP.replace("vertical_m = 150", "vertical_ft = 500"), "r.toml")
+    rng = np.random.default_rng(seed)
+    trace = np.zeros((length, STATE_DIM))
+    trace[:, :3] = rng.uniform([-2000, -2000, 400], [2000, 2000, 900], (length, 3))
+    traffic = rng.uniform([-2000, -2000, 400], [2000, 2000, 900], (aircraft, length, 3))
+    unknown = rng.random((aircraft, length)) < 0.2
+    traffic[unknown] = np.nan
+    rule = rs.compile_formula_text("always(sep)")
+    got = float(rule.robustness(trace, traffic))
+    vertical = 500 * 0.3048
+    clauses, sig = [], {}
+    for k in range(aircraft):
+        known = ~unknown[k]
+        h = np.where(known, np.hypot(traffic[k, :, 0] - trace[:, 0], traffic[k, :, 1] - trace[:, 1]), 1e9)
+        v = np.where(known, np.abs(traffic[k, :, 2] - trace[:, 2]), 1e9)
+        sig[f"h{k}"], sig[f"v{k}"] = h, v
+        clauses.append(f"((h{k} >= 500) or (v{k} >= {vertical!r}))")
+    expected = rtamt_robustness(f"always({' and '.join(clauses)})", sig)
+    assert got == pytest.approx(min(expected, 100_000.0), abs=1e-6)
+    # without traffic the signal is the "nothing known" margin
+    assert float(rule.robustness(trace)) == 100_000.0

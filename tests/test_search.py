@@ -13,10 +13,11 @@ import pytest
 from core import airfield
 from core.errors import ConfigError
 from core.kinematic import CHI, STATE_DIM, V, X, Y, Z
+from core.traffic import TrafficForecast, TrafficHistory, TrafficState
 from planner.policy import HeuristicPolicy, ProgressValue, UniformPolicy
 from planner.primitives import build_library
-from planner.rules import load_rules, parse_rules
-from planner.search import ROOT_INDEX, UNEXPANDED, Search, SearchConfig, selection_scores
+from planner.rules import NO_TRAFFIC_MARGIN_M, load_rules, parse_rules
+from planner.search import BROKE_HARD_RULE, ROOT_INDEX, UNEXPANDED, Search, SearchConfig, selection_scores
 from planner.shaping import credit
 
 LIB = build_library()
@@ -234,3 +235,137 @@ formula = "always(alt < 5000)"
     np.testing.assert_allclose(res.tree.h_init[ROOT_INDEX], expected)
     assert np.any(north < 0) and np.all(low > 0)  # both cases of the credit are exercised
     np.testing.assert_allclose(res.rho, np.minimum(north, low))
+
+
+SEPARATION_RULES = """
+[regions.box]
+x_m = [-20000, 20000]
+y_m = [-20000, 20000]
+alt_m_msl = [0, 5000]
+
+[separation.sep]
+horizontal_m = 500
+vertical_m = 150
+
+[rules.inside]
+applies_to = "all"
+formula = "always(box)"
+
+[rules.apart]
+applies_to = "all"
+formula = "always(sep)"
+robustness_scale = 300
+"""
+
+
+def _traffic_ahead(history: np.ndarray, offset_m: float = 2500.0) -> TrafficForecast:
+    """One aircraft ``offset_m`` ahead of the history's end on its course, at its altitude, flying head-on at 40
+    m/s: its reports every second of the history, constant velocity afterwards."""
+    end = history[-1]
+    ux, uy = math.cos(end[CHI]), math.sin(end[CHI])
+    seen = TrafficHistory()
+    t_now = history.shape[0] - 1
+    for t in range(history.shape[0]):
+        back = 40.0 * (t_now - t)  # it came from farther ahead
+        seen.add([TrafficState(1, "T1", float(t), end[X] + (offset_m + back) * ux, end[Y] + (offset_m + back) * uy,
+                               end[Z], math.atan2(-uy, -ux), 40.0, 0.0)])
+    return seen.forecast(float(t_now))
+
+
+def test_the_tree_scores_separation_against_the_traffic_at_each_samples_time() -> None:
+    """Every expanded node's children: the robustness the tree holds is the separation rule's on the whole trace
+    (history, the path down the tree, the child), with the traffic where the forecast puts it at each sample's
+    time (sample k at k s); so depth is turned into time correctly for the children and for the new nodes."""
+    rs = parse_rules(SEPARATION_RULES, "sep.toml")
+    sc = airfield.Scenario("SW", "R26")
+    rules = rs.compile_scenario(sc, traffic=True).rules
+    assert [r.name for r in rules] == ["inside", "apart"]
+    history = LIB.rollout_one(_state(-3000.0, 0.0, 700.0, 0.0), 0)
+    history = np.concatenate([_state(-3000.0, 0.0, 700.0, 0.0)[None], history])
+    traffic = _traffic_ahead(history)
+    res = Search(sc, UniformPolicy(LIB), ConstantValue(), LIB, rules, SearchConfig(simulations=80)).run(
+        history, seed=2, traffic=traffic)
+    tree = res.tree
+    apart = rules[1]
+    checked = 0
+    deepest = 0
+    for node in range(tree.size):
+        path, n = [], node
+        while tree.parent[n] != -1:
+            path.append((int(tree.parent[n]), int(tree.action[n])))
+            n = int(tree.parent[n])
+        samples = [history] + [LIB.rollout_one(tree.state[p], a) for p, a in reversed(path)]
+        kids = LIB.rollout(tree.state[node][None])[0]
+        for a in range(0, LIB.n_actions, 7):
+            if tree.child_event[node, a] != airfield.EVENT_NONE:
+                continue
+            trace = np.concatenate(samples + [kids[a]])
+            expected = float(apart.robustness(trace, traffic.positions(np.arange(trace.shape[0]))))
+            inside = float(rules[0].robustness(trace))
+            assert tree.rho[node, a] == pytest.approx(min(expected, inside), abs=1e-6)
+            checked += 1
+        deepest = max(deepest, len(path))
+    assert checked > 50 and deepest >= 2
+    # the head-on aircraft is met deeper in the tree: some traces lose separation there, others keep it
+    kept = tree.rho[: tree.size][tree.child_event[: tree.size] == airfield.EVENT_NONE]
+    assert kept.min() < 0 < kept.max()
+
+
+def test_without_a_forecast_the_separation_rule_sees_no_traffic() -> None:
+    rs = parse_rules(SEPARATION_RULES, "sep.toml")
+    sc = airfield.Scenario("SW", "R26")
+    rules = rs.compile_scenario(sc, traffic=True).rules
+    state = _state(-3000.0, 0.0, 700.0, 0.0)
+    res = Search(sc, UniformPolicy(LIB), ConstantValue(), LIB, rules, SearchConfig(simulations=20)).run(
+        state[None], seed=0)
+    assert np.all(res.rho_by_rule["apart"] == NO_TRAFFIC_MARGIN_M)
+
+
+def test_the_separation_rule_steers_the_search_away_from_head_on_traffic() -> None:
+    """Uniform prior, constant value: with the separation rule the search turns away from an aircraft coming
+    head-on (more visits to the children that keep separation than without the rule)."""
+    rs = parse_rules(SEPARATION_RULES, "sep.toml")
+    sc = airfield.Scenario("SW", "R26")
+    state = _state(-3000.0, 0.0, 700.0, 0.0)
+    traffic = _traffic_ahead(state[None], offset_m=1800.0)
+    share = {}
+    for with_rule in (False, True):
+        rules = rs.compile_scenario(sc, traffic=with_rule).rules
+        res = Search(sc, UniformPolicy(LIB), ConstantValue(), LIB, rules, SearchConfig(simulations=600)).run(
+            state[None], seed=1, traffic=traffic)
+        apart = rs.compile_scenario(sc, traffic=True).rules[1]
+        kept = np.array([float(apart.robustness(np.concatenate([state[None], k]),
+                                                traffic.positions(np.arange(21)))) > 0
+                         for k in LIB.rollout(state[None])[0]])
+        assert kept.any() and not kept.all()
+        share[with_rule] = res.visits[kept].sum() / res.visits.sum()
+    assert share[True] > share[False] + 0.2
+
+
+def test_a_hard_rule_ends_a_violating_path_as_a_failure() -> None:
+    """With ``hard = true`` a child whose trace loses separation is a terminal failure (its edge backs up the
+    fail value every visit); the same rule soft leaves it an ordinary child; without the term (c2 = 0) the search
+    ignores the rule, hard or not."""
+    sc = airfield.Scenario("SW", "R26")
+    state = _state(-3000.0, 0.0, 700.0, 0.0)
+    traffic = _traffic_ahead(state[None], offset_m=1800.0)
+    hard_text = SEPARATION_RULES.replace("robustness_scale = 300", "robustness_scale = 300\nhard = true")
+    results = {}
+    for name, text, c2 in (("hard", hard_text, 0.3), ("soft", SEPARATION_RULES, 0.3), ("off", hard_text, 0.0)):
+        rules = parse_rules(text, "sep.toml").compile_scenario(sc, traffic=True).rules
+        assert rules[1].hard == (text == hard_text)
+        cfg = SearchConfig(simulations=300, c2=c2)
+        results[name] = Search(sc, UniformPolicy(LIB), ConstantValue(), LIB, rules, cfg).run(
+            state[None], seed=4, traffic=traffic)
+    hard = results["hard"]
+    lost = hard.rho_by_rule["apart"] <= 0
+    assert lost.any() and not lost.all()
+    events = hard.tree.child_event[ROOT_INDEX]
+    np.testing.assert_array_equal(events == BROKE_HARD_RULE, lost)
+    visited = lost & (hard.visits > 0)
+    assert visited.any()
+    np.testing.assert_allclose(hard.q[visited], SearchConfig().fail_value)
+    for name in ("soft", "off"):
+        assert not np.any(results[name].tree.child_event[: results[name].tree.size] == BROKE_HARD_RULE)
+    # the failures draw fewer visits than the same children as soft violations
+    assert hard.visits[lost].sum() < results["soft"].visits[lost].sum()

@@ -153,10 +153,15 @@ def test_up_to_event_repeats_the_event_sample() -> None:
     kids = LIB.rollout(airfield.start_state("SW")[None, :])  # (1, A, 20, 6)
     at = np.full((1, LIB.n_actions), -1)
     at[0, 3] = 7
-    out = _up_to_event(kids, at)
+    out, src = _up_to_event(kids, at)
     np.testing.assert_array_equal(out[0, 3, :8], kids[0, 3, :8])
     assert np.all(out[0, 3, 8:] == kids[0, 3, 7])
     np.testing.assert_array_equal(np.delete(out, 3, axis=1), np.delete(kids, 3, axis=1))
+    assert src is not None  # which sample each repeats: the traffic is taken at the same times
+    np.testing.assert_array_equal(src[0, 3], np.minimum(np.arange(20), 7))
+    np.testing.assert_array_equal(np.delete(src, 3, axis=1), np.broadcast_to(np.arange(20), (1, LIB.n_actions - 1, 20)))
+    no_event, none = _up_to_event(kids, np.full((1, LIB.n_actions), -1))
+    assert no_event is kids and none is None
 
 
 def _landing_search(text: str, config: SearchConfig) -> tuple[Search, np.ndarray]:

@@ -3,10 +3,12 @@ publishing it in memory and ``python -m sim --traffic N`` over loopback TCP."""
 
 from __future__ import annotations
 
+import json
 import math
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import jsonschema
@@ -19,7 +21,16 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from app.simproc import SimulatorProcess
 from core import airfield
-from core.traffic import ICAO_BASE, MAX_TRAFFIC, PatternTraffic, TrafficState
+from core.traffic import (
+    ICAO_BASE,
+    MAX_TRACKED,
+    MAX_TRAFFIC,
+    UNCERTAINTY_M_S,
+    UNCERTAINTY_MAX_M,
+    PatternTraffic,
+    TrafficHistory,
+    TrafficState,
+)
 from core.units import FT_TO_M
 from core.wind import Wind, WindSpec, runway_into
 from logs import topics
@@ -208,7 +219,8 @@ def test_python_m_sim_refuses_a_bad_traffic_count(bad: str) -> None:
 
 def test_fly_with_traffic_records_what_the_vehicle_reports(tmp_path: Path) -> None:
     """``fly --traffic 2``: the simulator it starts flies two aircraft in the pattern; /traffic holds both once a
-    second of simulation time, each where the pattern traffic of that seed is, valid against its schema."""
+    second of simulation time, each where the pattern traffic of that seed is, valid against its schema; the
+    flight is judged by the separation rule too, against the traffic it heard."""
     log = tmp_path / "flight.mcap"
     done = subprocess.run([sys.executable, "-m", "app", "fly", "--traffic", "2", "--seed", "3", "--speedup", "20",
                            "--max-steps", "2", "--simulations", "30", "--log", str(log), "--json"],
@@ -232,3 +244,88 @@ def test_fly_with_traffic_records_what_the_vehicle_reports(tmp_path: Path) -> No
             assert p["sim_time_s"] - 2.0 <= a["report_time_s"] <= p["sim_time_s"] + 1e-6
             # reported at the first tick of each second: within a tick's flight of the truth at that second
             assert math.hypot(a["x_m"] - want.x_m, a["y_m"] - want.y_m) < 5.0
+    by_rule = json.loads(done.stdout)["robustness_by_rule"]
+    assert set(by_rule) == {"landing", "separation"}
+    # two primitives from SW, kilometres from the pattern: kept, by a margin of kilometres, not "nothing known"
+    assert 1000 < by_rule["separation"] < 20_000
+
+
+def test_the_forecast_is_where_the_aircraft_were_and_their_constant_velocity_after_now() -> None:
+    """Reports every second of a flight: up to now the forecast is exactly where each aircraft was at whole
+    seconds; after now each one's last report flown straight on; nothing before its first report or once its
+    reports are older than stale_s; duplicate and older reports are skipped."""
+    traffic = PatternTraffic(2, seed=5)
+    seen = TrafficHistory()
+    for t in range(0, 61):
+        states = traffic.states(float(t))
+        heard = states if t >= 10 else states[1:]  # aircraft 0 is first heard at 10 s
+        seen.add(heard)
+        seen.add([replace(s, x_m=s.x_m + 999.0) for s in heard])  # the same second again: skipped
+    forecast = seen.forecast(40.0, "cv")
+    assert len(forecast) == 2
+    times = np.arange(0, 41)
+    got = forecast.positions(times)
+    truth = np.array([[[s.x_m, s.y_m, s.alt_m_msl] for s in traffic.states(float(t))] for t in times])
+    np.testing.assert_allclose(got[1, :, :3], truth[:, 1], atol=1e-9)
+    np.testing.assert_allclose(got[0, 10:, :3], truth[10:, 0], atol=1e-9)
+    assert np.isnan(got[0, :10]).all()
+    assert np.all(got[1, :, 3] == 0.0)  # where they were is certain
+    last = traffic.states(40.0)
+    ahead = forecast.positions(np.array([45.0, 70.0, 2000.0]))
+    for k, s in enumerate(last):
+        for j, t in enumerate((45.0, 70.0, 2000.0)):
+            dt = t - 40.0
+            expected = [s.x_m + s.speed_m_s * math.cos(s.course_rad) * dt,
+                        s.y_m + s.speed_m_s * math.sin(s.course_rad) * dt, s.alt_m_msl + s.vs_m_s * dt]
+            np.testing.assert_allclose(ahead[k, j, :3], expected, atol=1e-6)
+    # the uncertainty grows with the lead time, up to its bound
+    np.testing.assert_allclose(ahead[0, :, 3], [5 * UNCERTAINTY_M_S, min(30 * UNCERTAINTY_M_S, UNCERTAINTY_MAX_M),
+                                                UNCERTAINTY_MAX_M])
+    # an aircraft no longer heard: known while its last report is fresh, then not
+    quiet = TrafficHistory(stale_s=10.0)
+    for t in range(0, 21):
+        quiet.add(traffic.states(float(t))[:1])
+    late = quiet.forecast(35.0).positions(np.array([20.0, 29.0, 31.0, 50.0]))[..., :3]
+    assert np.isfinite(late[0, :2]).all() and np.isnan(late[0, 2:]).all()
+    # later reports than now are not in a forecast made at now
+    assert np.allclose(seen.forecast(5.0).positions(np.array([5.0]))[0, 0, :3], truth[5, 1])
+
+
+def test_the_traffic_history_keeps_a_bounded_number_of_aircraft() -> None:
+    seen = TrafficHistory()
+    many = [TrafficState(ICAO_BASE + k, f"T{k}", 0.0, 100.0 * k, 0.0, 600.0, 0.0, 40.0, 0.0) for k in range(50)]
+    seen.add(many)
+    assert len(seen) == MAX_TRACKED
+    assert len(seen.forecast(0.0)) == MAX_TRACKED
+
+
+def test_the_pattern_prediction_finishes_a_turn_on_the_next_leg() -> None:
+    """An aircraft in a left turn from the downwind (+x for runway 26's circuit) is predicted to go on turning at
+    its rate until it flies along +y (the base), then straight: exactly the circuit's quarter turn and base leg,
+    where the constant-velocity prediction flies on along a tangent. Over many circuits the pattern prediction
+    20 s ahead is nearer the truth than constant velocity."""
+    speed, radius = 40.0, 400.0
+    rate = speed / radius
+    seen = TrafficHistory()
+    for t in (0.0, 1.0):  # a left turn that started at t = 0 from course 0 at (0, -1000)
+        chi = rate * t
+        seen.add([TrafficState(1, "T", t, radius * math.sin(chi), -1000.0 + radius * (1 - math.cos(chi)), 600.0,
+                               chi, speed, 0.0)])
+    pattern = seen.forecast(1.0, "pattern").positions(np.array([1.0 + 10.0, 40.0]))[0]
+    quarter_s = (math.pi / 2) / rate
+    chi10 = rate * 11.0
+    np.testing.assert_allclose(pattern[0, :2], [radius * math.sin(chi10), -1000.0 + radius * (1 - math.cos(chi10))],
+                               atol=1e-6)
+    np.testing.assert_allclose(pattern[1, :2], [radius, -1000.0 + radius + speed * (40.0 - quarter_s)], atol=1e-6)
+    errors: dict[str, list[float]] = {"pattern": [], "cv": []}
+    for seed in range(6):
+        traffic = PatternTraffic(3, seed)
+        history = TrafficHistory()
+        for t in range(400):
+            history.add(traffic.states(float(t)))
+            if t % 9 == 4:
+                truth = np.array([[s.x_m, s.y_m] for s in traffic.states(t + 20.0)])
+                for model, got in errors.items():
+                    p = history.forecast(float(t), model).positions(np.array([t + 20.0]))[:, 0, :2]
+                    got.extend(np.hypot(*(p - truth).T))
+    assert np.mean(errors["pattern"]) < 0.85 * np.mean(errors["cv"])
