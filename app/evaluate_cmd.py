@@ -32,11 +32,12 @@ def run_evaluate(options: EvaluateOptions) -> int:
     bar.close()
     rows = summarise(outcomes)
     traffic = any(o.job.traffic for o in outcomes)
+    table = sys.stderr if options.json else sys.stdout  # --json: stdout is the JSON object alone
     print(f"{'planner':<26} {'scenario':<22} {'n':>4} {'success':>8} {'STL score':>10} {'mean rho (m)':>13}"
-          + (f" {'lost sep.':>9}" if traffic else ""))
+          + (f" {'lost sep.':>9}" if traffic else ""), file=table)
     for r in rows:
         print(f"{r.planner:<26} {r.scenario:<22} {r.episodes:>4} {r.success_rate:>8.2f} {r.stl_score:>10.2f} "
-              f"{r.mean_robustness:>13.1f}" + (f" {r.loss_of_separation_rate:>9.2f}" if traffic else ""))
+              f"{r.mean_robustness:>13.1f}" + (f" {r.loss_of_separation_rate:>9.2f}" if traffic else ""), file=table)
     print(f"{len(outcomes)} episodes in {wall_s:.0f} s ({options.sim}, wind {options.wind}"
           + (f", traffic {options.traffic}" if traffic else "") + ")", file=sys.stderr)
     if options.report:

@@ -274,6 +274,21 @@ def write_report(directory: str | os.PathLike[str], options: EvaluateOptions, ou
     for q in quality_rows(outcomes):
         lines.append(f"| {q['planner']} | {q['full_turns']} | {q['turn_reversals']} | {q['straight_final_km']} | "
                      f"{q['time_to_goal_s']} | {q['path_km']} | {q['pattern_share']} | {q['strict_share']} |")
+    if any(o.job.traffic for o in outcomes):
+        lines += ["", "## Other traffic", "",
+                  f"Traffic `{options.traffic}` aircraft flying the pattern of the runway in use (drawn from each "
+                  "episode's seed); +sep: the planner keeps the separation rule (without it the planner ignores the "
+                  "traffic). Lost separation: episodes closer than 500 m horizontally and 150 m vertically to another "
+                  "aircraft at some flown second; closest: the smallest horizontal distance while within 150 m "
+                  "vertically (episodes that came that close).", "",
+                  "| planner | episodes | lost separation | 95% CI | closest (m) |",
+                  "| --- | ---: | ---: | --- | --- |"]
+        for t in totals:
+            mine = [o for o in outcomes if planner_name(o.job.policy, o.job.stl,
+                                                        o.job.traffic > 0 and o.job.separation) == t.planner]
+            closest = [o.quality.get("closest_m") for o in mine if o.job.traffic]
+            lines.append(f"| {t.planner} | {t.episodes} | {_pct(t.loss_of_separation_rate)} | "
+                         f"{_ci(t.loss_of_separation_ci95)} | {_mean(closest)} |")
     lines += ["", "## Flown paths", ""]
     # The outcomes first: a failed plot must not lose the episodes.
     (root / RESULTS_FILE).write_text(json_line({

@@ -283,7 +283,7 @@ class RuleSet:
     def signals(self, samples: Array, names: Iterable[str] | None = None,
                 traffic: Array | None = None) -> dict[str, Array]:
         """Signal arrays (..., T) from state samples (..., T, 6), for ``names`` (default: all); ``traffic`` (K, ...,
-        T, 3): the other aircraft at the samples' times, for the separation signals (``Separation.margins``)."""
+        T, 3 or 4): the other aircraft at the samples' times, for the separation signals (``Separation.margins``)."""
         wanted = list(self.signal_names if names is None else names)
         out = state_signals(samples, [n for n in wanted if n in STATE_SIGNALS])
         region_names = [n for n in wanted if n in self.regions]

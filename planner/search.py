@@ -381,7 +381,7 @@ class Search:
 
     def _traffic_at(self, tree: Tree, nodes: NDArray[np.int64], n_samples: int,
                     src: NDArray[np.int64] | None = None) -> Array | None:
-        """(K, B, 1 or A, T, 3) the traffic at the times of the samples that follow each of ``nodes`` (B,) (``src``
+        """(K, B, 1 or A, T, 4) the traffic at the times of the samples that follow each of ``nodes`` (B,) (``src``
         (B, A, T): the sample each one repeats, see ``_up_to_event``); None when no rule reads it."""
         if self._traffic is None:
             return None
@@ -572,7 +572,7 @@ class Search:
             if use_stl:
                 traffic = self._traffic_at(tree, parents, segments.shape[1])
                 if traffic is not None:
-                    traffic = traffic[:, :, 0]  # (K, B, T, 3), like the segments
+                    traffic = traffic[:, :, 0]  # (K, B, T, 4), like the segments
                 for track, leaves in zip(tree.tracks, self._bank.values(segments, traffic), strict=True):
                     track.extend(parents, idx, leaves)
             self._expand(tree, idx, tree.child_state[parents, actions], segments, rng, use_stl)

@@ -40,7 +40,7 @@ def test_rules_eval_formula_agrees_with_rtamt(tmp_path: Path, capsys: pytest.Cap
     _write_csv(csv, trace)
     formula = "eventually(downwind_26 or (alt > 700 and y < -2000)) and always(agl > 10)"
     assert main(["rules", "eval", "--trace", str(csv), "--formula", formula, "--json"]) == 0
-    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    out = json.loads(capsys.readouterr().out)  # stdout is the JSON object alone; the table goes to stderr
     from planner.traces import states_from_positions
 
     rs = load_rules()
@@ -60,7 +60,7 @@ def test_rules_eval_trajair_scene_with_id(tmp_path: Path, capsys: pytest.Capture
     scene = tmp_path / "scene.txt"
     scene.write_text("\n".join(lines) + "\n")
     assert main(["rules", "eval", "--trace", str(scene), "--rule", "landing", "--id", "7", "--json"]) == 0
-    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    out = json.loads(capsys.readouterr().out)  # stdout is the JSON object alone; the table goes to stderr
     assert out["samples"] == trace.shape[0] and out["robustness"] < 0  # no pattern flown
     assert main(["rules", "eval", "--trace", str(scene), "--rule", "landing"]) == 2
     assert "choose one with --id" in capsys.readouterr().err
@@ -138,7 +138,7 @@ def test_fly_json_last_line_and_exit_code(tmp_path: Path) -> None:
 def test_evaluate_json_shape(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["evaluate", "--cells", "SW->R26,R08->N", "--episodes", "2", "--workers", "1", "--simulations",
                  "30", "--max-steps", "3", "--policy", "heuristic", "--json"]) == 0
-    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    out = json.loads(capsys.readouterr().out)  # stdout is the JSON object alone; the table goes to stderr
     cells = out["cells"]
     assert [(c["scenario"], c["stl"]) for c in cells] == [("SW->R26", False), ("R08->N", False), ("SW->R26", True),
                                                           ("R08->N", True)]

@@ -182,3 +182,16 @@ def test_the_traffic_axis_and_the_separation_modes_make_the_jobs() -> None:
             EvaluateOptions(traffic=bad)
     with pytest.raises(ConfigError, match="--separation"):
         EvaluateOptions(separation="maybe")
+
+
+def test_a_report_with_traffic_has_its_separation_table(tmp_path: Path) -> None:
+    from app.evaluate import run_job
+
+    options = EvaluateOptions(cells="W->R26", policies="heuristic", stl="on", traffic="1", episodes=1,
+                              simulations=16, max_steps=3)
+    outcomes = [run_job(j) for j in options.jobs()]
+    report = write_report(tmp_path, options, outcomes, 1.0).read_text()
+    section = report.split("## Other traffic")[1].split("## Flown paths")[0]
+    assert "| heuristic+MCTS+STL+sep | 1 |" in section and "| heuristic+MCTS+STL | 1 |" in section
+    rebuilt_options, rebuilt, _, _ = read_results(tmp_path)
+    assert rebuilt_options.traffic == "1" and [o.job for o in rebuilt] == [o.job for o in outcomes]
