@@ -108,7 +108,11 @@ def build_parser() -> argparse.ArgumentParser:
                      help="auto: the Cessna 172 primitives if the vehicle's envelope (its AIRSPEED_*, ROLL_LIMIT_DEG, "
                           "TECS_* parameters) admits them, else ones fitted to it (default); c172; airframe")
     fly.add_argument("--traffic", type=_nonneg_int, default=0, metavar="N",
-                     help="other aircraft the started simulator flies in the pattern (0-8; recorded on /traffic)")
+                     help="other aircraft the started simulator flies in the pattern (0-8; recorded on /traffic, "
+                          "kept apart from by the rules' separation rule)")
+    fly.add_argument("--separation", action="store_true",
+                     help="keep the rules' separation rule against the traffic the vehicle reports (ADSB_VEHICLE; "
+                          "on with --traffic)")
     fly.add_argument("--log", metavar="PATH", help="MCAP file to record to (default runs/<time>_<scenario>.mcap)")
     fly.add_argument("--gcs", metavar="URL", help="forward to a ground station, e.g. udpout:127.0.0.1:14550")
     fly.add_argument("--foxglove", nargs="?", const="127.0.0.1:8765", metavar="HOST:PORT",
@@ -227,7 +231,7 @@ def cmd_fly(args: argparse.Namespace) -> int:
                           log=args.log, gcs=args.gcs, json=args.json, wind=args.wind, metar=args.metar,
                           signing_key=args.signing_key, signing_passphrase=args.signing_passphrase,
                           foxglove=args.foxglove, temperature=args.temperature, turns=args.turns,
-                          traffic=args.traffic))
+                          traffic=args.traffic, separation=args.separation))
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:

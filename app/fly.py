@@ -80,7 +80,8 @@ class FlyOptions:
     signing_passphrase: MAVLink 2 signing on the vehicle link and the ground station's (``mav.signing``); a
     simulator ``fly`` starts gets the same key; foxglove: HOST:PORT to serve the flight live to Foxglove
     (``logs.live``); traffic: other aircraft the started simulator flies in the pattern (``python -m sim
-    --traffic``), recorded on /traffic as the vehicle reports them.
+    --traffic``), recorded on /traffic as the vehicle reports them and kept apart from by the rules' separation rule
+    (also with ``separation``, for the traffic a vehicle named by ``connect`` reports).
     """
 
     sim: str = "kinematic"
@@ -110,6 +111,13 @@ class FlyOptions:
     reposition: bool = True
     land: bool = True
     traffic: int = 0
+    separation: bool = False
+
+    @property
+    def keeps_separation(self) -> bool:
+        """Whether the rules' separation rule applies: with the started simulator's traffic, or asked for
+        (``--separation``: a vehicle named by ``--connect`` reports its own ADS-B traffic)."""
+        return self.traffic > 0 or self.separation
 
     def __post_init__(self) -> None:
         if self.metar is not None and self.wind is not None:
@@ -236,7 +244,7 @@ def fly(options: FlyOptions) -> int:
     told = spec.draw(options.seed) if spec.reported else None  # the planner knows a reported wind's mean
     setup = build_setup(scenario, options.policy, options.rules, options.stl, simulations=simulations,
                         budget_s=options.budget, value=options.value, temperature=options.temperature, wind=told,
-                        turns=options.turns, traffic=options.traffic > 0)
+                        turns=options.turns, traffic=options.keeps_separation)
     out_stream = sys.stderr if options.json else sys.stdout
 
     def say(message: str) -> None:
@@ -278,7 +286,7 @@ def fly(options: FlyOptions) -> int:
                 setup = build_setup(scenario, options.policy, options.rules, options.stl, simulations=simulations,
                                     budget_s=options.budget, value=options.value,
                                     temperature=options.temperature, library=library, wind=told,
-                                    turns=options.turns, traffic=options.traffic > 0)
+                                    turns=options.turns, traffic=options.keeps_separation)
             max_steps = options.max_steps or scaled_steps(DEFAULT_MAX_STEPS, library)
             sinks: list[FlightSink] = [RecorderSink(rec)]
             station = None

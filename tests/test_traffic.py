@@ -38,6 +38,7 @@ from logs.reader import read_flight
 from mav import plane
 from mav.messages import codec
 from mav.transport import MemoryPeer
+from planner.rules import NO_TRAFFIC_MARGIN_M
 from sim.inprocess import make_backend
 from sim.vehicle import Vehicle, initial_conditions
 
@@ -329,3 +330,13 @@ def test_the_pattern_prediction_finishes_a_turn_on_the_next_leg() -> None:
                     p = history.forecast(float(t), model).positions(np.array([t + 20.0]))[:, 0, :2]
                     got.extend(np.hypot(*(p - truth).T))
     assert np.mean(errors["pattern"]) < 0.85 * np.mean(errors["cv"])
+
+
+def test_fly_separation_keeps_the_rule_with_no_traffic_heard(tmp_path: Path) -> None:
+    """``fly --separation`` with no traffic: the separation rule judges the flight, and with nobody heard its
+    margin is the "nothing known" one."""
+    done = subprocess.run([sys.executable, "-m", "app", "fly", "--separation", "--speedup", "20", "--max-steps", "1",
+                           "--simulations", "20", "--log", str(tmp_path / "f.mcap"), "--json"],
+                          capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert done.returncode in (0, 1), done.stderr
+    assert json.loads(done.stdout)["robustness_by_rule"]["separation"] == NO_TRAFFIC_MARGIN_M
