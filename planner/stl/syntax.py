@@ -179,7 +179,7 @@ def _first_use(text: str, name: str) -> str:
     return f"column {m.start() + 1}" if m else "unknown column"
 
 
-def _listing(names: Sequence[str], most: int = 25) -> str:
+def _listing(names: Sequence[str], most: int = 20) -> str:
     """Names joined by commas, the first ``most`` of them and how many more."""
     shown = ", ".join(names[:most])
     return shown if len(names) <= most else f"{shown} and {len(names) - most} more"
