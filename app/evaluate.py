@@ -10,6 +10,7 @@ setpoint in the episode's wind, drawn from the episode's seed (``core.wind``). E
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
@@ -200,7 +201,7 @@ def parse_traffic(text: str) -> list[int]:
     counts: list[int] = []
     for part in text.split(","):
         part = part.strip()
-        if not part.isdigit() or not 0 <= int(part) <= MAX_TRAFFIC:
+        if not re.fullmatch(r"[0-9]{1,2}", part) or not 0 <= int(part) <= MAX_TRAFFIC:
             raise ConfigError(f"--traffic takes aircraft counts 0-{MAX_TRAFFIC} separated by commas, got {text!r}")
         counts.append(int(part))
     return list(dict.fromkeys(counts))

@@ -26,7 +26,6 @@ from app.evaluate import (
     EpisodeJob,
     EpisodeOutcome,
     EvaluateOptions,
-    cell_result,
     mean_interval,
     planner_name,
     summarise,
@@ -73,14 +72,19 @@ def _share(k: int, n: int) -> str:
     return f"{k}/{n}" + (f" ({k / n:.2f})" if n else "")
 
 
+def _planner_of(o: EpisodeOutcome) -> str:
+    """The planner's name in the table (with "+sep" when it kept the separation rule in traffic)."""
+    return planner_name(o.job.policy, o.job.stl, o.job.traffic > 0 and o.job.separation)
+
+
 def quality_rows(outcomes: Sequence[EpisodeOutcome]) -> list[dict[str, Any]]:
     """Per planner: mean 360s, reversals, straight final (km, landings that reached the goal), time to the goal
     (s), path length (km), and the share of the landings that reached the goal with every rule satisfied which flew
     a straight final >= GOOD_FINAL_M and no 360 once in the pattern (``pattern_share``) or none at all
     (``strict_share``)."""
     out = []
-    for policy, stl in dict.fromkeys((o.job.policy, o.job.stl) for o in outcomes):
-        mine = [o for o in outcomes if (o.job.policy, o.job.stl) == (policy, stl)]
+    for name in dict.fromkeys(_planner_of(o) for o in outcomes):
+        mine = [o for o in outcomes if _planner_of(o) == name]
         landings = [o for o in mine if airfield.Scenario.parse(o.job.scenario).is_landing]
         landed = [o for o in landings if o.success]
         good = [o for o in landings if o.satisfied and o.success]
@@ -89,7 +93,7 @@ def quality_rows(outcomes: Sequence[EpisodeOutcome]) -> list[dict[str, Any]]:
         flew = [o for o in long_final if o.quality.get("pattern_full_turns", o.quality["full_turns"]) == 0]
         strict = [o for o in long_final if o.quality["full_turns"] == 0]
         out.append({
-            "planner": planner_name(policy, stl), "episodes": len(mine),
+            "planner": name, "episodes": len(mine),
             "full_turns": _mean([o.quality["full_turns"] for o in mine]),
             "turn_reversals": _mean([o.quality["turn_reversals"] for o in mine]),
             "straight_final_km": _mean([o.quality["straight_final_m"] / 1000.0 for o in landed]),
@@ -104,9 +108,8 @@ def quality_rows(outcomes: Sequence[EpisodeOutcome]) -> list[dict[str, Any]]:
 def _totals_plot(outcomes: Sequence[EpisodeOutcome], path: Path) -> None:
     from matplotlib.figure import Figure
 
-    planners = list(dict.fromkeys((o.job.policy, o.job.stl) for o in outcomes))
-    totals = [cell_result([o for o in outcomes if (o.job.policy, o.job.stl) == p], p[0], p[1], "total")
-              for p in planners]
+    totals = [r for r in summarise(outcomes) if r.scenario == "total"]
+    planners = [t.planner for t in totals]
     fig = Figure(figsize=(7.5, 3.6), layout="constrained")
     ax = fig.add_subplot()
     x = np.arange(len(planners))
@@ -116,10 +119,11 @@ def _totals_plot(outcomes: Sequence[EpisodeOutcome], path: Path) -> None:
         off = (k - 0.5) * 0.36
         err = np.clip(np.array([[v - c[0], c[1] - v] for v, c in zip(value, ci, strict=True)]).T, 0.0, None)
         ax.bar(x + off, value, 0.34, yerr=err, capsize=3, color=colour, alpha=0.85, label=label)
-        paper = [PAPER_TOTALS.get(p, (math.nan, math.nan))[k] for p in planners]
+        paper = [PAPER_TOTALS.get((t.policy, t.stl), (math.nan, math.nan))[k] if not t.separation else math.nan
+                 for t in totals]
         ax.scatter(x + off, paper, marker="_", s=420, color="black", zorder=5,
                    label="paper (Table I)" if k == 0 else None)
-    ax.set_xticks(x, [planner_name(*p) for p in planners], fontsize=8)
+    ax.set_xticks(x, planners, fontsize=8)
     ax.set_ylim(0, 1.05)
     ax.set_ylabel("rate (95% Wilson interval)")
     ax.legend(fontsize=8, loc="upper left", ncols=3)
@@ -284,10 +288,9 @@ def write_report(directory: str | os.PathLike[str], options: EvaluateOptions, ou
                   "| planner | episodes | lost separation | 95% CI | closest (m) |",
                   "| --- | ---: | ---: | --- | --- |"]
         for t in totals:
-            mine = [o for o in outcomes if planner_name(o.job.policy, o.job.stl,
-                                                        o.job.traffic > 0 and o.job.separation) == t.planner]
-            closest = [o.quality.get("closest_m") for o in mine if o.job.traffic]
-            lines.append(f"| {t.planner} | {t.episodes} | {_pct(t.loss_of_separation_rate)} | "
+            in_traffic = [o for o in outcomes if _planner_of(o) == t.planner and o.job.traffic]
+            closest = [o.quality.get("closest_m") for o in in_traffic]
+            lines.append(f"| {t.planner} | {len(in_traffic)} | {_pct(t.loss_of_separation_rate)} | "
                          f"{_ci(t.loss_of_separation_ci95)} | {_mean(closest)} |")
     lines += ["", "## Flown paths", ""]
     # The outcomes first: a failed plot must not lose the episodes.

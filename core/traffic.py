@@ -266,8 +266,8 @@ class TrafficForecast:
     sample of its 1 Hz history), as known at ``now_s``. ``positions(times)`` gives, per aircraft and time, x, y,
     alt MSL and the uncertainty of the horizontal position (m): up to now, dead-reckoned from the latest report at
     or before that time (the reports come every second), uncertainty 0; after now, predicted from the last report
-    at or before now by ``model`` (``PREDICTIONS``), uncertain by ``uncertainty_m_s`` per second of lead time up
-    to ``uncertainty_max_m``. Nothing (nan) before an aircraft's first report or once its report is more than
+    at or before now by ``model`` (``PREDICTIONS``), uncertain by ``uncertainty_m_s`` per second since that report
+    up to ``uncertainty_max_m``. Nothing (nan) before an aircraft's first report or once its report is more than
     ``stale_s`` older than min(t, now). Immutable: a search reads it while the flight records more.
     """
 
@@ -291,7 +291,8 @@ class TrafficForecast:
                 self._paths.append(None)
                 continue
             turn = 0.0
-            if len(r) >= 2 and 0.0 < last[0] - r[-2, 0] <= 2.0 + 1e-9:
+            moving = math.hypot(last[4], last[5]) > 0.0 and len(r) >= 2 and math.hypot(r[-2, 4], r[-2, 5]) > 0.0
+            if moving and 0.0 < last[0] - r[-2, 0] <= 2.0 + 1e-9:  # a report without velocity gives no turn
                 before = math.atan2(r[-2, 5], r[-2, 4])
                 turn = math.remainder(math.atan2(last[5], last[4]) - before, math.tau) / (last[0] - r[-2, 0])
             x, y, alt, vx, vy, vz = (float(v) for v in last[1:7])
@@ -322,7 +323,7 @@ class TrafficForecast:
                 predicted = table[j] * (1.0 - frac) + table[j + 1] * frac
                 beyond = np.maximum(t - t_last - _TABLE_S, 0.0)[..., None] * (table[-1] - table[-2])
                 pos = np.where(ahead[..., None], predicted + beyond, pos)
-                radius = np.where(ahead, np.minimum(self.uncertainty_m_s * (t - self.now_s),
+                radius = np.where(ahead, np.minimum(self.uncertainty_m_s * (t - t_last),
                                                     self.uncertainty_max_m), 0.0)
             out[k, ..., :3] = np.where(ok[..., None], pos, np.nan)
             out[k, ..., 3] = np.where(ok, radius, np.nan)
@@ -332,8 +333,9 @@ class TrafficForecast:
 class TrafficHistory:
     """The other aircraft's reports over one flight, on its clock (see ``TrafficForecast``), by ICAO address:
     ``add`` each picture as it comes (a report already kept, or older than the last kept, is skipped),
-    ``forecast(now)`` for a search. At most MAX_TRACKED aircraft (the first heard) and one report per second each
-    are kept, so a flight's history stays small whatever the link brings."""
+    ``forecast(now)`` for a search. At most MAX_TRACKED aircraft and one report per second each are kept, so a
+    flight's history stays small whatever the link brings: a new address takes the place of the one heard longest
+    ago once that one is stale, and is not kept while all are fresh."""
 
     def __init__(self, stale_s: float = STALE_S) -> None:
         self.stale_s = float(stale_s)
@@ -350,7 +352,10 @@ class TrafficHistory:
             kept = self._reports.get(s.icao)
             if kept is None:
                 if len(self._reports) >= MAX_TRACKED:
-                    continue
+                    oldest = min(self._reports, key=lambda a: self._reports[a][-1][0])
+                    if t - self._reports[oldest][-1][0] <= self.stale_s:
+                        continue
+                    del self._reports[oldest]
                 kept = self._reports[s.icao] = []
             elif t < kept[-1][0] + 1.0 - 1e-9:
                 continue

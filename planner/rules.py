@@ -36,10 +36,10 @@ NO_TRAFFIC_MARGIN_M. A rule that reads a separation signal applies only to fligh
 (``compile_scenario(..., traffic=True)``), so that a flight alone is scored exactly as without the rule.
 
 Bounds on what a file may cost, each far above what the shipped files need (in brackets): at most
-MAX_RULES_FILE_BYTES bytes (6.4 kB), MAX_REGIONS regions (18) and MAX_RULES rules (3); region bounds within
-``airfield.MAX_COORDINATE_M`` of the origin; each formula within the bounds of ``planner.stl.syntax`` (size,
-nesting, horizon); and, per scenario, prefix summaries of at most MAX_SUMMARY_NUMBERS numbers per search node
-over all its rules and their stages (544). Names are plain ASCII identifiers that rtamt does not reserve.
+MAX_RULES_FILE_BYTES bytes (7.9 kB), MAX_REGIONS regions and separations (21) and MAX_RULES rules (4); region bounds
+within ``airfield.MAX_COORDINATE_M`` of the origin; each formula within the bounds of ``planner.stl.syntax`` (size,
+nesting, horizon); and, per scenario, prefix summaries of at most MAX_SUMMARY_NUMBERS numbers per search node over
+all its rules and their stages (544). Names are plain ASCII identifiers that rtamt does not reserve.
 """
 
 from __future__ import annotations
@@ -227,8 +227,11 @@ class RuleSet:
     def compile_rule(self, rule: Rule, scenario: airfield.Scenario) -> CompiledRule:
         text = self.instantiate(rule, scenario)
         where = f"{self.source}, rule '{rule.name}' for {scenario}"
-        return CompiledRule(rule.name, text, compile_formula(text, self.signal_names, where), self,
-                            rule.robustness_scale, rule.hard)
+        compiled = compile_formula(text, self.signal_names, where)
+        if rule.hard and not _is_sample_safety(compiled.formula):
+            raise RulesError(f"{where}: 'hard' needs a rule of the form always(...) whose inside reads one sample at "
+                             "a time (no temporal operator in it), as a separation rule is")
+        return CompiledRule(rule.name, text, compiled, self, rule.robustness_scale, rule.hard)
 
     def compile_formula_text(self, text: str, name: str = "formula") -> CompiledRule:
         """A user's formula over the state signals and this file's regions."""
@@ -467,6 +470,15 @@ class ScenarioRules:
 # ---------------------------------------------------------------------------------------------------------------
 # Loading
 # ---------------------------------------------------------------------------------------------------------------
+
+
+def _is_sample_safety(f: Formula) -> bool:
+    """Whether ``f`` is always(phi), unbounded, with no temporal operator in phi: a safety property that every
+    stretch of samples can be judged on alone (what a hard rule must be)."""
+    def temporal(g: Formula) -> bool:
+        return g.op in ("eventually", "always", "until") or any(temporal(c) for c in g.children)
+
+    return f.op == "always" and f.interval is None and not any(temporal(c) for c in f.children)
 
 
 def _short(value: Any, most: int = 60) -> str:

@@ -14,9 +14,11 @@ the ground, the boundary) is scored on its samples up to the event; in STL mode 
 goal with a rule violated backs up ``violated_goal_value``, not the goal value, unless the flown history has
 already violated that rule whatever follows (``CompiledFormula.best_case``): then no path can mend it and the
 goal is worth its full value again, so a planner that broke a rule still lands instead of wandering. A hard rule
-(``hard = true`` in the rules file: the separation from other traffic) is more than a term: in STL mode a child
-whose trace violates it (while the flown history has not) is a terminal failure, ``BROKE_HARD_RULE``, backing
-up the fail value as the ground does, so the search treats a predicted loss of separation as it treats a crash.
+(``hard = true`` in the rules file, always(phi) with phi read one sample at a time: the separation from other
+traffic) is more than a term: in STL mode a child whose own samples violate it is a terminal failure,
+``BROKE_HARD_RULE``, backing up the fail value as the ground does, so the search treats a predicted loss of
+separation as it treats a crash; judged on the child's samples alone, so neither a loss already flown nor one
+predicted on the primitive in flight switches it off (a path to a node kept it on every primitive before).
 
 Rules that read a separation signal (``planner.rules.Separation``) are scored against the other traffic's
 positions at each sample's time (``core.traffic.TrafficForecast``, on the history's clock: sample k of the history
@@ -373,8 +375,8 @@ class Search:
         self._cut_at_events = all(exact_when_padded(r.compiled.formula) for r in self.rules)
         #: (R,) rules still open at the root of the current search (not decided violated by the history).
         self._open = np.ones(len(self.rules), dtype=bool)
-        #: (R,) the hard rules (``CompiledRule.hard``).
-        self._hard = np.array([r.hard for r in self.rules], dtype=bool)
+        #: The shaping terms of the hard rules (``CompiledRule.hard``: each is its rule's only term).
+        self._hard_terms = [int(self.shaping.full[k]) for k, r in enumerate(self.rules) if r.hard]
         #: The other traffic of the current search (when a rule reads it), and the time the root's history ends at.
         self._traffic: TrafficForecast | None = None
         self._t_root = 0
@@ -416,11 +418,14 @@ class Search:
         if use_stl and tree.tracks:
             scored, src = _up_to_event(kids, at) if self._cut_at_events else (kids, None)
             traffic = self._traffic_at(tree, idx, kids.shape[2], src)
+            bank = self._bank.values(scored, traffic)
             by_term = np.stack([track.children(idx, leaves) for track, leaves
-                                in zip(tree.tracks, self._bank.values(scored, traffic), strict=True)])  # (T, B, A)
+                                in zip(tree.tracks, bank, strict=True)])  # (T, B, A)
             by_rule = by_term[self.shaping.full]
-            if self.config.c2 > 0 and np.any(self._hard & self._open):
-                broke = np.any((by_rule <= 0) & (self._hard & self._open)[:, None, None], axis=0)  # (B, A)
+            if self.config.c2 > 0 and self._hard_terms:
+                broke = np.zeros(events.shape, dtype=bool)
+                for k in self._hard_terms:  # always(phi) on the child's own samples
+                    broke |= self.shaping.terms[k].compiled.robustness_leaves(bank[k]) <= 0
                 tree.child_event[idx] = np.where(broke & (events == airfield.EVENT_NONE), BROKE_HARD_RULE, events)
             tree.rho[idx] = by_rule.min(axis=0)
             tree.rules_kept[idx] = np.all((by_rule > 0) | ~self._open[:, None, None], axis=0)

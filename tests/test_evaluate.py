@@ -165,11 +165,14 @@ def test_traffic_reaches_the_episode_and_the_separation_rule_is_kept_only_when_a
     assert set(on.robustness_by_rule) == {"landing", "separation"}
     assert set(off.robustness_by_rule) == set(alone.robustness_by_rule) == {"landing"}
     assert on.quality["traffic"] == off.quality["traffic"] == 2 and "traffic" not in alone.quality
-    assert on.quality["loss_of_separation_s"] >= 0
+    # without the rule the planner ignores the traffic: it flies exactly the flight without any
+    assert off.path == alone.path and off.robustness_by_rule == alone.robustness_by_rule
     assert run_job(_job("W->R26", 3, traffic=2)) == on  # the same seed flies the same traffic
-    rows = {r.planner: r for r in summarise([on, off]) if r.scenario == "total"}
+    rows = {r.planner: r for r in summarise([on, off, alone]) if r.scenario == "total"}
     assert set(rows) == {"heuristic+MCTS+STL+sep", "heuristic+MCTS+STL"}
-    assert rows["heuristic+MCTS+STL+sep"].loss_of_separation_rate in (0.0, 1.0)
+    assert rows["heuristic+MCTS+STL+sep"].loss_of_separation_rate == float(on.quality["loss_of_separation_s"] > 0)
+    assert rows["heuristic+MCTS+STL"].episodes == 2  # the episode alone counts, its traffic share only off's
+    assert rows["heuristic+MCTS+STL"].loss_of_separation_rate == float(off.quality["loss_of_separation_s"] > 0)
 
 
 def test_the_traffic_axis_and_the_separation_modes_make_the_jobs() -> None:
@@ -177,7 +180,7 @@ def test_the_traffic_axis_and_the_separation_modes_make_the_jobs() -> None:
     # traffic 0 once; traffic 2 with and without the separation rule
     assert sorted((j.traffic, j.separation) for j in jobs) == [(0, True)] * 2 + [(2, False)] * 2 + [(2, True)] * 2
     assert all(not j.separation for j in EvaluateOptions(cells="W->R26", traffic="1", separation="off").jobs())
-    for bad in ("9", "one", "1,,2"):
+    for bad in ("9", "one", "1,,2", "\u00b2", "1" * 5000):
         with pytest.raises(ConfigError, match="--traffic"):
             EvaluateOptions(traffic=bad)
     with pytest.raises(ConfigError, match="--separation"):

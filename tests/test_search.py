@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from core import airfield
-from core.errors import ConfigError
+from core.errors import ConfigError, RulesError
 from core.kinematic import CHI, STATE_DIM, V, X, Y, Z
 from core.traffic import TrafficForecast, TrafficHistory, TrafficState
 from planner.policy import HeuristicPolicy, ProgressValue, UniformPolicy
@@ -369,3 +369,31 @@ def test_a_hard_rule_ends_a_violating_path_as_a_failure() -> None:
         assert not np.any(results[name].tree.child_event[: results[name].tree.size] == BROKE_HARD_RULE)
     # the failures draw fewer visits than the same children as soft violations
     assert hard.visits[lost].sum() < results["soft"].visits[lost].sum()
+
+
+def test_a_hard_rule_is_judged_on_each_childs_own_samples() -> None:
+    """A loss of separation already in the history (here: the primitive in flight, predicted into a conflict, as
+    the closed loop plans) does not switch the hard rule off: children that keep separation on their own samples
+    are ordinary, those that lose it fail. A hard rule must be a safety rule read one sample at a time."""
+    sc = airfield.Scenario("SW", "R26")
+    start = _state(-3000.0, 0.0, 700.0, 0.0)
+    history = np.concatenate([start[None], LIB.rollout_one(start, 0)])  # 20 s straight on, into the traffic
+    end = history[-1]
+    seen = TrafficHistory()
+    seen.add([TrafficState(1, "T1", 0.0, start[X] + 300.0, start[Y], start[Z], 0.0, 80.0, 0.0),  # pulls away ahead
+              TrafficState(2, "T2", 0.0, end[X] + 2500.0 + 800.0, end[Y], end[Z], math.pi, 40.0, 0.0)])  # head-on
+    traffic = seen.forecast(0.0, "cv")
+    hard_text = SEPARATION_RULES.replace("robustness_scale = 300", "robustness_scale = 300\nhard = true")
+    rules = parse_rules(hard_text, "sep.toml").compile_scenario(sc, traffic=True).rules
+    res = Search(sc, UniformPolicy(LIB), ConstantValue(), LIB, rules, SearchConfig(simulations=60)).run(
+        history, seed=0, traffic=traffic)
+    assert np.all(res.rho_by_rule["apart"] < 0)  # the history itself lost separation
+    events = res.tree.child_event[ROOT_INDEX]
+    kids = LIB.rollout(end[None])[0]
+    own = np.array([float(rules[1].robustness(k, traffic.positions(np.arange(21, 41)))) for k in kids])
+    assert (own > 0).any() and (own <= 0).any()
+    np.testing.assert_array_equal(events == BROKE_HARD_RULE, own <= 0)
+    for bad in ("always(eventually[0,5](sep))", "eventually(sep)", "always[0,10](sep)"):
+        with pytest.raises(RulesError, match="'hard' needs a rule of the form always"):
+            parse_rules(hard_text.replace('formula = "always(sep)"', f'formula = "{bad}"'),
+                        "sep.toml").compile_scenario(sc, traffic=True)

@@ -293,11 +293,26 @@ def test_the_forecast_is_where_the_aircraft_were_and_their_constant_velocity_aft
 
 
 def test_the_traffic_history_keeps_a_bounded_number_of_aircraft() -> None:
-    seen = TrafficHistory()
+    """At most MAX_TRACKED addresses: a new one waits while all are fresh and takes the place of the one heard
+    longest ago once that one is stale; a report without velocity gives no turn to the next one."""
+    seen = TrafficHistory(stale_s=10.0)
     many = [TrafficState(ICAO_BASE + k, f"T{k}", 0.0, 100.0 * k, 0.0, 600.0, 0.0, 40.0, 0.0) for k in range(50)]
     seen.add(many)
     assert len(seen) == MAX_TRACKED
     assert len(seen.forecast(0.0)) == MAX_TRACKED
+    newcomer = TrafficState(ICAO_BASE + 99, "NEW", 5.0, 0.0, 5000.0, 600.0, 0.0, 40.0, 0.0)
+    seen.add([newcomer])
+    at5 = seen.forecast(5.0).positions(np.array([5.0]))[:, 0, :2].tolist()
+    assert len(at5) == MAX_TRACKED and [0.0, 5000.0] not in at5  # all 32 fresh: the newcomer waits
+    seen.add([TrafficState(ICAO_BASE + k, f"T{k}", 20.0, 100.0 * k, 0.0, 600.0, 0.0, 40.0, 0.0) for k in range(1, 32)])
+    seen.add([replace(newcomer, time_s=20.0)])  # T0 was last heard at 0 s: stale, its place is taken
+    got = seen.forecast(20.0).positions(np.array([20.0]))[:, 0, :2]
+    assert len(seen) == MAX_TRACKED and [0.0, 5000.0] in got.tolist()
+    still = TrafficHistory()
+    still.add([TrafficState(1, "S", 0.0, 0.0, 0.0, 600.0, math.nan, math.nan, 0.0)])
+    still.add([TrafficState(1, "S", 1.0, 0.0, 0.0, 600.0, math.pi / 2, 40.0, 0.0)])
+    ahead = still.forecast(1.0, "pattern").positions(np.array([31.0]))[0, 0]
+    np.testing.assert_allclose(ahead[:2], [0.0, 1200.0], atol=1e-6)  # straight on, no turn made up
 
 
 def test_the_pattern_prediction_finishes_a_turn_on_the_next_leg() -> None:
