@@ -70,6 +70,11 @@ class EpisodeJob:
     traffic: int = 0
     separation: bool = True
 
+    @property
+    def keeps_separation(self) -> bool:
+        """Whether the planner keeps the separation rule: there is traffic and it was not left out."""
+        return self.traffic > 0 and self.separation
+
 
 @dataclass(frozen=True)
 class EpisodeOutcome:
@@ -100,7 +105,7 @@ def run_job(job: EpisodeJob) -> EpisodeOutcome:
     wind = spec.draw(job.seed)
     setup = build_setup(scenario, job.policy, job.rules, job.stl, simulations=job.simulations, value=job.value,
                         temperature=job.temperature, c1=job.c1, c2=job.c2, wind=wind if spec.reported else None,
-                        turns=job.turns, traffic=job.traffic > 0 and job.separation)
+                        turns=job.turns, traffic=job.keeps_separation)
     traffic = (PatternTraffic(job.traffic, job.seed, "R" + airfield.runway_in_use(scenario)) if job.traffic
                else None)
     ep = fly_episode(setup.planner(job.seed), max_steps=job.max_steps,
@@ -254,11 +259,7 @@ def summarise(outcomes: Sequence[EpisodeOutcome]) -> list[CellResult]:
     """Per planner (in the order met; with traffic, with and without the separation rule apart), its rows per
     cell and then its total."""
     rows: list[CellResult] = []
-
-    def sep(o: EpisodeOutcome) -> bool:
-        return o.job.traffic > 0 and o.job.separation
-
-    planners = list(dict.fromkeys((o.job.policy, o.job.stl, sep(o)) for o in outcomes))
+    planners = list(dict.fromkeys((o.job.policy, o.job.stl, o.job.keeps_separation) for o in outcomes))
     several_winds = len({o.job.wind for o in outcomes}) > 1
     several_traffic = len({o.job.traffic for o in outcomes}) > 1
 
@@ -267,7 +268,7 @@ def summarise(outcomes: Sequence[EpisodeOutcome]) -> list[CellResult]:
                 + (f" {o.job.traffic} tfc" if several_traffic else ""))
 
     for policy, stl, separation in planners:
-        mine = [o for o in outcomes if (o.job.policy, o.job.stl, sep(o)) == (policy, stl, separation)]
+        mine = [o for o in outcomes if (o.job.policy, o.job.stl, o.job.keeps_separation) == (policy, stl, separation)]
         for sc in dict.fromkeys(key(o) for o in mine):
             rows.append(cell_result([o for o in mine if key(o) == sc], policy, stl, sc, separation))
         rows.append(cell_result(mine, policy, stl, "total", separation))

@@ -34,6 +34,7 @@ from app.output import json_line
 from core import airfield
 from core.errors import ConfigError, DataError
 from core.jsonfloat import from_json
+from planner.quality import LOS_HORIZONTAL_M, LOS_VERTICAL_M
 
 #: The paper's Table I totals (success rate, STL score).
 PAPER_TOTALS: Final = {
@@ -74,7 +75,7 @@ def _share(k: int, n: int) -> str:
 
 def _planner_of(o: EpisodeOutcome) -> str:
     """The planner's name in the table (with "+sep" when it kept the separation rule in traffic)."""
-    return planner_name(o.job.policy, o.job.stl, o.job.traffic > 0 and o.job.separation)
+    return planner_name(o.job.policy, o.job.stl, o.job.keeps_separation)
 
 
 def quality_rows(outcomes: Sequence[EpisodeOutcome]) -> list[dict[str, Any]]:
@@ -282,9 +283,10 @@ def write_report(directory: str | os.PathLike[str], options: EvaluateOptions, ou
         lines += ["", "## Other traffic", "",
                   f"Traffic `{options.traffic}` aircraft flying the pattern of the runway in use (drawn from each "
                   "episode's seed); +sep: the planner keeps the separation rule (without it the planner ignores the "
-                  "traffic). Lost separation: episodes closer than 500 m horizontally and 150 m vertically to another "
-                  "aircraft at some flown second; closest: the smallest horizontal distance while within 150 m "
-                  "vertically (episodes that came that close).", "",
+                  f"traffic). Lost separation: episodes closer than {LOS_HORIZONTAL_M:g} m horizontally and "
+                  f"{LOS_VERTICAL_M:g} m vertically to another aircraft at some flown second; closest: the smallest "
+                  f"horizontal distance while within {LOS_VERTICAL_M:g} m vertically (episodes that came that "
+                  "close).", "",
                   "| planner | episodes | lost separation | 95% CI | closest (m) |",
                   "| --- | ---: | ---: | --- | --- |"]
         for t in totals:

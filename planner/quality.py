@@ -55,7 +55,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from core import airfield
 from core.angles import wrap_course_rad
-from core.kinematic import CHI, STATE_DIM, X, Y
+from core.kinematic import CHI, STATE_DIM, X, Y, Z
 
 FloatArray = NDArray[np.float64]
 
@@ -312,7 +312,7 @@ def traffic_separation(trace: ArrayLike, traffic: ArrayLike | None) -> dict[str,
         return {"traffic": 0, "closest_m": None, "loss_of_separation_s": 0}
     q = np.asarray(traffic, dtype=float)
     h = np.hypot(q[..., 0] - s[:, X], q[..., 1] - s[:, Y])  # (K, T)
-    v = np.abs(q[..., 2] - s[:, 2])
+    v = np.abs(q[..., 2] - s[:, Z])
     near = np.isfinite(q).all(axis=-1) & (v < LOS_VERTICAL_M)  # an aircraft not known is not near
     close = np.where(near, h, np.inf)
     closest = float(close.min()) if np.isfinite(close).any() else None

@@ -208,10 +208,6 @@ class RuleSet:
     def signal_names(self) -> tuple[str, ...]:
         return STATE_SIGNALS + tuple(self.regions) + tuple(self.separations)
 
-    def reads_traffic(self, rule: CompiledRule) -> bool:
-        """Whether ``rule`` reads a separation signal (it then applies only to flights with traffic)."""
-        return any(n in self.separations for n in rule.compiled.signal_names)
-
     def instantiate(self, rule: Rule, scenario: airfield.Scenario) -> str:
         """The rule's formula with the scenario's placeholders filled."""
         fields = scenario_fields(scenario)
@@ -241,7 +237,7 @@ class RuleSet:
         """Every rule that applies to ``scenario``, compiled, and their conjunction for the search; the rules that
         read a separation signal only for a flight with ``traffic``."""
         rules = [self.compile_rule(r, scenario) for r in self.rules_for(scenario)]
-        rules = [r for r in rules if traffic or not self.reads_traffic(r)]
+        rules = [r for r in rules if traffic or not r.reads_traffic]
         if not rules:
             return ScenarioRules(scenario, (), None)
         self._check_summaries(scenario, rules)
@@ -387,8 +383,9 @@ class CompiledRule:
 
     @cached_property
     def reads_traffic(self) -> bool:
-        """Whether the rule reads a separation signal (it needs the other aircraft's positions)."""
-        return self.ruleset.reads_traffic(self)
+        """Whether the rule reads a separation signal (it needs the other aircraft's positions, and applies only to
+        flights with traffic)."""
+        return any(n in self.ruleset.separations for n in self.compiled.signal_names)
 
     def leaves(self, samples: Array, traffic: Array | None = None) -> Array:
         """(L, ..., T) leaf values for state samples (..., T, 6) (``traffic``: see ``RuleSet.signals``)."""
@@ -506,13 +503,20 @@ def _number(value: Any) -> float | None:
         return None
 
 
-def _parse_region(source: str, name: str, table: Any) -> Region:
-    _check_name(f"{source}, regions", "region", name)
-    where = f"{source}, region '{name}'"
+def _signal_table(source: str, section: str, what: str, name: str, table: Any, like: str) -> str:
+    """Check a table that declares a signal (a region, a separation): its name, that it is a table (``like``
+    shows one) and that no state signal has the name; returns the "where" of its messages."""
+    _check_name(f"{source}, {section}", what, name)
+    where = f"{source}, {what} '{name}'"
     if not isinstance(table, dict):
-        raise RulesError(f"{where}: must be a table of bounds like x_m = [lo, hi]")
+        raise RulesError(f"{where}: must be a table of {like}")
     if name in STATE_SIGNALS:
         raise RulesError(f"{where}: the name is taken by a state signal")
+    return where
+
+
+def _parse_region(source: str, name: str, table: Any) -> Region:
+    where = _signal_table(source, "regions", "region", name, table, "bounds like x_m = [lo, hi]")
     lower = [-math.inf] * 3
     upper = [math.inf] * 3
     seen: dict[str, str] = {}
@@ -542,12 +546,8 @@ def _parse_region(source: str, name: str, table: Any) -> Region:
 
 
 def _parse_separation(source: str, name: str, table: Any) -> Separation:
-    _check_name(f"{source}, separation", "separation", name)
-    where = f"{source}, separation '{name}'"
-    if not isinstance(table, dict):
-        raise RulesError(f"{where}: must be a table of minima like horizontal_m = 500, vertical_m = 150")
-    if name in STATE_SIGNALS:
-        raise RulesError(f"{where}: the name is taken by a state signal")
+    where = _signal_table(source, "separation", "separation", name, table,
+                          "minima like horizontal_m = 500, vertical_m = 150")
     minima: dict[str, tuple[str, float]] = {}
     for key, value in table.items():
         if key not in _SEPARATION_KEYS:

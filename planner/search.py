@@ -377,6 +377,7 @@ class Search:
         self._open = np.ones(len(self.rules), dtype=bool)
         #: The shaping terms of the hard rules (``CompiledRule.hard``: each is its rule's only term).
         self._hard_terms = [int(self.shaping.full[k]) for k, r in enumerate(self.rules) if r.hard]
+        self._reads_traffic = self._bank.reads_traffic
         #: The other traffic of the current search (when a rule reads it), and the time the root's history ends at.
         self._traffic: TrafficForecast | None = None
         self._t_root = 0
@@ -520,7 +521,7 @@ class Search:
         limit = min(limit, cfg.n_nodes - 1)
         tree = Tree.allocate(cfg.n_nodes, self.library.n_actions)
         use_stl_inside = cfg.c2 > 0 and bool(self.rules)
-        self._traffic = traffic if self._bank.reads_traffic else None
+        self._traffic = traffic if self._reads_traffic else None
         self._t_root = history.shape[0] - 1
         past = None if self._traffic is None else self._traffic.positions(np.arange(history.shape[0]))
         tree.tracks = [RuleTrack(term, history, cfg.n_nodes, past if term.reads_traffic else None)
