@@ -5,7 +5,11 @@ One flight, step by step (all times are simulation time, from the vehicle's tele
 1. Keep the 1 Hz flown history from telemetry (``planner.flight.FlownHistory``) and judge the goal on it: the
    flight ends at the first flown sample that meets an event.
 2. Primitive k starts at the nominal boundary b_k = b_0 + 20 k: its setpoints are sent as soon as telemetry
-   reaches b_k, computed from the state at that moment (heading change relative to the actual heading).
+   reaches b_k, computed from the state at that moment (heading change relative to the actual heading). While it
+   flies, its heading and altitude targets are renewed every TRACK_PERIOD_S toward the path the planner
+   predicted for it (``planner.primitives.tracking_setpoint``), so that the vehicle ends where the next decision was
+   planned from; an autopilot left with the end targets alone flies its own way there (ArduPlane's turned
+   90-degree primitives at 60% of their rate).
 3. Right after, the planner (``planner.decision.Planner``, the same decision path as in-process episodes)
    searches for primitive k + 1 from the *predicted* end of primitive k, while the vehicle flies, so that
    nothing waits at the next boundary.
@@ -17,10 +21,10 @@ airspeed) and ends the flight with result ``planner_error`` and the error record
 is never left without a setpoint and the log is kept.
 
 A setpoint command the vehicle refuses (DENIED, FAILED, ...) or does not acknowledge is sent once more (the whole
-setpoint, at once); refused again, the flight ends with result ``command_failed`` and a reason naming the command,
-its result and its parameters (event ``command_failed`` for each refusal). The first decision's setpoint is
-checked like every other, before the search for the second begins, so a vehicle that cannot fly the library
-stops the flight at its first boundary.
+setpoint, or the renewed targets, at once); refused again, the flight ends with result ``command_failed`` and a
+reason naming the command, its result and its parameters (event ``command_failed`` for each refusal). The first
+decision's setpoint is checked like every other, before the search for the second begins, so a vehicle that
+cannot fly the library stops the flight at its first boundary.
 
 Every receive has a timeout; a lost link (no telemetry for 3 s of wall time, or a closed connection) ends the
 flight with result ``link_lost``. Everything the flight does goes to its sinks (``planner.flight.FlightSink``:
@@ -38,12 +42,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from core.angles import wrap_pi
 from core.errors import LinkError
 from core.kinematic import STATE_DIM
-from core.state import DEFAULT_CLIMB_RATE_M_S, Setpoint, Telemetry
+from core.state import DEFAULT_CLIMB_RATE_M_S, AircraftState, Setpoint, Telemetry
 from core.traffic import TrafficForecast, TrafficHistory
 from mav.link import CommandResult, Link
-from mav.plane import ALTITUDE_RATE_AS_ALLOWED, PlaneMode, with_altitude_lead
+from mav.plane import ALTITUDE_RATE_AS_ALLOWED, SETPOINT_COMMANDS, PlaneMode, with_altitude_lead
 from planner.decision import Decision, InFlight, Planner
 from planner.flight import (
     EVENT_COMMAND_FAILED,
@@ -66,7 +71,7 @@ from planner.flight import (
     FlownHistory,
     episode_of,
 )
-from planner.primitives import DURATION_S
+from planner.primitives import DURATION_S, tracking_setpoint
 
 log = logging.getLogger(__name__)
 
@@ -80,6 +85,14 @@ STATE_TIMEOUT_S = 5.0
 LATE_BOUNDARY_S = 0.5
 #: The search for the next primitive stops this long (simulation s) before its boundary.
 DEADLINE_MARGIN_S = 0.5
+#: While a primitive flies its heading and altitude targets are renewed every TRACK_PERIOD_S (simulation s) to
+#: keep the vehicle on the predicted path (``planner.primitives.tracking_setpoint``), the last one at least
+#: TRACK_PERIOD_S / 2 before the next boundary; a target is sent only when it moved by TRACK_MIN_HEADING_DEG /
+#: TRACK_MIN_ALT_M.
+TRACK_PERIOD_S = 2.0
+TRACK_MIN_HEADING_DEG = 1.0
+TRACK_MIN_ALT_M = 1.0
+_ALTITUDE, _HEADING = SETPOINT_COMMANDS[1:]
 
 
 class PlannerFailed(Exception):
@@ -102,10 +115,12 @@ class FlightOutcome(Episode):
     late_boundaries: int = 0
 
 
-def setpoint_params(sp: Setpoint) -> list[dict[str, float]]:
-    """What each of the three setpoint commands carries on the wire (speed, altitude, heading), units in the keys."""
-    return [{"airspeed_m_s": sp.airspeed_m_s}, {"alt_m_msl": sp.alt_m_msl, "rate_m_s": ALTITUDE_RATE_AS_ALLOWED},
-            {"heading_deg": sp.heading_deg, "max_centripetal_m_s2": sp.max_centripetal_m_s2}]
+def setpoint_params(sp: Setpoint, commands: Sequence[int] = SETPOINT_COMMANDS) -> list[dict[str, float]]:
+    """What each of the setpoint commands (of ``commands``, in SETPOINT_COMMANDS order: speed, altitude, heading)
+    carries on the wire, units in the keys."""
+    params = [{"airspeed_m_s": sp.airspeed_m_s}, {"alt_m_msl": sp.alt_m_msl, "rate_m_s": ALTITUDE_RATE_AS_ALLOWED},
+              {"heading_deg": sp.heading_deg, "max_centripetal_m_s2": sp.max_centripetal_m_s2}]
+    return [p for c, p in zip(SETPOINT_COMMANDS, params, strict=True) if c in commands]
 
 
 def refusal_reason(result: CommandResult, params: dict[str, float]) -> str:
@@ -113,6 +128,20 @@ def refusal_reason(result: CommandResult, params: dict[str, float]) -> str:
     carried = ", ".join(f"{k} {v:.1f}" for k, v in params.items())
     answer = "did not acknowledge" if not result.acknowledged else f"answered {result.result} to"
     return f"the vehicle {answer} {result.command} ({carried}) twice"
+
+
+@dataclass
+class _Track:
+    """The primitive in flight, tracked: sent at ``sent_at_s`` from ``start`` with setpoint ``final`` (no
+    altitude lead), its predicted ``path`` (N, 6); the targets sent last and when the next is due."""
+
+    action: int
+    start: AircraftState
+    path: np.ndarray
+    sent_at_s: float
+    final: Setpoint
+    sent: Setpoint
+    due_s: float
 
 
 class FlightLoop:
@@ -142,6 +171,9 @@ class FlightLoop:
         self._traffic_seen = False
         #: The other aircraft's reports over the flight, for the separation rules (``core.traffic``).
         self.seen_traffic = TrafficHistory()
+        #: The primitive in flight, tracked (``_track``), and what stopped a tracking update inside a search.
+        self._tracking: _Track | None = None
+        self._track_error: Exception | None = None
 
     def request_stop(self, reason: str) -> None:
         """Stop commanding (thread-safe): e.g. a ground station took control. The loop ends at once with
@@ -201,8 +233,10 @@ class FlightLoop:
         while not self.ended and not self.stopped:
             if self.latest is not None and self.latest.sim_time_s >= sim_time_s:
                 return True
+            self._track()
             after = self.latest.sim_time_s if self.latest is not None else -math.inf
-            self.link.wait_state(min_sim_time_s=min(sim_time_s, after + 1e-6), timeout_s=STATE_TIMEOUT_S)
+            due = self._tracking.due_s if self._tracking is not None else math.inf
+            self.link.wait_state(min_sim_time_s=max(min(sim_time_s, due), after + 1e-6), timeout_s=STATE_TIMEOUT_S)
             self._ingest(self.link.drain_states())
         return False
 
@@ -212,27 +246,85 @@ class FlightLoop:
         if it was again."""
         assert self.latest is not None
         now = self.latest
+        self._tracking = None
         try:
-            sp = with_altitude_lead(self.planner.setpoint(decision, now.state), now.state.alt_m_msl)
+            final = self.planner.setpoint(decision, now.state)
+            path = self.planner.library.rollout_one(now.state.vector(), decision.action)
         except Exception as exc:
             raise PlannerFailed.of(exc) from exc
+        sp = with_altitude_lead(final, now.state.alt_m_msl)
+        results = self._command_twice(sp, {"primitive": decision.action}, SETPOINT_COMMANDS, now.sim_time_s)
+        self._tracking = _Track(decision.action, now.state, path, now.sim_time_s, final, sp,
+                                now.sim_time_s + TRACK_PERIOD_S)
+        return now.sim_time_s, results
+
+    def _track(self) -> None:
+        """Renew the heading and altitude targets of the primitive in flight when due (TRACK_PERIOD_S), toward
+        its predicted path (``planner.primitives.tracking_setpoint``); refused twice, CommandFailed."""
+        tr = self._tracking
+        if tr is None or self.stopped or self.ended:
+            return
+        now = self.link.latest()
+        if now is None or now.sim_time_s < tr.due_s:
+            return
+        elapsed = now.sim_time_s - tr.sent_at_s
+        if elapsed > DURATION_S - TRACK_PERIOD_S / 2.0:
+            self._tracking = None
+            return
+        tr.due_s = now.sim_time_s + TRACK_PERIOD_S
+        try:
+            target = tracking_setpoint(tr.start.vector(), tr.path, elapsed, now.state, tr.final)
+        except Exception as exc:
+            raise PlannerFailed.of(exc) from exc
+        sp = with_altitude_lead(target, now.state.alt_m_msl)
+        last = tr.sent
+        commands = []
+        if abs(sp.alt_m_msl - last.alt_m_msl) >= TRACK_MIN_ALT_M:
+            commands.append(_ALTITUDE)
+        if abs(math.degrees(wrap_pi(math.radians(sp.heading_deg - last.heading_deg)))) >= TRACK_MIN_HEADING_DEG:
+            commands.append(_HEADING)
+        if not commands:
+            return
+        self._command_twice(sp, {"primitive": tr.action, "track_s": round(elapsed, 1)}, commands, now.sim_time_s)
+        tr.sent = last.replace(**{name: getattr(sp, name) for c, name in (
+            (_ALTITUDE, "alt_m_msl"), (_HEADING, "heading_deg")) if c in commands})
+
+    def _track_in_search(self) -> bool:
+        """``_track`` from inside a search's stop check: never raises; True (stop the search) once it failed,
+        the failure kept for ``_decide`` to raise."""
+        if self._track_error is None:
+            try:
+                self._track()
+            except Exception as exc:  # a refused or lost command, a dead link: the loop ends on it after the search
+                self._track_error = exc
+        return self._track_error is not None
+
+    def _command_twice(self, sp: Setpoint, label: dict[str, object], commands: Sequence[int], at_s: float
+                       ) -> tuple[CommandResult, ...]:
+        """Send ``commands`` of ``sp`` at vehicle time ``at_s``; once more if one was refused or not acknowledged;
+        CommandFailed if it was again."""
         for attempt in (1, 2):
-            results = self._command(sp, {"primitive": decision.action, "attempt": attempt})
-            refused = [(r, p) for r, p in zip(results, setpoint_params(sp), strict=True) if not r.ok]
+            results = self._command(sp, {**label, "attempt": attempt}, commands, at_s)
+            refused = [(r, p) for r, p in zip(results, setpoint_params(sp, commands), strict=True) if not r.ok]
             for r, params in refused:
                 self._event(EVENT_COMMAND_FAILED, f"{r.command} {r.result} (attempt {attempt})",
                             {"command": r.command, "result": r.result, "attempt": attempt, **params})
             if not refused:
-                return now.sim_time_s, results
+                return results
         r, params = refused[0]
         raise CommandFailed(refusal_reason(r, params))
 
-    def _command(self, sp: Setpoint, label: dict[str, object]) -> tuple[CommandResult, ...]:
-        """Send ``sp`` and record its three commands (their parameters plus ``label``)."""
-        t = self.latest.sim_time_s if self.latest is not None else 0.0
+    def _command(self, sp: Setpoint, label: dict[str, object], commands: Sequence[int] = SETPOINT_COMMANDS,
+                 at_s: float | None = None) -> tuple[CommandResult, ...]:
+        """Send ``commands`` of ``sp`` (all three by default) and record them (their parameters plus ``label``),
+        stamped ``at_s`` (default: the latest telemetry taken in)."""
+        t = at_s if at_s is not None else self.latest.sim_time_s if self.latest is not None else 0.0
         wall = self.wall_clock()
-        results = self.link.send_setpoint(sp)
-        for r, params in zip(results, setpoint_params(sp), strict=True):
+        if tuple(commands) == SETPOINT_COMMANDS:
+            results: tuple[CommandResult, ...] = self.link.send_setpoint(sp)
+        else:
+            results = tuple(self.link.update_setpoint(sp, commands))
+        for r, params in zip(results, setpoint_params(sp, commands), strict=True):
             record = CommandRecord(t, wall, r.command, {**params, **label},
                                    r.result if r.acknowledged else None, r.latency_s if r.acknowledged else None)
             for sink in self.sinks:
@@ -252,10 +344,13 @@ class FlightLoop:
             return latest is not None and latest.sim_time_s >= boundary - DEADLINE_MARGIN_S
 
         try:
-            decision = self.planner.decide(flown, in_flight, stop=lambda: self.stopped or cut(),
+            decision = self.planner.decide(flown, in_flight,
+                                           stop=lambda: self._track_in_search() or self.stopped or cut(),
                                            traffic=self._known_traffic())
         except Exception as exc:
             raise PlannerFailed.of(exc) from exc
+        if self._track_error is not None:
+            raise self._track_error
         wanted = self.planner.config.simulations
         if not self.stopped and boundary is not None and cut() and (
                 wanted is None or decision.result.simulations < wanted):
@@ -274,6 +369,7 @@ class FlightLoop:
         """Leave the aircraft flying its current heading, altitude and airspeed, and say why. Nothing here may
         raise: a failure to send or to record is logged (a vehicle that refuses a part of the hold, e.g. a speed
         outside its limits, keeps its own hold for that part)."""
+        self._tracking = None
         state = self.latest.state if self.latest is not None else None
         try:
             if state is not None:

@@ -503,6 +503,17 @@ class Link:
         speed, altitude, turn = self._transact(plane.setpoint_commands(self._require_vehicle(), setpoint), timeout_s)
         return speed, altitude, turn
 
+    def update_setpoint(self, setpoint: Setpoint, commands: Sequence[int],
+                        timeout_s: float = DEFAULT_SETPOINT_TIMEOUT_S) -> list[CommandResult]:
+        """Send only the ``commands`` (MAV_CMD numbers of ``plane.SETPOINT_COMMANDS``) of ``setpoint``, e.g. a new
+        heading and altitude while the speed stays, like ``send_setpoint``; their results in the order of
+        ``plane.SETPOINT_COMMANDS``."""
+        unknown = set(commands) - set(plane.SETPOINT_COMMANDS)
+        if unknown:
+            raise ValueError(f"not setpoint commands: {sorted(unknown)}")
+        msgs = [m for m in plane.setpoint_commands(self._require_vehicle(), setpoint) if m.command in set(commands)]
+        return self._transact(msgs, timeout_s) if msgs else []
+
     def _require_vehicle(self) -> tuple[int, int]:
         with self._cond:
             self._raise_if_failed()

@@ -53,7 +53,7 @@ from core.kinematic import (
     propagate,
     turn_rate,
 )
-from core.state import DEFAULT_CLIMB_RATE_M_S, AircraftState, Setpoint
+from core.state import DEFAULT_CENTRIPETAL_M_S2, DEFAULT_CLIMB_RATE_M_S, AircraftState, Setpoint
 from core.units import FPM_TO_M_S, KT_TO_M_S
 
 FloatArray = NDArray[np.float64]
@@ -392,6 +392,73 @@ def primitive_setpoint(
         heading_deg=heading,
         **extra,
     )
+
+
+#: Tracking a primitive (``tracking_setpoint``): the setpoints aim this far ahead on its predicted path (s). About
+#: the time constant of an autopilot's heading and altitude capture (ArduPlane's heading controller banks about
+#: 0.9 degree per degree of error, which at 22 m/s is a 2-3 s capture; its TECS_TIME_CONST is 5 s), so that it
+#: turns and climbs with the path instead of behind it.
+TRACK_LOOKAHEAD_S: Final = 5.0
+#: How much more centripetal acceleration than the primitive's own a tracking heading setpoint allows (at least
+#: the default setpoint's): room to take back a lag.
+TRACK_ACCEL_MARGIN: Final = 1.5
+_TRACK_GRID_S: Final = 0.5
+
+
+def _path_at(start: FloatArray, path: FloatArray, t: FloatArray) -> FloatArray:
+    """Points (len(t), 3) x, y, z of the path ``start`` (6,) then ``path`` (N, 6) at 1 s spacing, at times ``t``
+    (s from the start); past its end the last second's ground track goes on, level."""
+    pts = np.vstack([start[None, :3], path[:, :3]])
+    times = np.arange(len(pts), dtype=float)
+    end_t = times[-1]
+    inside = np.minimum(t, end_t)
+    out = np.stack([np.interp(inside, times, pts[:, k]) for k in range(3)], axis=-1)
+    beyond = np.maximum(t - end_t, 0.0)
+    out[:, :2] += beyond[:, None] * (pts[-1, :2] - pts[-2, :2])[None, :]
+    return out
+
+
+def tracking_setpoint(start: ArrayLike, path: ArrayLike, elapsed_s: float, state: AircraftState, final: Setpoint,
+                      lookahead_s: float = TRACK_LOOKAHEAD_S) -> Setpoint:
+    """The setpoint that keeps an autopilot on a primitive's predicted path, ``elapsed_s`` into it, from where
+    the aircraft is now (``state``). ``start`` (6,) is the state the primitive was sent from, ``path`` (N, 6) its
+    predicted samples at 1 .. N s (``PrimitiveLibrary.rollout_one``), ``final`` the setpoint sent then
+    (``primitive_setpoint``).
+
+    An autopilot given only the end heading and altitude flies its own way there: ArduPlane's GUIDED heading
+    control turns at the bank the centripetal limit allows, and in its simple plane model that turns a 90-degree
+    primitive about 50 degrees in 20 s, ending 100 m off the predicted end. Pursuit keeps it on the path: the
+    heading is toward the path's point ``lookahead_s`` ahead of the later of now and the path's nearest point
+    (so the aim is never behind the aircraft), plus the crab angle the aircraft flies now; the altitude is the
+    path's ``lookahead_s`` ahead, kept between the start's and ``final``'s (so never below the floor
+    ``primitive_setpoint`` keeps), except that a climb always aims at least its climb rate x ``lookahead_s``
+    above the aircraft: one that is above its path (after a steeper climb, e.g. a take-off) climbs on at the
+    primitive's rate instead of levelling off until the path catches up; airspeed and climb rate are ``final``'s,
+    the centripetal limit TRACK_ACCEL_MARGIN times ``final``'s (at least the default). The airspeed is left alone:
+    correcting it along the track (ArduPlane flies its target as indicated airspeed, 5-7% faster over the ground
+    than predicted at pattern altitude) made ArduPlane's TECS trade the speed for height, climbing at up to 1.8
+    m/s on final in 3 of 3 SITL arrivals."""
+    s0 = np.asarray(start, dtype=float)
+    pts = np.asarray(path, dtype=float)
+    if s0.shape != (STATE_DIM,) or pts.ndim != 2 or pts.shape[1] != STATE_DIM or len(pts) < 2:
+        raise ValueError(f"tracking_setpoint: start (6,) and path (N >= 2, 6) expected, got {s0.shape}, {pts.shape}")
+    if not (math.isfinite(elapsed_s) and math.isfinite(lookahead_s) and lookahead_s > 0):
+        raise ValueError(f"tracking_setpoint: elapsed_s and lookahead_s > 0 must be finite, got {elapsed_s!r}, "
+                         f"{lookahead_s!r}")
+    grid = np.arange(0.0, len(pts) + 2.0 * lookahead_s + _TRACK_GRID_S, _TRACK_GRID_S)
+    line = _path_at(s0, pts, grid)
+    nearest = float(grid[np.argmin(np.hypot(line[:, 0] - state.x_m, line[:, 1] - state.y_m))])
+    aim_t = max(elapsed_s, nearest) + lookahead_s
+    aim = _path_at(s0, pts, np.array([aim_t, elapsed_s + lookahead_s]))
+    course = math.atan2(aim[0, 1] - state.y_m, aim[0, 0] - state.x_m)
+    crab = float(wrap_course_rad(state.heading_rad - state.course_rad))
+    lo, hi = sorted((float(s0[Z]), final.alt_m_msl))
+    alt = min(max(float(aim[1, 2]), lo), hi)
+    if final.alt_m_msl > s0[Z]:
+        alt = max(alt, state.alt_m_msl + final.climb_rate_m_s * lookahead_s)
+    return final.replace(heading_deg=float(course_to_bearing_deg(course + crab)), alt_m_msl=alt,
+                         max_centripetal_m_s2=max(TRACK_ACCEL_MARGIN * final.max_centripetal_m_s2,
+                                                  DEFAULT_CENTRIPETAL_M_S2))
 
 
 def _build(variant: str, turn_labels: tuple[str, ...], bank_or_turn: str,

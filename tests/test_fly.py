@@ -145,7 +145,7 @@ def _decision_commands(log: FlightLog) -> list[tuple[dict[str, Any], list[dict[s
     decisions = log.payloads(topics.PLANNER_DECISION.name)
     groups: list[list[dict[str, Any]]] = []
     for c in log.payloads(topics.LINK_COMMAND.name):
-        if c["command"] not in SETPOINT_COMMANDS:
+        if c["command"] not in SETPOINT_COMMANDS or "track_s" in c["params"]:  # tracking updates in between
             continue
         if groups and groups[-1][0]["sim_time_s"] == c["sim_time_s"]:
             groups[-1].append(c)
@@ -181,12 +181,19 @@ def _check_flight(log: FlightLog, out: dict[str, Any], sim: str, steps: int, url
     assert {t.name for t in topics.TOPICS} <= set(counts), counts
     for name in (topics.PLANNER_DECISION.name, topics.PLANNER_TREE.name, topics.RULES_ROBUSTNESS.name):
         assert counts[name] == steps, (name, counts)
-    assert counts[topics.LINK_COMMAND.name] == 3 * steps
     for name in (topics.PLANNER_DECISION.name, topics.PLANNER_TREE.name, topics.RULES_ROBUSTNESS.name):
         assert [m["step"] for m in log.payloads(name)] == list(range(steps)), name
     commands = log.payloads(topics.LINK_COMMAND.name)
-    assert [c["result"] for c in commands] == ["ACCEPTED"] * (3 * steps)
-    _decision_commands(log)
+    assert all(c["result"] == "ACCEPTED" for c in commands)
+    # each decision's setpoint, then while its primitive flies the heading and altitude renewed toward its path
+    pairs = _decision_commands(log)
+    tracking = [c for c in commands if "track_s" in c["params"]]
+    assert len(commands) == 3 * steps + len(tracking) and tracking
+    for c in tracking:
+        assert c["command"] != "MAV_CMD_GUIDED_CHANGE_SPEED"
+        (d, cmds), = [(d, cmds) for d, cmds in pairs if 0 < c["sim_time_s"] - cmds[0]["sim_time_s"] < DURATION_S]
+        assert c["params"]["primitive"] == d["primitive"]["index"]
+        assert c["params"]["track_s"] == pytest.approx(c["sim_time_s"] - cmds[0]["sim_time_s"], abs=0.05)
 
     events = log.payloads(topics.FLIGHT_EVENT.name)
     assert [e["kind"] for e in events] == [fl.EVENT_START, fl.EVENT_END]

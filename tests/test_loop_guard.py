@@ -8,10 +8,12 @@ from typing import Any
 
 import numpy as np
 import pytest
+from conftest import VehicleStubBackend
 
 from app.loop import DEADLINE_MARGIN_S, FlightLoop
 from app.setup import build_setup
-from core import airfield
+from core import airfield, kinematic
+from core.state import AircraftState
 from mav.link import TIMEOUT_RESULT, CommandResult, Link
 from planner.decision import Decision, Planner
 from planner.flight import (
@@ -105,7 +107,7 @@ def test_a_search_that_would_overrun_the_boundary_is_cut_and_nothing_is_late(veh
     assert [e.detail["step"] for e in cut] == [2, 3]
     assert [e.detail["simulations"] for e in cut] == planner.simulations[1:]
     # each cut search still left its decision in time: setpoints go out within the late margin of the boundary
-    sent = sorted({c.sim_time_s for c in events.commands})
+    sent = sorted({c.sim_time_s for c in events.commands if "track_s" not in c.params})
     assert len(sent) == 3 and np.all(np.abs(np.diff(sent) - 20.0) < 0.5 + DEADLINE_MARGIN_S), sent
 
 
@@ -124,7 +126,9 @@ def test_a_failing_planner_leaves_the_aircraft_holding_and_ends_the_flight_clean
     assert hold.heading_deg == pytest.approx(state.state.heading_deg, abs=2.0)
     assert hold.alt_m_msl == pytest.approx(state.state.alt_m_msl, abs=15.0)
     assert hold.airspeed_m_s == pytest.approx(state.state.airspeed_m_s, abs=1.0)
-    assert len(events.commands) == 3 * 2 + 3  # two decisions' setpoints, then the hold
+    boundary = [c for c in events.commands if "track_s" not in c.params]
+    assert len(boundary) == 3 * 2 + 3  # two decisions' setpoints, then the hold
+    assert boundary[-1].params["hold"] and all("hold" not in c.params for c in events.commands[:-3])
 
 
 def test_a_refused_setpoint_is_sent_once_more_then_the_flight_ends_naming_the_command(vehicle_serve: Any) -> None:
@@ -167,3 +171,41 @@ def test_a_setpoint_refused_once_is_flown_after_its_second_sending(vehicle_serve
     (refusal,) = [e for e in events.events if e.kind == EVENT_COMMAND_FAILED]
     assert (refusal.detail["command"], refusal.detail["result"], refusal.detail["attempt"]) == (
         "MAV_CMD_GUIDED_CHANGE_SPEED", TIMEOUT_RESULT, 1)
+
+
+class _Drifting(VehicleStubBackend):
+    """The stub aircraft in a 3 m/s wind nobody told the planner about: it drifts off every predicted path."""
+
+    def step(self, dt: float) -> AircraftState:
+        super().step(dt)
+        self._x[kinematic.Y] += 3.0 * dt
+        self._state = self._make_state(0.0)
+        return self._state
+
+
+def test_a_refused_tracking_update_is_sent_once_more_then_the_flight_ends_naming_it(vehicle_serve: Any) -> None:
+    # While a primitive flies its heading is renewed toward the predicted path every 2 s (here: against the
+    # drift); a vehicle that refuses a renewal twice in a row ends the flight like a refused setpoint, from inside
+    # the search for the next primitive.
+    planner = _Planner(_planner(200), batch_s=0.002)
+    loop, events, link, _ = _loop(vehicle_serve, planner, 4, speedup=10.0, backend=_Drifting())
+    real = link.update_setpoint
+
+    def refuse_headings(sp: Any, commands: Any, *args: Any, **kwargs: Any) -> Any:
+        results = real(sp, commands, *args, **kwargs)
+        return [CommandResult(r.command, "DENIED", r.latency_s) if r.command == "MAV_CMD_GUIDED_CHANGE_HEADING"
+                else r for r in results]
+
+    link.update_setpoint = refuse_headings  # type: ignore[method-assign]
+    with link:
+        outcome = loop.run()
+    assert outcome.result == RESULT_COMMAND_FAILED and outcome.steps == 1, outcome.message
+    assert outcome.message.startswith("the vehicle answered DENIED to MAV_CMD_GUIDED_CHANGE_HEADING (heading_deg ")
+    refusals = [e for e in events.events if e.kind == EVENT_COMMAND_FAILED]
+    assert [(e.detail["command"], e.detail["attempt"]) for e in refusals] == [
+        ("MAV_CMD_GUIDED_CHANGE_HEADING", 1), ("MAV_CMD_GUIDED_CHANGE_HEADING", 2)]
+    tracked = [c for c in events.commands if "track_s" in c.params]
+    first = events.commands[0].params["primitive"]
+    assert tracked and all(c.params["primitive"] == first and 0.0 < c.params["track_s"] < 20.0 for c in tracked)
+    assert planner.simulations[1] < 200  # the search for the second primitive stopped at the refusal
+    assert events.events[-1].kind == EVENT_END and events.events[-1].detail["result"] == RESULT_COMMAND_FAILED

@@ -430,3 +430,105 @@ def test_a_lattice_setpoint_flies_the_courses_heading_change_from_the_heading() 
         dataclasses.replace(PAPER, final=(0.0, 0.0))
     with pytest.raises(ValueError, match="lattice_rad"):
         dataclasses.replace(PAPER, lattice_rad=-1.0)
+
+
+# --- tracking a primitive -----------------------------------------------------------------------------------
+
+
+def _tracked_state(path_state: np.ndarray, crab_rad: float = 0.0) -> AircraftState:
+    s = AircraftState.from_vector(path_state)
+    return s.replace(heading_rad=s.course_rad + crab_rad)
+
+
+@settings(max_examples=60, deadline=None)
+@given(chi0=st.floats(-math.pi, math.pi), action=st.integers(0, 29), elapsed=st.floats(0.0, 14.0),
+       crab=st.floats(-0.2, 0.2))
+def test_on_its_path_the_tracking_heading_is_the_chord_to_the_point_ahead(chi0: float, action: int, elapsed: float,
+                                                                          crab: float) -> None:
+    # a constant-rate turn from course a to course b: the chord between two of its points points at (a + b) / 2
+    s0 = np.array([100.0, -200.0, 700.0, chi0, float(PAPER.airspeed_m_s[action]), float(PAPER.vs_m_s[action])])
+    path = PAPER.rollout_one(s0, action)
+    final = PAPER.setpoint(action, AircraftState.from_vector(s0))
+    k = int(elapsed)
+    here = path[k - 1] if k else s0
+    sp = pr.tracking_setpoint(s0, path, float(k), _tracked_state(here, crab), final)
+    rate = float(PAPER.heading_change_rad[action]) / pr.DURATION_S
+    chord = chi0 + rate * (k + pr.TRACK_LOOKAHEAD_S / 2.0)
+    want = float(airfield.course_to_bearing_deg(chord + crab))
+    assert abs((sp.heading_deg - want + 180.0) % 360.0 - 180.0) < 0.05
+    # the altitude is the path's one lookahead ahead; speed and climb rate stay the primitive's
+    assert sp.alt_m_msl == pytest.approx(s0[Z] + PAPER.vs_m_s[action] * (k + pr.TRACK_LOOKAHEAD_S), abs=1e-6)
+    assert (sp.airspeed_m_s, sp.climb_rate_m_s) == (final.airspeed_m_s, final.climb_rate_m_s)
+    assert sp.max_centripetal_m_s2 >= max(final.max_centripetal_m_s2, pr.DEFAULT_CENTRIPETAL_M_S2)
+
+
+def test_tracking_steers_back_to_the_path_and_never_aims_behind() -> None:
+    s0 = np.array([0.0, 0.0, 700.0, 0.0, 46.3, 0.0])  # flying +x
+    straight = pr.action_index(1, 0, 0)
+    path = PAPER.rollout_one(s0, straight)
+    final = PAPER.setpoint(straight, AircraftState.from_vector(s0))
+    on = AircraftState.from_vector(path[9])
+    # 100 m right of the path (-y when flying +x): the heading turns left of the course (a smaller bearing)
+    right = pr.tracking_setpoint(s0, path, 10.0, on.replace(y_m=on.y_m - 100.0), final)
+    left = pr.tracking_setpoint(s0, path, 10.0, on.replace(y_m=on.y_m + 100.0), final)
+    along = float(airfield.course_to_bearing_deg(0.0))
+    assert 0.0 < (along - right.heading_deg) % 360.0 < 90.0
+    assert 0.0 < (left.heading_deg - along) % 360.0 < 90.0
+    # 15 s ahead of its schedule (a faster aircraft): the aim is still ahead of it, not back along the path
+    ahead = AircraftState.from_vector(path[-1])
+    sp = pr.tracking_setpoint(s0, path, 5.0, ahead, final)
+    assert abs((sp.heading_deg - along + 180.0) % 360.0 - 180.0) < 1.0
+
+
+def test_tracking_altitudes_stay_between_the_start_and_the_primitives_end() -> None:
+    # a descent that the floor cuts short: the setpoints never go below the floor the primitive's setpoint keeps
+    low = airfield.FIELD_ELEVATION_M + airfield.MIN_TARGET_HEIGHT_M + 20.0
+    s0 = np.array([0.0, 0.0, low, 0.0, 36.0, 0.0])
+    descent = pr.action_index(0, 2, 0)
+    path = PAPER.rollout_one(s0, descent)
+    final = PAPER.setpoint(descent, AircraftState.from_vector(s0))
+    assert final.alt_m_msl == pytest.approx(airfield.FIELD_ELEVATION_M + airfield.MIN_TARGET_HEIGHT_M)
+    alts = [pr.tracking_setpoint(s0, path, float(k), AircraftState.from_vector(path[k - 1] if k else s0),
+                                 final).alt_m_msl for k in range(20)]
+    assert min(alts) == pytest.approx(final.alt_m_msl) and max(alts) <= low
+    assert np.all(np.diff(alts) <= 1e-9)
+    # a climb flown from a steeper one (a take-off at 10 m/s): above its path, it is still asked to climb at the
+    # primitive's rate, not to level off until the path catches up (a climb-out rule wants it climbing)
+    s0 = np.array([0.0, 0.0, 420.0, 0.0, 36.0, 10.0])
+    climb = pr.action_index(0, 1, 0)
+    path = PAPER.rollout_one(s0, climb)
+    final = PAPER.setpoint(climb, AircraftState.from_vector(s0))
+    for k, above in ((2, 15.0), (10, 30.0), (18, 60.0)):
+        here = AircraftState.from_vector(path[k - 1]).replace(alt_m_msl=float(path[k - 1, Z]) + above)
+        sp = pr.tracking_setpoint(s0, path, float(k), here, final)
+        assert sp.alt_m_msl == pytest.approx(here.alt_m_msl + final.climb_rate_m_s * pr.TRACK_LOOKAHEAD_S)
+    with pytest.raises(ValueError, match="path"):
+        pr.tracking_setpoint(s0, path[:1], 0.0, AircraftState.from_vector(s0), final)
+
+
+def test_an_autopilot_given_the_tracking_setpoints_flies_the_predicted_path() -> None:
+    # The project's own autopilot (it rolls into a turn at 15 deg/s, so it starts the turn late): a 90-degree
+    # turn flown from its one setpoint ends about 40 m from where the planner predicts it; with the setpoint
+    # renewed every 2 s toward the path, within a quarter of that.
+    from mav.plane import with_altitude_lead
+    from sim.kinematic_backend import KinematicBackend
+
+    def end_error(action: int, tracked: bool) -> float:
+        s0 = np.array([0.0, 0.0, 700.0, 0.3, float(PAPER.airspeed_m_s[action]), 0.0])
+        start = AircraftState.from_vector(s0)
+        path = PAPER.rollout_one(s0, action)
+        final = PAPER.setpoint(action, start)
+        backend = KinematicBackend()
+        state = backend.reset(start, with_altitude_lead(final, start.alt_m_msl))
+        for k in range(1, 11):
+            for _ in range(20):
+                state = backend.step(0.1)
+            if tracked and k < 10:
+                backend.command(with_altitude_lead(pr.tracking_setpoint(s0, path, 2.0 * k, state, final),
+                                                   state.alt_m_msl))
+        return math.hypot(state.x_m - path[-1, X], state.y_m - path[-1, Y])
+
+    for action in (pr.action_index(1, 0, 3), pr.action_index(1, 1, 4)):
+        once, tracked = end_error(action, False), end_error(action, True)
+        assert once > 30.0
+        assert tracked < 0.25 * once, (once, tracked)
