@@ -4,8 +4,13 @@ Before the planner flies (``prepare``):
 
 - a departure (start R08 / R26) begins on that runway's threshold, disarmed or armed on the ground: the vehicle is
   armed (MAV_CMD_COMPONENT_ARM_DISARM, repeated while its pre-arm checks still fail), takes off in AUTO with a
-  mission of home and a NAV_TAKEOFF along the runway, and is handed to the planner (GUIDED) once it is
-  ``airfield.RUNWAY_START_HEIGHT_M`` above the field, the scenario's start condition;
+  mission of home and a NAV_TAKEOFF along the runway, is put in GUIDED once it is
+  ``airfield.RUNWAY_START_HEIGHT_M`` above the field (the scenario's start condition), climbing on along the
+  runway, and handed to the planner once that climb has settled (``climb-out``: at least CLIMB_OUT_SETTLE_S in
+  GUIDED and climbing at CLIMB_OUT_MIN_VS_M_S or more). ArduPlane's take-off climbs at full throttle, 9-10 m/s
+  with its default plane, twice the steepest climb it is asked for in GUIDED (TECS_CLMB_MAX), and its TECS
+  answers the mode change by pitching down so far that it sinks for a second or two about 5 s later: that is
+  ArduPlane's transition, not the planner's flight, and the climb-out rule would judge it as a level-off;
 - an arrival (an outer start, e.g. SW) first takes off the same way from wherever the vehicle stands (if it is on
   the ground), then flies in GUIDED with MAV_CMD_DO_REPOSITION to a point REPOSITION_BEYOND_M beyond the start on
   its radial, at the start's altitude, and from there toward the field (MAV_CMD_GUIDED_CHANGE_HEADING) until it
@@ -20,7 +25,8 @@ at LAND_APPROACH_HEIGHT_M and a NAV_LAND LAND_AIM_PAST_THRESHOLD_M beyond the th
 own landing, a circuit to that final. The phase ends when EXTENDED_SYS_STATE says ON_GROUND and the vehicle has
 disarmed (ArduPlane disarms LAND_DISARMDELAY after touchdown; we ask at once), with result ``landed``.
 
-Every phase is an event ``phase`` in the log (``detail.phase``: takeoff, reposition, approach, landing, landed),
+Every phase is an event ``phase`` in the log (``detail.phase``: takeoff, climb-out, reposition, approach, landing,
+landed),
 with the vehicle's state throughout; every wait is bounded in vehicle time and in wall time.
 """
 
@@ -34,7 +40,7 @@ from typing import Final
 
 from core import airfield
 from core.errors import LinkError
-from core.state import Telemetry
+from core.state import Setpoint, Telemetry
 from core.units import FT_TO_M
 from mav import plane
 from mav.link import CommandResult, Link
@@ -48,6 +54,12 @@ UNSUPPORTED: Final = "UNSUPPORTED"
 TAKEOFF_HEIGHT_M: Final = 120.0
 #: Take-off pitch (deg), NAV_TAKEOFF's param1.
 TAKEOFF_PITCH_DEG: Final = 10.0
+#: Climb-out (departures): GUIDED, the runway heading and a climb to CLIMB_OUT_HEIGHT_M above the field, for at
+#: least CLIMB_OUT_SETTLE_S (vehicle s) and until climbing at CLIMB_OUT_MIN_VS_M_S; at most CLIMB_OUT_TIMEOUT_S.
+CLIMB_OUT_HEIGHT_M: Final = TAKEOFF_HEIGHT_M
+CLIMB_OUT_SETTLE_S: Final = 8.0
+CLIMB_OUT_MIN_VS_M_S: Final = 1.0
+CLIMB_OUT_TIMEOUT_S: Final = 30.0
 #: An arrival repositions to a point this far beyond its start (m, on the start's radial from the field centre).
 REPOSITION_BEYOND_M: Final = 1500.0
 #: ... and counts as there within this distance (m): ArduPlane loiters about 80-110 m around a guided point.
@@ -112,6 +124,7 @@ class Phases:
         if departure:
             self._check_on_threshold(now)
             self._take_off(until_height_m=airfield.RUNWAY_START_HEIGHT_M)
+            self._climb_out()
             return
         if not self._airborne(now):
             self._take_off(until_height_m=TAKEOFF_HEIGHT_M * 0.8)
@@ -161,6 +174,22 @@ class Phases:
         self._mode(PLANE_AUTO)
         self._until(lambda t: t.state.alt_m_msl - airfield.FIELD_ELEVATION_M >= until_height_m,
                     TAKEOFF_TIMEOUT_S, f"the take-off did not reach {until_height_m:.0f} m above the field")
+
+    def _climb_out(self) -> None:
+        """GUIDED along the runway, climbing to CLIMB_OUT_HEIGHT_M, until the climb has settled (module docstring)."""
+        self._phase("climb-out", f"GUIDED along runway {self.scenario.start[1:]}, climbing, until the climb settles")
+        self._mode(PLANE_GUIDED)
+        here = self._state()
+        heading = airfield.runway_heading_deg(self.scenario.start)
+        sp = Setpoint(airspeed_m_s=max(here.state.airspeed_m_s, 1.0),
+                      alt_m_msl=airfield.FIELD_ELEVATION_M + CLIMB_OUT_HEIGHT_M, climb_rate_m_s=1.0,
+                      heading_deg=heading)
+        _, altitude, turn = plane.SETPOINT_COMMANDS
+        for result in self.link.update_setpoint(sp, (altitude, turn)):
+            self._accepted(result, result.command)
+        entered = here.sim_time_s
+        self._until(lambda t: t.sim_time_s - entered >= CLIMB_OUT_SETTLE_S and t.state.vs_m_s >= CLIMB_OUT_MIN_VS_M_S,
+                    CLIMB_OUT_TIMEOUT_S, f"the climb did not settle at {CLIMB_OUT_MIN_VS_M_S:g} m/s or more")
 
     def _reposition(self, start: Sequence[float]) -> None:
         """GUIDED to a point beyond the start at its altitude, then toward the field until the start radius."""

@@ -8,13 +8,16 @@ the binary when present, logging off) in a temporary directory on a free port ra
 runway's threshold (R26 departures at the 26 threshold facing 252, everything else at the 08 threshold), and is
 flown with `python -m app fly --connect URL --seed K`: take-off, repositioning and landing included. The
 project's flights are `python -m app fly --sim SIM --seed K`. The table lists, per cell and vehicle: goal reached
-(landings: `goal` or `landed`), landed to touchdown, rules satisfied, mean decisions and flight time, and the mean
-flown path length (from the logs).
+(landings: `goal` or `landed`), landed to touchdown, rules satisfied, mean decisions and flight time, the mean
+flown path length, and how far each primitive ended from where the planner predicted it (median and 90th
+percentile over the flights' primitives, from the logs: /planner/decision's predicted path against
+/vehicle/state 20 s later).
 """
 
 from __future__ import annotations
 
 import argparse
+import bisect
 import json
 import math
 import os
@@ -33,6 +36,7 @@ sys.path.insert(0, str(REPO))
 from app.replay import flown_trace  # noqa: E402
 from core import airfield  # noqa: E402
 from logs.reader import read_flight  # noqa: E402
+from planner.primitives import DURATION_S  # noqa: E402
 from planner.quality import path_length_m  # noqa: E402
 
 DEFAULT_CELLS = "R08->N,R26->S,SW->R26,N->R08"
@@ -57,11 +61,22 @@ def _free_instance() -> int:
     raise SystemExit("no free port range for the SITL")
 
 
-def _path_km(log: Path) -> float:
+def _from_log(log: Path) -> tuple[float, list[float]]:
+    """The flown path length (km) and each primitive's end error against its prediction (m)."""
     try:
-        return path_length_m(flown_trace(read_flight(log))) / 1000.0
+        flight = read_flight(log)
     except Exception:  # a flight that never started has no (readable) log
-        return math.nan
+        return math.nan, []
+    states = flight.payloads("/vehicle/state")
+    times = [s["sim_time_s"] for s in states]
+    errors = []
+    decisions = flight.payloads("/planner/decision")
+    for d in decisions[:-1]:  # the last one is cut by the goal
+        k = bisect.bisect_left(times, d["sim_time_s"] + DURATION_S)
+        if k < len(states):
+            px, py, _ = d["predicted_path"][-1]
+            errors.append(math.hypot(states[k]["x_m"] - px, states[k]["y_m"] - py))
+    return path_length_m(flown_trace(flight)) / 1000.0, errors
 
 
 def _run(cmd: list[str], timeout_s: float) -> dict[str, Any]:
@@ -92,7 +107,7 @@ def fly_sitl(binary: str, cell: str, seed: int, speedup: float, extra: list[str]
     finally:
         os.killpg(sitl.pid, signal.SIGTERM)
         sitl.wait(timeout=10.0)
-    out["path_km"] = _path_km(log)
+    out["path_km"], out["end_errors_m"] = _from_log(log)
     return out
 
 
@@ -101,7 +116,7 @@ def fly_own(sim: str, cell: str, seed: int, speedup: float, extra: list[str], wo
     log = work / f"{sim}-{start}-{goal}-{seed}.mcap"
     out = _run([sys.executable, "-m", "app", "fly", "--sim", sim, "--start", start, "--goal", goal, "--seed",
                 str(seed), "--speedup", str(speedup), "--json", "--log", str(log), *extra], timeout_s=3600.0)
-    out["path_km"] = _path_km(log)
+    out["path_km"], out["end_errors_m"] = _from_log(log)
     return out
 
 
@@ -110,8 +125,14 @@ def _mean(rows: list[dict[str, Any]], key: str) -> float:
     return sum(values) / len(values) if values else math.nan
 
 
+def _percentile(values: list[float], q: float) -> float:
+    return sorted(values)[min(int(q * len(values)), len(values) - 1)] if values else math.nan
+
+
 def summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
-    return {"flights": len(rows), "goal": sum(r["result"] in ("goal", "landed") for r in rows),
+    errors = [e for r in rows for e in r.get("end_errors_m", [])]
+    return {"end_error_m_median": _percentile(errors, 0.5), "end_error_m_p90": _percentile(errors, 0.9),
+            "flights": len(rows), "goal": sum(r["result"] in ("goal", "landed") for r in rows),
             "landed": sum(r["result"] == "landed" for r in rows),
             "satisfied": sum(bool(r.get("satisfied")) for r in rows), "decisions": _mean(rows, "steps"),
             "sim_s": _mean(rows, "sim_time_s"), "path_km": _mean(rows, "path_km"),
@@ -132,17 +153,19 @@ def main() -> int:
         print("benchmarks/arduplane.py: give the ArduPlane SITL binary with --sitl PATH (or $ARDUPLANE_SITL).",
               file=sys.stderr)
         return 2
+    binary = str(Path(args.sitl).resolve())  # the SITL runs in its own directory
     extra = shlex.split(args.extra)
     work = Path(tempfile.mkdtemp(prefix="arduplane_bench_"))
     report: dict[str, Any] = {}
     for cell in args.cells.split(","):
-        sitl = [fly_sitl(args.sitl, cell, k, args.speedup, extra, work) for k in range(args.seeds)]
+        sitl = [fly_sitl(binary, cell, k, args.speedup, extra, work) for k in range(args.seeds)]
         own = [fly_own(args.sim, cell, k, args.speedup, extra, work) for k in range(args.seeds)]
         report[cell] = {"arduplane": summary(sitl), args.sim: summary(own)}
         for name, s in report[cell].items():
             print(f"{cell:<8} {name:<10} goal {s['goal']}/{s['flights']}  landed {s['landed']}  satisfied "
                   f"{s['satisfied']}  decisions {s['decisions']:.1f}  flight {s['sim_s']:.0f} s  path "
-                  f"{s['path_km']:.1f} km  {' '.join(s['results'])}", flush=True)
+                  f"{s['path_km']:.1f} km  primitive end vs prediction {s['end_error_m_median']:.0f} m median "
+                  f"{s['end_error_m_p90']:.0f} m p90  {' '.join(s['results'])}", flush=True)
     if args.json:
         print(json.dumps(report))
     print(f"logs in {work}")

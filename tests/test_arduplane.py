@@ -10,6 +10,7 @@ id.
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
 import signal
@@ -23,12 +24,15 @@ from typing import Any
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from app.loop import TRACK_PERIOD_S
 from app.phases import Phases
 from core import airfield
+from core.airframe import ENVELOPE_PARAMS, Airframe
 from core.state import Telemetry
 from mav import plane
 from mav.link import Link
 from planner.flight import EventRecord
+from planner.primitives import DURATION_S, PrimitiveLibrary, action_index, library_for, tracking_setpoint
 
 REPO = Path(__file__).resolve().parent.parent
 #: KBTP runway 08 threshold, field elevation, runway heading (ArduPlane's --home).
@@ -144,6 +148,29 @@ def _heading_error(state: Telemetry, bearing: float) -> float:
     return abs((float(airfield.course_to_bearing_deg(state.state.course_rad)) - bearing + 180.0) % 360.0 - 180.0)
 
 
+def _primitive_end_error(link: Link, library: PrimitiveLibrary, action: int, tracked: bool) -> list[float]:
+    """Fly primitive ``action`` from where the vehicle is, from its setpoint alone or with the heading and
+    altitude renewed every TRACK_PERIOD_S toward the predicted path (``tracking_setpoint``); how far from the
+    path's end it ends, [horizontal, vertical] m."""
+    _, altitude, heading = plane.SETPOINT_COMMANDS
+    start = link.wait_state(timeout_s=5.0)
+    s0 = start.state.vector()
+    path = library.rollout_one(s0, action)
+    final = library.setpoint(action, start.state)
+    assert all(r.ok for r in link.send_setpoint(plane.with_altitude_lead(final, start.state.alt_m_msl)))
+    t = TRACK_PERIOD_S
+    while tracked and t < DURATION_S - TRACK_PERIOD_S / 2.0:
+        now = link.wait_state(min_sim_time_s=start.sim_time_s + t, timeout_s=t / SPEEDUP + 10.0)
+        sp = tracking_setpoint(s0, path, now.sim_time_s - start.sim_time_s, now.state, final)
+        sp = plane.with_altitude_lead(sp, now.state.alt_m_msl)
+        assert all(r.ok for r in link.update_setpoint(sp, (altitude, heading)))
+        t += TRACK_PERIOD_S
+    end = link.wait_state(min_sim_time_s=start.sim_time_s + DURATION_S, timeout_s=DURATION_S / SPEEDUP + 10.0)
+    link.drain_states()
+    return [round(math.hypot(end.state.x_m - path[-1, 0], end.state.y_m - path[-1, 1]), 1),
+            round(end.state.alt_m_msl - path[-1, 2], 1)]
+
+
 def _script(link: Link) -> dict[str, Any]:
     """The same commands for any vehicle in GUIDED, in flight: their results and the flown response."""
     target = link.vehicle
@@ -179,6 +206,12 @@ def _script(link: Link) -> dict[str, Any]:
     after = _after(link, 30.0)
     out["heading error after 30 s"] = _heading_error(after, bearing)
     out["climb after 30 s"] = after.state.alt_m_msl - start.state.alt_m_msl
+    # flown: a primitive of the vehicle's own library (a climbing 90-degree left turn), from its one setpoint and
+    # tracked as ``fly`` tracks it; how far from the predicted path each ends
+    library = library_for(Airframe.from_params(link.read_params(ENVELOPE_PARAMS, timeout_s=5.0)))
+    for tracked in (False, True):
+        out[f"primitive end error m ({'tracked' if tracked else 'one setpoint'})"] = _primitive_end_error(
+            link, library, action_index(1, 1, 3), tracked)
     # outside GUIDED every setpoint fails
     assert link.set_mode("LOITER").ok
     acks["speed in LOITER"] = cmd(speed, glob, 0, cruise, 0)
@@ -213,6 +246,11 @@ def test_the_same_commands_get_the_same_answers_and_are_flown_alike(arduplane: A
     for flown in (ours, theirs):
         assert flown["heading error after 30 s"] < 10.0, flown
         assert 40.0 <= flown["climb after 30 s"] <= 60.0, flown
+        # tracked, both fly the predicted primitive: its end within 40 m and 10 m
+        horizontal, vertical = flown["primitive end error m (tracked)"]
+        assert horizontal < 40.0 and abs(vertical) < 10.0, flown
+    # ArduPlane left to itself turns the 90 degrees slower than the primitive and ends far from it
+    assert theirs["primitive end error m (one setpoint)"][0] > 2.0 * theirs["primitive end error m (tracked)"][0]
 
 
 # --- fly --connect ------------------------------------------------------------------------------------------
@@ -230,19 +268,16 @@ def _fly(*args: str, timeout_s: float) -> tuple[dict[str, Any], str]:
 def test_a_departure_from_the_runway_takes_off_and_reaches_its_sector(arduplane: Any, tmp_path: Path) -> None:
     url = arduplane()
     log = tmp_path / "departure.mcap"
-    # The heuristic prior: the learned ones are trained on Cessna 172 tracks and do not carry over to this 22 m/s
-    # airframe (the GoalGAIL of generator v3 flies 4 km straight out before it turns, and misses the N gate);
-    # fitting the priors to the airframe is issue 9's.
     out, err = _fly("--connect", url, "--start", "R08", "--goal", "N", "--simulations", "200", "--log", str(log),
-                    "--policy", "heuristic", timeout_s=900.0)
-    assert out["result"] == "goal", err[-3000:]
+                    timeout_s=900.0)
+    assert out["result"] == "goal" and out["robustness_by_rule"]["departure"] > 0, err[-3000:]
     assert "takeoff: arming and taking off in AUTO" in err
     assert "primitives fitted to the vehicle: 17.1 and 22.0 m/s" in err
     from logs.reader import read_flight
 
     flight = read_flight(log)
     phases = [e["detail"]["phase"] for e in flight.payloads("/flight/event") if e["kind"] == "phase"]
-    assert phases == ["takeoff"]
+    assert phases == ["takeoff", "climb-out"]
     assert flight.config["primitives"] == "paper@the vehicle"
     commands = flight.payloads("/link/command")
     assert commands and all(c["result"] == "ACCEPTED" for c in commands)
@@ -250,20 +285,35 @@ def test_a_departure_from_the_runway_takes_off_and_reaches_its_sector(arduplane:
 
 @pytest.mark.slow
 @needs_sitl
-def test_the_landing_phase_takes_the_aircraft_to_touchdown_on_the_runway_and_disarms(arduplane: Any) -> None:
-    """After a landing goal ``fly`` hands the aircraft to ArduPlane's landing: here straight after a take-off."""
-    sinks = _Sinks()
-    with Link.open(arduplane(), timeout_s=30.0) as link:
-        link.wait_heartbeat(timeout_s=30.0)
-        link.request_streams(10.0)
-        _guided_in_the_air(link)
-        phases = Phases(link, airfield.Scenario("SW", "R26"), [sinks], say=print)
-        phases.land()
-        final = link.wait_state(timeout_s=5.0)
-    kinds = [e.detail["phase"] for e in sinks.events]
-    assert kinds[-2:] == ["landing", "landed"]
-    s = final.state
-    assert not final.armed and link.landed_state() == 1  # MAV_LANDED_STATE_ON_GROUND
-    # on runway 26 (x from 0 at the 08 threshold to RUNWAY_LENGTH_M at the 26 one), near the centre line
-    assert -50.0 <= s.x_m <= airfield.RUNWAY_LENGTH_M + 50.0 and abs(s.y_m) < 30.0, (s.x_m, s.y_m)
-    assert abs(s.alt_m_msl - airfield.FIELD_ELEVATION_M) < 5.0
+def test_an_arrival_is_flown_from_the_runway_to_its_start_through_the_pattern_to_touchdown(
+        arduplane: Any, tmp_path: Path) -> None:
+    """SW->R26 on a SITL standing on the 08 threshold: take-off, repositioning to the SW start, the planned
+    pattern (every primitive tracked), ArduPlane's landing on runway 26, touchdown and disarm."""
+    url = arduplane()
+    log = tmp_path / "arrival.mcap"
+    out, err = _fly("--connect", url, "--start", "SW", "--goal", "R26", "--simulations", "200", "--log", str(log),
+                    timeout_s=1500.0)
+    assert out["result"] == "landed", err[-3000:]
+    from logs.reader import read_flight
+
+    flight = read_flight(log)
+    events = flight.payloads("/flight/event")
+    phases = [e["detail"]["phase"] for e in events if e["kind"] == "phase"]
+    assert phases[0] == "takeoff" and phases[-2:] == ["landing", "landed"], phases
+    assert [e["kind"] for e in events if e["kind"] in ("start", "goal")] == ["start", "goal"]
+    touchdown = [e for e in events if e["kind"] == "phase"][-1]["detail"]
+    # on runway 26 (landing toward -x from the 26 threshold at x = RUNWAY_LENGTH_M), near the centre line
+    assert 0.0 <= touchdown["past_threshold_m"] <= airfield.RUNWAY_LENGTH_M and abs(touchdown["y_m"]) < 30.0
+    commands = flight.payloads("/link/command")
+    assert all(c["result"] == "ACCEPTED" for c in commands)
+    assert any("track_s" in c["params"] for c in commands)
+    # the planned primitives ended where the planner predicted them, near enough to plan the pattern on
+    states = flight.payloads("/vehicle/state")
+    decisions = flight.payloads("/planner/decision")
+    ends = []
+    for d in decisions[:-1]:
+        end_t = d["sim_time_s"] + DURATION_S
+        flown = min(states, key=lambda st: abs(st["sim_time_s"] - end_t))
+        px, py, _ = d["predicted_path"][-1]
+        ends.append(math.hypot(flown["x_m"] - px, flown["y_m"] - py))
+    assert len(ends) >= 10 and sorted(ends)[int(0.9 * len(ends))] < 80.0, ends

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from core import airfield
+from core.angles import wrap_course_rad
 from core.errors import ConfigError, RulesError
 from core.kinematic import CHI, STATE_DIM, V, X, Y, Z
 from core.traffic import TrafficForecast, TrafficHistory, TrafficState
@@ -397,3 +398,25 @@ def test_a_hard_rule_is_judged_on_each_childs_own_samples() -> None:
         with pytest.raises(RulesError, match="'hard' needs a rule of the form always"):
             parse_rules(hard_text.replace('formula = "always(sep)"', f'formula = "{bad}"'),
                         "sep.toml").compile_scenario(sc, traffic=True)
+
+
+def test_the_default_climb_out_rule_is_hard_no_primitive_levels_or_turns_below_700_ft() -> None:
+    """The shipped rules' straight_out (below 700 ft above the field: within 15 degrees of the runway heading and
+    climbing) is hard: from the R08 departure's start 50 ft above the runway every level or turning
+    child is a terminal failure (the descents hit the ground first), and the search climbs straight out."""
+    sc = airfield.Scenario("R08", "N")
+    rules = load_rules(None).compile_scenario(sc).rules
+    (straight_out,) = [r for r in rules if r.name == "straight_out"]
+    assert straight_out.hard
+    start = airfield.start_state("R08")
+    res = Search(sc, UniformPolicy(LIB), ConstantValue(), LIB, rules, SearchConfig(simulations=200)).run(
+        start[None], seed=3)
+    kids = LIB.rollout(start[None])[0]
+    climbing_straight = LIB.vs_m_s > 0
+    climbing_straight &= np.abs(np.degrees(wrap_course_rad(kids[:, -1, CHI] - start[CHI]))) < 15.0
+    assert climbing_straight.sum() == 2  # 70 and 90 kt, straight, climbing
+    events = res.tree.child_event[ROOT_INDEX]
+    descending = LIB.vs_m_s < 0  # they reach the ground first: a crash before the rule is asked
+    np.testing.assert_array_equal(events == airfield.EVENT_GROUND, descending)
+    np.testing.assert_array_equal(events == BROKE_HARD_RULE, ~climbing_straight & ~descending)
+    assert climbing_straight[res.action]
