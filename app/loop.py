@@ -48,7 +48,14 @@ from core.kinematic import STATE_DIM
 from core.state import DEFAULT_CLIMB_RATE_M_S, AircraftState, Setpoint, Telemetry
 from core.traffic import TrafficForecast, TrafficHistory
 from mav.link import CommandResult, Link
-from mav.plane import ALTITUDE_RATE_AS_ALLOWED, SETPOINT_COMMANDS, PlaneMode, with_altitude_lead
+from mav.plane import (
+    ALTITUDE_COMMAND,
+    ALTITUDE_RATE_AS_ALLOWED,
+    HEADING_COMMAND,
+    SETPOINT_COMMANDS,
+    PlaneMode,
+    with_altitude_lead,
+)
 from planner.decision import Decision, InFlight, Planner
 from planner.flight import (
     EVENT_COMMAND_FAILED,
@@ -85,14 +92,17 @@ STATE_TIMEOUT_S = 5.0
 LATE_BOUNDARY_S = 0.5
 #: The search for the next primitive stops this long (simulation s) before its boundary.
 DEADLINE_MARGIN_S = 0.5
+#: After a command refused twice, how long (simulation s and wall s, both) to watch the vehicle's mode before
+#: calling it a refusal: a vehicle taken out of GUIDED refuses every setpoint, and its telemetry carries the mode
+#: of its last HEARTBEAT (about one a second), so a pilot's mode change can reach us after the refusal it caused.
+MODE_CONFIRM_S = 1.5
 #: While a primitive flies its heading and altitude targets are renewed every TRACK_PERIOD_S (simulation s) to
 #: keep the vehicle on the predicted path (``planner.primitives.tracking_setpoint``), the last one at least
-#: TRACK_PERIOD_S / 2 before the next boundary; a target is sent only when it moved by TRACK_MIN_HEADING_DEG /
+#: TRACK_PERIOD_S / 2 before the next nominal boundary; a target is sent only when it moved by TRACK_MIN_HEADING_DEG /
 #: TRACK_MIN_ALT_M.
 TRACK_PERIOD_S = 2.0
 TRACK_MIN_HEADING_DEG = 1.0
 TRACK_MIN_ALT_M = 1.0
-_ALTITUDE, _HEADING = SETPOINT_COMMANDS[1:]
 
 
 class PlannerFailed(Exception):
@@ -133,12 +143,14 @@ def refusal_reason(result: CommandResult, params: dict[str, float]) -> str:
 @dataclass
 class _Track:
     """The primitive in flight, tracked: sent at ``sent_at_s`` from ``start`` with setpoint ``final`` (no
-    altitude lead), its predicted ``path`` (N, 6); the targets sent last and when the next is due."""
+    altitude lead), its predicted ``path`` (N, 6), its nominal end ``ends_s``; the targets sent last and when the
+    next is due."""
 
     action: int
     start: AircraftState
     path: np.ndarray
     sent_at_s: float
+    ends_s: float
     final: Setpoint
     sent: Setpoint
     due_s: float
@@ -190,8 +202,9 @@ class FlightLoop:
     def ended(self) -> bool:
         return self.history is not None and self.history.ended
 
-    def _event(self, kind: str, message: str, detail: dict[str, object] | None = None) -> None:
-        t = self.latest.sim_time_s if self.latest is not None else 0.0
+    def _event(self, kind: str, message: str, detail: dict[str, object] | None = None,
+               at_s: float | None = None) -> None:
+        t = at_s if at_s is not None else self.latest.sim_time_s if self.latest is not None else 0.0
         record = EventRecord(t, kind, message, detail or {})
         for sink in self.sinks:
             sink.on_event(record)
@@ -229,7 +242,8 @@ class FlightLoop:
         self._traffic_seen = bool(aircraft)
 
     def _wait_until(self, sim_time_s: float) -> bool:
-        """Ingest telemetry until it reaches ``sim_time_s``; False if an event or a stop ended the flight first."""
+        """Ingest telemetry until it reaches ``sim_time_s``, renewing the tracked targets when due (``_track``);
+        False if an event or a stop ended the flight first."""
         while not self.ended and not self.stopped:
             if self.latest is not None and self.latest.sim_time_s >= sim_time_s:
                 return True
@@ -241,9 +255,9 @@ class FlightLoop:
         return False
 
     # -- commands -------------------------------------------------------------------------------------------
-    def _send(self, decision: Decision) -> tuple[float, tuple[CommandResult, ...]]:
-        """Send the decision's setpoint; once more if a command was refused or not acknowledged; CommandFailed
-        if it was again."""
+    def _send(self, decision: Decision, boundary: float) -> tuple[float, tuple[CommandResult, ...]]:
+        """Send the decision's setpoint at nominal boundary ``boundary``; once more if a command was refused or
+        not acknowledged; CommandFailed if it was again. From then on its primitive is tracked (``_track``)."""
         assert self.latest is not None
         now = self.latest
         self._tracking = None
@@ -254,23 +268,28 @@ class FlightLoop:
             raise PlannerFailed.of(exc) from exc
         sp = with_altitude_lead(final, now.state.alt_m_msl)
         results = self._command_twice(sp, {"primitive": decision.action}, SETPOINT_COMMANDS, now.sim_time_s)
-        self._tracking = _Track(decision.action, now.state, path, now.sim_time_s, final, sp,
+        self._tracking = _Track(decision.action, now.state, path, now.sim_time_s, boundary + DURATION_S, final, sp,
                                 now.sim_time_s + TRACK_PERIOD_S)
         return now.sim_time_s, results
 
     def _track(self) -> None:
         """Renew the heading and altitude targets of the primitive in flight when due (TRACK_PERIOD_S), toward
-        its predicted path (``planner.primitives.tracking_setpoint``); refused twice, CommandFailed."""
+        its predicted path (``planner.primitives.tracking_setpoint``); refused twice, CommandFailed. A vehicle
+        seen out of GUIDED (a pilot's or a failsafe's mode change, noticed here while a search runs) stops the
+        flight instead, as ``_ingest`` does."""
         tr = self._tracking
         if tr is None or self.stopped or self.ended:
             return
         now = self.link.latest()
         if now is None or now.sim_time_s < tr.due_s:
             return
-        elapsed = now.sim_time_s - tr.sent_at_s
-        if elapsed > DURATION_S - TRACK_PERIOD_S / 2.0:
+        if self._guided_seen and now.mode != GUIDED:
+            self.request_stop(f"the vehicle left GUIDED for {now.mode}")
+            return
+        if now.sim_time_s > tr.ends_s - TRACK_PERIOD_S / 2.0:
             self._tracking = None
             return
+        elapsed = now.sim_time_s - tr.sent_at_s
         tr.due_s = now.sim_time_s + TRACK_PERIOD_S
         try:
             target = tracking_setpoint(tr.start.vector(), tr.path, elapsed, now.state, tr.final)
@@ -280,14 +299,14 @@ class FlightLoop:
         last = tr.sent
         commands = []
         if abs(sp.alt_m_msl - last.alt_m_msl) >= TRACK_MIN_ALT_M:
-            commands.append(_ALTITUDE)
+            commands.append(ALTITUDE_COMMAND)
         if abs(math.degrees(wrap_pi(math.radians(sp.heading_deg - last.heading_deg)))) >= TRACK_MIN_HEADING_DEG:
-            commands.append(_HEADING)
+            commands.append(HEADING_COMMAND)
         if not commands:
             return
         self._command_twice(sp, {"primitive": tr.action, "track_s": round(elapsed, 1)}, commands, now.sim_time_s)
         tr.sent = last.replace(**{name: getattr(sp, name) for c, name in (
-            (_ALTITUDE, "alt_m_msl"), (_HEADING, "heading_deg")) if c in commands})
+            (ALTITUDE_COMMAND, "alt_m_msl"), (HEADING_COMMAND, "heading_deg")) if c in commands})
 
     def _track_in_search(self) -> bool:
         """``_track`` from inside a search's stop check: never raises; True (stop the search) once it failed,
@@ -308,11 +327,28 @@ class FlightLoop:
             refused = [(r, p) for r, p in zip(results, setpoint_params(sp, commands), strict=True) if not r.ok]
             for r, params in refused:
                 self._event(EVENT_COMMAND_FAILED, f"{r.command} {r.result} (attempt {attempt})",
-                            {"command": r.command, "result": r.result, "attempt": attempt, **params})
-            if not refused:
+                            {"command": r.command, "result": r.result, "attempt": attempt, **params}, at_s)
+            if not refused or self.stopped:  # taken over: nothing more is sent, the flight ends as taken_over
                 return results
+        if self._left_guided():
+            return results
         r, params = refused[0]
         raise CommandFailed(refusal_reason(r, params))
+
+    def _left_guided(self) -> bool:
+        """Whether the vehicle reports a mode other than GUIDED after MODE_CONFIRM_S (of vehicle time and of wall
+        time) from now, time for a HEARTBEAT sent after the refusal: then the flight stops as taken over, as
+        ``_ingest`` would stop it."""
+        first = self.link.latest()
+        if first is None:
+            return False
+        latest, wall_end = first, time.monotonic() + MODE_CONFIRM_S
+        while latest.sim_time_s < first.sim_time_s + MODE_CONFIRM_S or time.monotonic() < wall_end:
+            latest = self.link.wait_state(min_sim_time_s=latest.sim_time_s + 0.05, timeout_s=STATE_TIMEOUT_S)
+        if latest.mode != GUIDED:
+            self.request_stop(f"the vehicle left GUIDED for {latest.mode}")
+            return True
+        return False
 
     def _command(self, sp: Setpoint, label: dict[str, object], commands: Sequence[int] = SETPOINT_COMMANDS,
                  at_s: float | None = None) -> tuple[CommandResult, ...]:
@@ -348,6 +384,8 @@ class FlightLoop:
                                            stop=lambda: self._track_in_search() or self.stopped or cut(),
                                            traffic=self._known_traffic())
         except Exception as exc:
+            if self._track_error is not None:  # the tracking failed first: that ends the flight
+                raise self._track_error from exc
             raise PlannerFailed.of(exc) from exc
         if self._track_error is not None:
             raise self._track_error
@@ -399,7 +437,8 @@ class FlightLoop:
         self._event(EVENT_START, f"flying {scenario}",
                     {"scenario": str(scenario), "start": scenario.start, "goal": scenario.goal})
         # Decision 0 is made on the spot, while the vehicle flies on in its mode (a take-off climbing straight
-        # ahead, say: GUIDED without a setpoint would circle); every later one while the previous primitive flies.
+        # ahead, say, where GUIDED without a setpoint would circle; or a climb-out already in GUIDED); every later
+        # one while the previous primitive flies.
         decision = self._decide(self.history.samples, None, None)
         if self.stopped:
             return
@@ -414,7 +453,7 @@ class FlightLoop:
             boundary = boundary0 + DURATION_S * step
             if (step > 0 and not self._wait_until(boundary)) or self.stopped or self.ended:
                 return
-            sent_at, _ = self._send(decision)
+            sent_at, _ = self._send(decision, boundary)
             if sent_at - boundary > LATE_BOUNDARY_S:
                 self.late += 1
             self.steps = step + 1

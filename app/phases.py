@@ -54,9 +54,11 @@ UNSUPPORTED: Final = "UNSUPPORTED"
 TAKEOFF_HEIGHT_M: Final = 120.0
 #: Take-off pitch (deg), NAV_TAKEOFF's param1.
 TAKEOFF_PITCH_DEG: Final = 10.0
-#: Climb-out (departures): GUIDED, the runway heading and a climb to CLIMB_OUT_HEIGHT_M above the field, for at
-#: least CLIMB_OUT_SETTLE_S (vehicle s) and until climbing at CLIMB_OUT_MIN_VS_M_S; at most CLIMB_OUT_TIMEOUT_S.
-CLIMB_OUT_HEIGHT_M: Final = TAKEOFF_HEIGHT_M
+#: Climb-out (departures): GUIDED, the runway heading and a climb to CLIMB_OUT_HEIGHT_M above the field (above
+#: the 700 ft a departure climbs straight out to, so the climb never levels off before the planner's first
+#: primitive), for at least CLIMB_OUT_SETTLE_S (vehicle s) and until climbing at CLIMB_OUT_MIN_VS_M_S; at most
+#: CLIMB_OUT_TIMEOUT_S.
+CLIMB_OUT_HEIGHT_M: Final = 300.0
 CLIMB_OUT_SETTLE_S: Final = 8.0
 CLIMB_OUT_MIN_VS_M_S: Final = 1.0
 CLIMB_OUT_TIMEOUT_S: Final = 30.0
@@ -181,11 +183,12 @@ class Phases:
         self._mode(PLANE_GUIDED)
         here = self._state()
         heading = airfield.runway_heading_deg(self.scenario.start)
+        # Only the altitude (rate 0: as fast as TECS allows) and the heading are sent: the airspeed stays the one
+        # ArduPlane flies (AIRSPEED_CRUISE in GUIDED), and this setpoint's airspeed and climb rate are not sent.
         sp = Setpoint(airspeed_m_s=max(here.state.airspeed_m_s, 1.0),
                       alt_m_msl=airfield.FIELD_ELEVATION_M + CLIMB_OUT_HEIGHT_M, climb_rate_m_s=1.0,
                       heading_deg=heading)
-        _, altitude, turn = plane.SETPOINT_COMMANDS
-        for result in self.link.update_setpoint(sp, (altitude, turn)):
+        for result in self.link.update_setpoint(sp, (plane.ALTITUDE_COMMAND, plane.HEADING_COMMAND)):
             self._accepted(result, result.command)
         entered = here.sim_time_s
         self._until(lambda t: t.sim_time_s - entered >= CLIMB_OUT_SETTLE_S and t.state.vs_m_s >= CLIMB_OUT_MIN_VS_M_S,

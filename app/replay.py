@@ -12,6 +12,7 @@ Decisions are numbered from 1 here (K), as ``fly`` prints them; the file's ``ste
 
 from __future__ import annotations
 
+import bisect
 import math
 import sys
 from collections.abc import Mapping, Sequence
@@ -29,6 +30,7 @@ from logs import foxglove as fg
 from logs import topics as t
 from logs.reader import FlightLog, read_flight
 from planner.flight import EVENT_END, EVENT_START
+from planner.primitives import DURATION_S
 from planner.quality import FlightQuality, flight_quality
 
 #: Region bounds (lower, upper: x m, y m, alt m MSL, +-inf when unbounded) and whether the flight's rules name it.
@@ -145,6 +147,21 @@ def summarize(log: FlightLog) -> FlightSummary:
 
 #: Slack (s) when telemetry times are compared with the 1 Hz sample times (as in ``FlownHistory.add``).
 _SAMPLE_SLACK_S = 1e-9
+
+
+def primitive_end_errors_m(log: FlightLog) -> list[float]:
+    """How far (m, horizontally) each primitive ended from where the planner predicted it: /planner/decision's
+    predicted path's last point against the first /vehicle/state at or after its end (the decision's time + 20 s);
+    the last decision is left out (a goal or an event cuts it short)."""
+    states = [s for s in log.payloads(t.VEHICLE_STATE.name) if isinstance(s, Mapping)]
+    times = [float(s["sim_time_s"]) for s in states]
+    errors = []
+    for d in log.payloads(t.PLANNER_DECISION.name)[:-1]:
+        k = bisect.bisect_left(times, float(d["sim_time_s"]) + DURATION_S)
+        if k < len(states) and d.get("predicted_path"):
+            px, py, _ = d["predicted_path"][-1]
+            errors.append(math.hypot(float(states[k]["x_m"]) - px, float(states[k]["y_m"]) - py))
+    return errors
 
 
 def flown_trace(log: FlightLog) -> np.ndarray:

@@ -216,7 +216,7 @@ class FlightProbe:
         self._commands.append(record)
 
     def on_decision(self, record: DecisionRecord) -> None:
-        sent = [c for c in self._commands if "primitive" in c.params]
+        sent = [c for c in self._commands if "primitive" in c.params and "track_s" not in c.params]  # the setpoint
         self._commands.clear()
         self.primitives.append(record.primitive)
         if sent:

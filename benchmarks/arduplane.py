@@ -17,7 +17,6 @@ percentile over the flights' primitives, from the logs: /planner/decision's pred
 from __future__ import annotations
 
 import argparse
-import bisect
 import json
 import math
 import os
@@ -33,10 +32,9 @@ from typing import Any
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-from app.replay import flown_trace  # noqa: E402
+from app.replay import flown_trace, primitive_end_errors_m  # noqa: E402
 from core import airfield  # noqa: E402
 from logs.reader import read_flight  # noqa: E402
-from planner.primitives import DURATION_S  # noqa: E402
 from planner.quality import path_length_m  # noqa: E402
 
 DEFAULT_CELLS = "R08->N,R26->S,SW->R26,N->R08"
@@ -67,16 +65,7 @@ def _from_log(log: Path) -> tuple[float, list[float]]:
         flight = read_flight(log)
     except Exception:  # a flight that never started has no (readable) log
         return math.nan, []
-    states = flight.payloads("/vehicle/state")
-    times = [s["sim_time_s"] for s in states]
-    errors = []
-    decisions = flight.payloads("/planner/decision")
-    for d in decisions[:-1]:  # the last one is cut by the goal
-        k = bisect.bisect_left(times, d["sim_time_s"] + DURATION_S)
-        if k < len(states):
-            px, py, _ = d["predicted_path"][-1]
-            errors.append(math.hypot(states[k]["x_m"] - px, states[k]["y_m"] - py))
-    return path_length_m(flown_trace(flight)) / 1000.0, errors
+    return path_length_m(flown_trace(flight)) / 1000.0, primitive_end_errors_m(flight)
 
 
 def _run(cmd: list[str], timeout_s: float) -> dict[str, Any]:

@@ -72,7 +72,7 @@ def setpoints_by_decision(log: FlightLog) -> list[tuple[dict[str, Any], list[dic
     decisions = log.payloads(topics.PLANNER_DECISION.name)
     groups: list[list[dict[str, Any]]] = []
     for c in log.payloads(topics.LINK_COMMAND.name):
-        if c["command"] not in SETPOINT_COMMANDS:
+        if c["command"] not in SETPOINT_COMMANDS or "track_s" in c["params"]:  # a tracked primitive's renewals
             continue
         if groups and groups[-1][0]["sim_time_s"] == c["sim_time_s"]:
             groups[-1].append(c)

@@ -368,6 +368,9 @@ class StateDecoder:
 #: The GUIDED commands of one setpoint, in the order ``setpoint_commands`` returns them.
 SETPOINT_COMMANDS: Final = (mavlink.MAV_CMD_GUIDED_CHANGE_SPEED, mavlink.MAV_CMD_GUIDED_CHANGE_ALTITUDE,
                             mavlink.MAV_CMD_GUIDED_CHANGE_HEADING)
+#: The two of them that a tracked primitive renews (``app.loop``) and a climb-out sends (``app.phases``).
+ALTITUDE_COMMAND: Final = mavlink.MAV_CMD_GUIDED_CHANGE_ALTITUDE
+HEADING_COMMAND: Final = mavlink.MAV_CMD_GUIDED_CHANGE_HEADING
 
 
 #: The rate (param3) of every MAV_CMD_GUIDED_CHANGE_ALTITUDE we send: 0, "as fast as the autopilot allows".

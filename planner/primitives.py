@@ -433,11 +433,12 @@ def tracking_setpoint(start: ArrayLike, path: ArrayLike, elapsed_s: float, state
     path's ``lookahead_s`` ahead, kept between the start's and ``final``'s (so never below the floor
     ``primitive_setpoint`` keeps), except that a climb always aims at least its climb rate x ``lookahead_s``
     above the aircraft: one that is above its path (after a steeper climb, e.g. a take-off) climbs on at the
-    primitive's rate instead of levelling off until the path catches up; airspeed and climb rate are ``final``'s,
-    the centripetal limit TRACK_ACCEL_MARGIN times ``final``'s (at least the default). The airspeed is left alone:
-    correcting it along the track (ArduPlane flies its target as indicated airspeed, 5-7% faster over the ground
-    than predicted at pattern altitude) made ArduPlane's TECS trade the speed for height, climbing at up to 1.8
-    m/s on final in 3 of 3 SITL arrivals."""
+    primitive's rate instead of levelling off until the path catches up, and none levels off before its end (a
+    climb-out rule wants it climbing), at the price of ending up to that much above the path's end; airspeed
+    and climb rate are ``final``'s, the centripetal limit TRACK_ACCEL_MARGIN times ``final``'s (at least the
+    default). The airspeed is left alone: correcting it along the track (ArduPlane flies its target as indicated
+    airspeed, 5-7% faster over the ground than predicted at pattern altitude) made ArduPlane's TECS trade the
+    speed for height, climbing at up to 1.8 m/s on final in 3 of 3 SITL arrivals."""
     s0 = np.asarray(start, dtype=float)
     pts = np.asarray(path, dtype=float)
     if s0.shape != (STATE_DIM,) or pts.ndim != 2 or pts.shape[1] != STATE_DIM or len(pts) < 2:

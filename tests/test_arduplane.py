@@ -26,13 +26,21 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from app.loop import TRACK_PERIOD_S
 from app.phases import Phases
+from app.replay import primitive_end_errors_m
 from core import airfield
 from core.airframe import ENVELOPE_PARAMS, Airframe
 from core.state import Telemetry
 from mav import plane
 from mav.link import Link
 from planner.flight import EventRecord
-from planner.primitives import DURATION_S, PrimitiveLibrary, action_index, library_for, tracking_setpoint
+from planner.primitives import (
+    DURATION_S,
+    TRACK_LOOKAHEAD_S,
+    PrimitiveLibrary,
+    action_index,
+    library_for,
+    tracking_setpoint,
+)
 
 REPO = Path(__file__).resolve().parent.parent
 #: KBTP runway 08 threshold, field elevation, runway heading (ArduPlane's --home).
@@ -152,7 +160,6 @@ def _primitive_end_error(link: Link, library: PrimitiveLibrary, action: int, tra
     """Fly primitive ``action`` from where the vehicle is, from its setpoint alone or with the heading and
     altitude renewed every TRACK_PERIOD_S toward the predicted path (``tracking_setpoint``); how far from the
     path's end it ends, [horizontal, vertical] m."""
-    _, altitude, heading = plane.SETPOINT_COMMANDS
     start = link.wait_state(timeout_s=5.0)
     s0 = start.state.vector()
     path = library.rollout_one(s0, action)
@@ -163,7 +170,7 @@ def _primitive_end_error(link: Link, library: PrimitiveLibrary, action: int, tra
         now = link.wait_state(min_sim_time_s=start.sim_time_s + t, timeout_s=t / SPEEDUP + 10.0)
         sp = tracking_setpoint(s0, path, now.sim_time_s - start.sim_time_s, now.state, final)
         sp = plane.with_altitude_lead(sp, now.state.alt_m_msl)
-        assert all(r.ok for r in link.update_setpoint(sp, (altitude, heading)))
+        assert all(r.ok for r in link.update_setpoint(sp, (plane.ALTITUDE_COMMAND, plane.HEADING_COMMAND)))
         t += TRACK_PERIOD_S
     end = link.wait_state(min_sim_time_s=start.sim_time_s + DURATION_S, timeout_s=DURATION_S / SPEEDUP + 10.0)
     link.drain_states()
@@ -209,6 +216,7 @@ def _script(link: Link) -> dict[str, Any]:
     # flown: a primitive of the vehicle's own library (a climbing 90-degree left turn), from its one setpoint and
     # tracked as ``fly`` tracks it; how far from the predicted path each ends
     library = library_for(Airframe.from_params(link.read_params(ENVELOPE_PARAMS, timeout_s=5.0)))
+    out["climb rate m/s"] = float(library.vs_m_s[action_index(1, 1, 3)])
     for tracked in (False, True):
         out[f"primitive end error m ({'tracked' if tracked else 'one setpoint'})"] = _primitive_end_error(
             link, library, action_index(1, 1, 3), tracked)
@@ -246,9 +254,11 @@ def test_the_same_commands_get_the_same_answers_and_are_flown_alike(arduplane: A
     for flown in (ours, theirs):
         assert flown["heading error after 30 s"] < 10.0, flown
         assert 40.0 <= flown["climb after 30 s"] <= 60.0, flown
-        # tracked, both fly the predicted primitive: its end within 40 m and 10 m
+        # tracked, both fly the predicted primitive: its end within 40 m horizontally, and not below the path's
+        # end nor more above it than a climb's tracking may take it (its rate x the lookahead, plus the lead)
         horizontal, vertical = flown["primitive end error m (tracked)"]
-        assert horizontal < 40.0 and abs(vertical) < 10.0, flown
+        above = flown["climb rate m/s"] * TRACK_LOOKAHEAD_S + plane.ALTITUDE_LEAD_M
+        assert horizontal < 40.0 and -5.0 <= vertical <= above + 2.0, flown
     # ArduPlane left to itself turns the 90 degrees slower than the primitive and ends far from it
     assert theirs["primitive end error m (one setpoint)"][0] > 2.0 * theirs["primitive end error m (tracked)"][0]
 
@@ -288,7 +298,7 @@ def test_a_departure_from_the_runway_takes_off_and_reaches_its_sector(arduplane:
 def test_an_arrival_is_flown_from_the_runway_to_its_start_through_the_pattern_to_touchdown(
         arduplane: Any, tmp_path: Path) -> None:
     """SW->R26 on a SITL standing on the 08 threshold: take-off, repositioning to the SW start, the planned
-    pattern (every primitive tracked), ArduPlane's landing on runway 26, touchdown and disarm."""
+    pattern (its primitives tracked), ArduPlane's landing on runway 26, touchdown and disarm."""
     url = arduplane()
     log = tmp_path / "arrival.mcap"
     out, err = _fly("--connect", url, "--start", "SW", "--goal", "R26", "--simulations", "200", "--log", str(log),
@@ -308,12 +318,5 @@ def test_an_arrival_is_flown_from_the_runway_to_its_start_through_the_pattern_to
     assert all(c["result"] == "ACCEPTED" for c in commands)
     assert any("track_s" in c["params"] for c in commands)
     # the planned primitives ended where the planner predicted them, near enough to plan the pattern on
-    states = flight.payloads("/vehicle/state")
-    decisions = flight.payloads("/planner/decision")
-    ends = []
-    for d in decisions[:-1]:
-        end_t = d["sim_time_s"] + DURATION_S
-        flown = min(states, key=lambda st: abs(st["sim_time_s"] - end_t))
-        px, py, _ = d["predicted_path"][-1]
-        ends.append(math.hypot(flown["x_m"] - px, flown["y_m"] - py))
+    ends = primitive_end_errors_m(flight)
     assert len(ends) >= 10 and sorted(ends)[int(0.9 * len(ends))] < 80.0, ends

@@ -23,6 +23,7 @@ from planner.flight import (
     EVENT_ERROR,
     RESULT_COMMAND_FAILED,
     RESULT_PLANNER_ERROR,
+    RESULT_TAKEN_OVER,
     EventRecord,
 )
 
@@ -55,10 +56,12 @@ class _Events:
 class _Planner:
     """A real planner whose searches are slow (``batch_s`` of wall time per batch) or fail at decision ``fail_at``."""
 
-    def __init__(self, inner: Planner, batch_s: float = 0.0, fail_at: int | None = None) -> None:
+    def __init__(self, inner: Planner, batch_s: float = 0.0, fail_at: int | None = None,
+                 before: Any = None) -> None:
         self._inner = inner
         self.batch_s = batch_s
         self.fail_at = fail_at
+        self.before = before  # called with the decision's step before its search
         self.simulations: list[int] = []
 
     def __getattr__(self, name: str) -> Any:
@@ -67,6 +70,8 @@ class _Planner:
     def decide(self, flown: np.ndarray, in_flight: Any = None, stop: Any = None, traffic: Any = None) -> Decision:
         if self.fail_at is not None and self._inner.steps == self.fail_at:
             raise RuntimeError("the prior's weights are NaN")
+        if self.before is not None:
+            self.before(self._inner.steps)
 
         def slow_stop() -> bool:
             time.sleep(self.batch_s)
@@ -187,7 +192,7 @@ def test_a_refused_tracking_update_is_sent_once_more_then_the_flight_ends_naming
     # While a primitive flies its heading is renewed toward the predicted path every 2 s (here: against the
     # drift); a vehicle that refuses a renewal twice in a row ends the flight like a refused setpoint, from inside
     # the search for the next primitive.
-    planner = _Planner(_planner(200), batch_s=0.002)
+    planner = _Planner(_planner(200), batch_s=0.02)
     loop, events, link, _ = _loop(vehicle_serve, planner, 4, speedup=10.0, backend=_Drifting())
     real = link.update_setpoint
 
@@ -209,3 +214,36 @@ def test_a_refused_tracking_update_is_sent_once_more_then_the_flight_ends_naming
     assert tracked and all(c.params["primitive"] == first and 0.0 < c.params["track_s"] < 20.0 for c in tracked)
     assert planner.simulations[1] < 200  # the search for the second primitive stopped at the refusal
     assert events.events[-1].kind == EVENT_END and events.events[-1].detail["result"] == RESULT_COMMAND_FAILED
+
+
+def test_a_mode_change_during_a_search_ends_the_flight_as_taken_over_and_nothing_more_is_sent(
+        vehicle_serve: Any) -> None:
+    # A pilot (or a failsafe) puts the vehicle in LOITER while the planner searches for the second primitive: the
+    # tracking of the first notices it at its next renewal, sends nothing (LOITER would refuse it) and the flight
+    # ends taken_over, not command_failed.
+    switched: list[float] = []
+    loop_link: list[Link] = []
+
+    def loiter(step: int) -> None:
+        if step == 1:
+            with Link.open(vehicle.urls[0], timeout_s=5.0) as pilot:
+                pilot.wait_heartbeat(timeout_s=5.0)
+                assert pilot.set_mode("LOITER").ok
+            switched.append(loop_link[0].wait_state(timeout_s=5.0).sim_time_s)
+
+    planner = _Planner(_planner(400), batch_s=0.02, before=loiter)
+    loop, events, link, vehicle = _loop(vehicle_serve, planner, 4, speedup=10.0, backend=_Drifting())
+    loop_link.append(link)
+    with link:
+        outcome = loop.run()
+    assert outcome.result == RESULT_TAKEN_OVER and outcome.message == "the vehicle left GUIDED for LOITER"
+    assert outcome.steps == 1 and switched
+    # The telemetry carries the mode of the last HEARTBEAT (one a second), so a renewal may be refused before the
+    # change shows: at most one, twice, answered FAILED as outside GUIDED, and then nothing more.
+    refusals = [e for e in events.events if e.kind == EVENT_COMMAND_FAILED]
+    assert len(refusals) <= 2 and all(e.detail["result"] == "FAILED" for e in refusals)
+    assert len({e.detail["command"] for e in refusals}) <= 1
+    refused = [c for c in events.commands if c.result != "ACCEPTED"]
+    assert len(refused) == len(refusals)
+    assert not [c for c in events.commands if c.sim_time_s > switched[0] + 2.0]
+    assert planner.simulations[1] < 400  # the search stopped on it

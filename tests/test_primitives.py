@@ -441,16 +441,15 @@ def _tracked_state(path_state: np.ndarray, crab_rad: float = 0.0) -> AircraftSta
 
 
 @settings(max_examples=60, deadline=None)
-@given(chi0=st.floats(-math.pi, math.pi), action=st.integers(0, 29), elapsed=st.floats(0.0, 14.0),
+@given(chi0=st.floats(-math.pi, math.pi), action=st.integers(0, 29), k=st.integers(0, 14),
        crab=st.floats(-0.2, 0.2))
-def test_on_its_path_the_tracking_heading_is_the_chord_to_the_point_ahead(chi0: float, action: int, elapsed: float,
+def test_on_its_path_the_tracking_heading_is_the_chord_to_the_point_ahead(chi0: float, action: int, k: int,
                                                                           crab: float) -> None:
     # a constant-rate turn from course a to course b: the chord between two of its points points at (a + b) / 2
     s0 = np.array([100.0, -200.0, 700.0, chi0, float(PAPER.airspeed_m_s[action]), float(PAPER.vs_m_s[action])])
     path = PAPER.rollout_one(s0, action)
     final = PAPER.setpoint(action, AircraftState.from_vector(s0))
-    k = int(elapsed)
-    here = path[k - 1] if k else s0
+    here = path[k - 1] if k else s0  # on the path, k s into it
     sp = pr.tracking_setpoint(s0, path, float(k), _tracked_state(here, crab), final)
     rate = float(PAPER.heading_change_rad[action]) / pr.DURATION_S
     chord = chi0 + rate * (k + pr.TRACK_LOOKAHEAD_S / 2.0)
@@ -459,7 +458,8 @@ def test_on_its_path_the_tracking_heading_is_the_chord_to_the_point_ahead(chi0: 
     # the altitude is the path's one lookahead ahead; speed and climb rate stay the primitive's
     assert sp.alt_m_msl == pytest.approx(s0[Z] + PAPER.vs_m_s[action] * (k + pr.TRACK_LOOKAHEAD_S), abs=1e-6)
     assert (sp.airspeed_m_s, sp.climb_rate_m_s) == (final.airspeed_m_s, final.climb_rate_m_s)
-    assert sp.max_centripetal_m_s2 >= max(final.max_centripetal_m_s2, pr.DEFAULT_CENTRIPETAL_M_S2)
+    assert sp.max_centripetal_m_s2 == max(pr.TRACK_ACCEL_MARGIN * final.max_centripetal_m_s2,
+                                          pr.DEFAULT_CENTRIPETAL_M_S2)
 
 
 def test_tracking_steers_back_to_the_path_and_never_aims_behind() -> None:
