@@ -249,8 +249,7 @@ class FlightLoop:
                 return True
             self._track()
             after = self.latest.sim_time_s if self.latest is not None else -math.inf
-            due = self._tracking.due_s if self._tracking is not None else math.inf
-            self.link.wait_state(min_sim_time_s=max(min(sim_time_s, due), after + 1e-6), timeout_s=STATE_TIMEOUT_S)
+            self.link.wait_state(min_sim_time_s=min(sim_time_s, after + 1e-6), timeout_s=STATE_TIMEOUT_S)
             self._ingest(self.link.drain_states())
         return False
 
