@@ -219,7 +219,7 @@ class FlightLoop:
             if s.mode == GUIDED:
                 self._guided_seen = True
             elif self._guided_seen and not self.stopped:
-                self.request_stop(f"the vehicle left GUIDED for {s.mode}")
+                self._taken_out_of_guided(s.mode)
             if self.history is not None:
                 self.history.add(s.sim_time_s, s.state.vector())
         if samples:
@@ -283,7 +283,7 @@ class FlightLoop:
         if now is None or now.sim_time_s < tr.due_s:
             return
         if self._guided_seen and now.mode != GUIDED:
-            self.request_stop(f"the vehicle left GUIDED for {now.mode}")
+            self._taken_out_of_guided(now.mode)
             return
         if now.sim_time_s > tr.ends_s - TRACK_PERIOD_S / 2.0:
             self._tracking = None
@@ -345,9 +345,13 @@ class FlightLoop:
         while latest.sim_time_s < first.sim_time_s + MODE_CONFIRM_S or time.monotonic() < wall_end:
             latest = self.link.wait_state(min_sim_time_s=latest.sim_time_s + 0.05, timeout_s=STATE_TIMEOUT_S)
         if latest.mode != GUIDED:
-            self.request_stop(f"the vehicle left GUIDED for {latest.mode}")
+            self._taken_out_of_guided(latest.mode)
             return True
         return False
+
+    def _taken_out_of_guided(self, mode: str) -> None:
+        """Someone else (a pilot, a failsafe, a ground station) put the vehicle in ``mode``: stop commanding."""
+        self.request_stop(f"the vehicle left GUIDED for {mode}")
 
     def _command(self, sp: Setpoint, label: dict[str, object], commands: Sequence[int] = SETPOINT_COMMANDS,
                  at_s: float | None = None) -> tuple[CommandResult, ...]:
