@@ -42,7 +42,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from core.angles import wrap_pi
 from core.errors import LinkError
 from core.kinematic import STATE_DIM
 from core.state import DEFAULT_CLIMB_RATE_M_S, AircraftState, Setpoint, Telemetry
@@ -78,7 +77,7 @@ from planner.flight import (
     FlownHistory,
     episode_of,
 )
-from planner.primitives import DURATION_S, tracking_setpoint
+from planner.primitives import DURATION_S, TRACK_PERIOD_S, moved_targets, tracking_setpoint
 
 log = logging.getLogger(__name__)
 
@@ -96,13 +95,6 @@ DEADLINE_MARGIN_S = 0.5
 #: calling it a refusal: a vehicle taken out of GUIDED refuses every setpoint, and its telemetry carries the mode
 #: of its last HEARTBEAT (about one a second), so a pilot's mode change can reach us after the refusal it caused.
 MODE_CONFIRM_S = 1.5
-#: While a primitive flies its heading and altitude targets are renewed every TRACK_PERIOD_S (simulation s) to
-#: keep the vehicle on the predicted path (``planner.primitives.tracking_setpoint``), the last one at least
-#: TRACK_PERIOD_S / 2 before the next nominal boundary; a target is sent only when it moved by TRACK_MIN_HEADING_DEG /
-#: TRACK_MIN_ALT_M.
-TRACK_PERIOD_S = 2.0
-TRACK_MIN_HEADING_DEG = 1.0
-TRACK_MIN_ALT_M = 1.0
 
 
 class PlannerFailed(Exception):
@@ -295,17 +287,13 @@ class FlightLoop:
         except Exception as exc:
             raise PlannerFailed.of(exc) from exc
         sp = with_altitude_lead(target, now.state.alt_m_msl)
-        last = tr.sent
-        commands = []
-        if abs(sp.alt_m_msl - last.alt_m_msl) >= TRACK_MIN_ALT_M:
-            commands.append(ALTITUDE_COMMAND)
-        if abs(math.degrees(wrap_pi(math.radians(sp.heading_deg - last.heading_deg)))) >= TRACK_MIN_HEADING_DEG:
-            commands.append(HEADING_COMMAND)
-        if not commands:
+        moved = moved_targets(tr.sent, sp)
+        if not moved:
             return
+        commands = [c for c, name in ((ALTITUDE_COMMAND, "alt_m_msl"), (HEADING_COMMAND, "heading_deg"))
+                    if name in moved]
         self._command_twice(sp, {"primitive": tr.action, "track_s": round(elapsed, 1)}, commands, now.sim_time_s)
-        tr.sent = last.replace(**{name: getattr(sp, name) for c, name in (
-            (ALTITUDE_COMMAND, "alt_m_msl"), (HEADING_COMMAND, "heading_deg")) if c in commands})
+        tr.sent = tr.sent.replace(**{name: getattr(sp, name) for name in moved})
 
     def _track_in_search(self) -> bool:
         """``_track`` from inside a search's stop check: never raises; True (stop the search) once it failed,
@@ -385,7 +373,8 @@ class FlightLoop:
         try:
             decision = self.planner.decide(flown, in_flight,
                                            stop=lambda: self._track_in_search() or self.stopped or cut(),
-                                           traffic=self._known_traffic())
+                                           traffic=self._known_traffic(),
+                                           steps_left=self.max_steps - self.planner.steps)
         except Exception as exc:
             if self._track_error is not None:  # the tracking failed first: that ends the flight
                 raise self._track_error from exc

@@ -72,14 +72,17 @@ class Planner:
         self.steps = 0
 
     def decide(self, flown: Array, in_flight: InFlight | None = None, stop: Callable[[], bool] | None = None,
-               traffic: TrafficForecast | None = None) -> Decision:
+               traffic: TrafficForecast | None = None, steps_left: int | None = None) -> Decision:
         """The next primitive after ``flown`` (T, 6) 1 Hz samples and, when given, the primitive in flight.
         ``stop``, checked between batches, ends the search early (someone else took control); ``traffic``: the
-        other aircraft on the flight's clock (sample k of ``flown`` at k s), for the separation rules."""
+        other aircraft on the flight's clock (sample k of ``flown`` at k s), for the separation rules;
+        ``steps_left``: the primitives the flight may still fly, this one included (the search fails a path that
+        ends the flight short of its goal; None: no limit)."""
         history = np.asarray(flown, dtype=float)
         if in_flight is not None:
             history = np.concatenate([history, self.library.rollout_one(in_flight.start, in_flight.action)])
-        result = self.search.run(history, seed=int(self._rng.integers(2**63)), stop=stop, traffic=traffic)
+        result = self.search.run(history, seed=int(self._rng.integers(2**63)), stop=stop, traffic=traffic,
+                                 steps_left=steps_left)
         decision = Decision(self.steps, result, self.library.names[result.action], history[-1].copy())
         self.steps += 1
         return decision

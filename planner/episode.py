@@ -2,14 +2,15 @@
 
 This is the loop evaluation runs in parallel; the MAVLink loop (``app.loop``) makes the same decisions against a
 simulator in another process. The aircraft is injected (``Aircraft``): ``sim.inprocess`` flies each primitive's
-GUIDED setpoint on the kinematic model or JSBSim with their autopilots, in wind and gusts (the stochastic domain);
+GUIDED setpoint on the kinematic model or JSBSim with their autopilots, in wind and gusts (the stochastic domain),
+its targets renewed toward the predicted path as the MAVLink loop renews them (``fly_tracked``);
 without one, the aircraft flies exactly the kinematic primitive the planner predicted (a deterministic domain,
 for tests).
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Protocol
 
 import numpy as np
@@ -31,7 +32,7 @@ from planner.flight import (
     FlownHistory,
     episode_of,
 )
-from planner.primitives import DURATION_S
+from planner.primitives import DURATION_S, TRACK_PERIOD_S, PrimitiveLibrary, moved_targets, tracking_setpoint
 
 Array = NDArray[np.float64]
 
@@ -48,10 +49,39 @@ class Aircraft(Protocol):
         """The latest state."""
         ...
 
-    def fly(self, setpoint: Setpoint, duration_s: int) -> Array:
+    def fly(self, setpoint: Setpoint, duration_s: int,
+            renew: Callable[[int, AircraftState], Setpoint | None] | None = None) -> Array:
         """Fly ``setpoint`` for ``duration_s`` seconds: (duration_s, 6) states at t = 1 .. duration_s s, in the
-        ``core.kinematic`` layout with the course over ground as chi."""
+        ``core.kinematic`` layout with the course over ground as chi; ``renew(k, state)`` after each whole second
+        k < duration_s may return new targets to fly from then on."""
         ...
+
+
+def fly_tracked(aircraft: Aircraft, library: PrimitiveLibrary, action: int) -> Array:
+    """Fly primitive ``action`` of ``library`` from where ``aircraft`` is, as the MAVLink loop flies it (``app.loop``): its
+    setpoint, then every TRACK_PERIOD_S the heading and altitude toward the path the planner predicted for it
+    (``planner.primitives.tracking_setpoint``, renewed when they moved by the TRACK_MIN_* steps; a renewed
+    heading carries the tracking's centripetal limit, as its command does). Returns the flown samples."""
+    now = aircraft.state
+    final = library.setpoint(action, now)
+    start = now.vector()
+    path = library.rollout_one(start, action)
+    sent = final
+
+    def renew(elapsed_s: int, state: AircraftState) -> Setpoint | None:
+        nonlocal sent
+        if elapsed_s % TRACK_PERIOD_S or elapsed_s > DURATION_S - TRACK_PERIOD_S / 2.0:
+            return None
+        target = tracking_setpoint(start, path, float(elapsed_s), state, final)
+        moved = moved_targets(sent, target)
+        if not moved:
+            return None
+        if "heading_deg" in moved:
+            moved += ("max_centripetal_m_s2",)
+        sent = sent.replace(**{name: getattr(target, name) for name in moved})
+        return sent
+
+    return aircraft.fly(final, DURATION_S, renew=renew)
 
 
 def fly_episode(planner: Planner, max_steps: int = DEFAULT_MAX_STEPS, aircraft: Aircraft | None = None,
@@ -90,13 +120,13 @@ def fly_episode(planner: Planner, max_steps: int = DEFAULT_MAX_STEPS, aircraft: 
     steps = 0
     for _ in range(max_steps):
         known = hear()
-        decision = planner.decide(history.samples, traffic=known)
+        decision = planner.decide(history.samples, traffic=known, steps_left=max_steps - steps)
         here = history.samples[-1]
         record = planner.record(decision, history.duration_s, here, history.samples, known)
         if aircraft is None:
             flown = planner.library.rollout_one(here, decision.action)
         else:
-            flown = aircraft.fly(planner.setpoint(decision, aircraft.state), DURATION_S)
+            flown = fly_tracked(aircraft, planner.library, decision.action)
         steps += 1
         if keep_decisions:
             decisions.append(record)

@@ -403,6 +403,24 @@ TRACK_LOOKAHEAD_S: Final = 5.0
 #: the default setpoint's): room to take back a lag.
 TRACK_ACCEL_MARGIN: Final = 1.5
 _TRACK_GRID_S: Final = 0.5
+#: While a primitive flies, its heading and altitude targets are renewed every TRACK_PERIOD_S (simulation s) after
+#: it was sent, the last at least TRACK_PERIOD_S / 2 before its end (``app.loop`` over MAVLink,
+#: ``planner.episode`` in-process); a target is renewed only when it moved by TRACK_MIN_HEADING_DEG /
+#: TRACK_MIN_ALT_M (``moved_targets``).
+TRACK_PERIOD_S: Final = 2.0
+TRACK_MIN_HEADING_DEG: Final = 1.0
+TRACK_MIN_ALT_M: Final = 1.0
+
+
+def moved_targets(sent: Setpoint, target: Setpoint) -> tuple[str, ...]:
+    """Which of ``target``'s tracked fields ("alt_m_msl", "heading_deg") moved far enough from ``sent``'s to be
+    renewed (TRACK_MIN_ALT_M, TRACK_MIN_HEADING_DEG; headings compared round the circle)."""
+    moved = []
+    if abs(target.alt_m_msl - sent.alt_m_msl) >= TRACK_MIN_ALT_M:
+        moved.append("alt_m_msl")
+    if abs((target.heading_deg - sent.heading_deg + 180.0) % 360.0 - 180.0) >= TRACK_MIN_HEADING_DEG:
+        moved.append("heading_deg")
+    return tuple(moved)
 
 
 def _path_at(start: FloatArray, path: FloatArray, t: FloatArray) -> FloatArray:

@@ -20,6 +20,13 @@ traffic) is more than a term: in STL mode a child whose own samples violate it i
 separation as it treats a crash; judged on the child's samples alone, so neither a loss already flown nor one
 predicted on the primitive in flight switches it off (a path to a node kept it on every primitive before).
 
+The search knows the flight's endurance when told it (``steps_left``, the primitives the flight may still fly,
+this decision's included): a child that would be the flight's last primitive and meets no event is
+``OUT_OF_TIME``, a failure as the ground is, because the flight ends there without its goal. Far from the end the
+tree never reaches that depth and nothing changes; near it, a violated landing (``violated_goal_value``, between
+the fail and the goal value) beats running out of time, so an aircraft that cannot fly another compliant circuit
+in the time it has left lands.
+
 Rules that read a separation signal (``planner.rules.Separation``) are scored against the other traffic's
 positions at each sample's time (``core.traffic.TrafficForecast``, on the history's clock: sample k of the history
 is at k s, and a node at depth d ends at len(history) - 1 + d * (samples per primitive) s): where they were along
@@ -61,6 +68,8 @@ UNEXPANDED: Final = -1
 DEFAULT_MAX_NODES: Final = 100_001
 #: The tree's event code of a child whose trace violates a hard rule (beside ``core.airfield``'s codes).
 BROKE_HARD_RULE: Final = 100
+#: The tree's event code of a child that is the flight's last primitive and meets no event (``steps_left``).
+OUT_OF_TIME: Final = 101
 
 
 @dataclass(frozen=True)
@@ -72,8 +81,9 @@ class SearchConfig:
     c2: weight of the STL term (0 = "without STL"); robustness_scale_m: the shaping's scale for rules whose file
     gives none (``planner.shaping``: a prefix violated by this much gets half its credit);
     value_scale: multiplies the value function's [0, 1]; goal_value / fail_value: backed up for the wanted goal
-    and for any other goal, leaving the area or the ground; violated_goal_value: backed up in STL mode for the
-    wanted goal reached with a rule violated (not a win); temperature: 0 takes the most visited primitive (ties:
+    and for any other goal, leaving the area, the ground or running out of time; violated_goal_value: backed up
+    in STL mode for the wanted goal reached with a rule violated (not a win: below any flight still going, whose
+    values are >= 0, above a failure); temperature: 0 takes the most visited primitive (ties:
     the higher Q), 1 samples in proportion to the root visit counts (the paper); batch: simulations selected one
     after another with a virtual loss and then expanded together in one vectorised call (1 = strictly one at a
     time, the paper's Algorithm 2; larger batches trade a little search quality for a lot of speed).
@@ -87,7 +97,7 @@ class SearchConfig:
     value_scale: float = 1.0
     goal_value: float = 1.0
     fail_value: float = -1.0
-    violated_goal_value: float = -1.0
+    violated_goal_value: float = -0.5
     temperature: float = 0.0
     batch: int = 8
     max_nodes: int = DEFAULT_MAX_NODES
@@ -381,6 +391,8 @@ class Search:
         #: The other traffic of the current search (when a rule reads it), and the time the root's history ends at.
         self._traffic: TrafficForecast | None = None
         self._t_root = 0
+        #: The primitives the flight may still fly from the root of the current search (None: no limit).
+        self._steps_left: int | None = None
 
     def _traffic_at(self, tree: Tree, nodes: NDArray[np.int64], n_samples: int,
                     src: NDArray[np.int64] | None = None) -> Array | None:
@@ -433,6 +445,11 @@ class Search:
             tree.h_init[idx] = self.shaping.h(by_term)
         else:
             tree.rho[idx] = np.nan
+        if self._steps_left is not None:  # the flight's last primitive: ending without an event is a failure
+            last = tree.depth[idx] + 1 >= self._steps_left
+            if np.any(last):
+                ev = tree.child_event[idx]
+                tree.child_event[idx] = np.where(last[:, None] & (ev == airfield.EVENT_NONE), OUT_OF_TIME, ev)
         tree.prior[idx] = self.policy.prior(histories, self.scenario, ends=ends, relative=relative)
         tree.explore[idx] = cfg.c1 * tree.prior[idx]
         tree.node_value[idx] = cfg.value_scale * self.value_fn.value(states, self.scenario)
@@ -505,14 +522,18 @@ class Search:
 
     # -- the loop -------------------------------------------------------------------------------------------
     def run(self, history: Array, seed: int | None = None, stop: Callable[[], bool] | None = None,
-            traffic: TrafficForecast | None = None) -> SearchResult:
+            traffic: TrafficForecast | None = None, steps_left: int | None = None) -> SearchResult:
         """Search from the last state of ``history`` (T, 6) 1 Hz flown samples (T >= 1). ``stop``, checked
         between batches, ends the search early (e.g. when someone else takes control of the aircraft);
         ``traffic``: the other aircraft on the history's clock, for the rules that read a separation signal
-        (without it they see none)."""
+        (without it they see none); ``steps_left``: the primitives the flight may still fly, this one included
+        (None: no limit; see ``OUT_OF_TIME``)."""
         history = np.asarray(history, dtype=float)
         if history.ndim != 2 or history.shape[1] != STATE_DIM or history.shape[0] < 1:
             raise ConfigError(f"history must be (T >= 1, {STATE_DIM}) samples, got shape {history.shape}")
+        if steps_left is not None and (not isinstance(steps_left, int) or steps_left < 1):
+            raise ConfigError(f"steps_left must be a positive integer, got {steps_left!r}")
+        self._steps_left = steps_left
         cfg = self.config
         rng = np.random.default_rng(seed)
         start = self.clock()

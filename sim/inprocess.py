@@ -16,6 +16,7 @@ seeded by ``seed`` (None: fresh disturbances at every reset).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Final
 
 import numpy as np
@@ -64,9 +65,12 @@ class InProcessAircraft:
         """The latest state (the backend's)."""
         return self._backend.state
 
-    def fly(self, setpoint: Setpoint, duration_s: int) -> NDArray[np.float64]:
+    def fly(self, setpoint: Setpoint, duration_s: int,
+            renew: Callable[[int, AircraftState], Setpoint | None] | None = None) -> NDArray[np.float64]:
         """Command ``setpoint`` and fly it for ``duration_s`` whole seconds (a positive int): the (duration_s, 6)
-        states at 1, 2, ..., duration_s s after now, as ``AircraftState.vector()`` (course over ground as chi)."""
+        states at 1, 2, ..., duration_s s after now, as ``AircraftState.vector()`` (course over ground as chi).
+        ``renew``, called after each whole second k < duration_s with k and the state then, may return new targets
+        to command from then on (the tracking of ``planner.episode``)."""
         if isinstance(duration_s, bool) or not isinstance(duration_s, int | np.integer) or duration_s <= 0:
             raise ValueError(f"duration_s must be a positive whole number of seconds, got {duration_s!r}")
         if not self._reset:
@@ -74,7 +78,12 @@ class InProcessAircraft:
         self._backend.command(setpoint)
         out = np.empty((int(duration_s), STATE_DIM))
         for k in range(int(duration_s)):
-            out[k] = self._backend.step(SAMPLE_DT_S).vector()
+            state = self._backend.step(SAMPLE_DT_S)
+            out[k] = state.vector()
+            if renew is not None and k + 1 < duration_s:
+                new = renew(k + 1, state)
+                if new is not None:
+                    self._backend.command(new)
         return out
 
 

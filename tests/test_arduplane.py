@@ -24,7 +24,6 @@ from typing import Any
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from app.loop import TRACK_PERIOD_S
 from app.phases import Phases
 from app.replay import primitive_end_errors_m
 from core import airfield
@@ -36,6 +35,7 @@ from planner.flight import EventRecord
 from planner.primitives import (
     DURATION_S,
     TRACK_LOOKAHEAD_S,
+    TRACK_PERIOD_S,
     PrimitiveLibrary,
     action_index,
     library_for,

@@ -24,6 +24,7 @@ from core.errors import ConfigError, SimulationError
 from core.state import AircraftState, Setpoint
 from core.units import KT_TO_M_S
 from core.wind import CALM, Wind, WindSpec
+from planner.episode import fly_tracked
 from planner.primitives import DURATION_S, paper_library
 from sim.backend import AircraftBackend
 from sim.inprocess import InProcessAircraft, make_aircraft
@@ -162,18 +163,21 @@ def test_gusts_and_tracking_error_draw_from_separate_generators() -> None:
 
 
 class RecordingBackend:
-    """Wraps a backend and keeps every ``step`` it was asked for and the state it returned."""
+    """Wraps a backend and keeps every ``step`` it was asked for, the state it returned and every command (the
+    time it was given at, the setpoint)."""
 
     def __init__(self, inner: AircraftBackend) -> None:
         self.inner = inner
         self.steps: list[float] = []
         self.states: list[AircraftState] = []
+        self.commands: list[tuple[float, Setpoint]] = []
 
     def reset(self, initial: AircraftState, setpoint: Setpoint) -> AircraftState:
         self.reset_setpoint = setpoint
         return self.inner.reset(initial, setpoint)
 
     def command(self, setpoint: Setpoint) -> None:
+        self.commands.append((self.inner.state.time_s, setpoint))
         self.inner.command(setpoint)
 
     def step(self, dt: float) -> AircraftState:
@@ -245,6 +249,33 @@ def test_a_calm_kinematic_primitive_ends_where_the_planner_predicts() -> None:
         misses = np.hypot(*(np.array(ends)[:, :2] - predicted[-1, :2]).T)
         assert misses.max() < 200.0 and np.median(misses) < 100.0, (name, misses)
         assert misses.max() > 1.0  # the tracking error is on
+
+
+@pytest.mark.parametrize("model", ["kinematic", "jsbsim"])
+def test_tracking_keeps_an_in_process_primitive_on_its_predicted_path_in_a_crosswind(model: str) -> None:
+    """The planner predicts in calm air from the course over ground; in 10 kt across the track a turning primitive
+    flown from its setpoint alone ends 60-125 m from that prediction. Renewing the heading and altitude toward the
+    predicted path every 2 s, as the MAVLink loop does, at 2, 4, ..., 18 s, ends it at most 60% as far."""
+    lib = paper_library()
+    wind = Wind(10.0 * KT_TO_M_S, 130.0, 0.0)  # across the SW start's track (045), from the right
+    start = AircraftState.from_vector(airfield.start_state("SW"))
+    for name in ("90kt/0fpm/L90", "70kt/-500fpm/R45"):
+        a = lib.index(name)
+        misses = {}
+        for tracked in (False, True):
+            recorder = RecordingBackend(make_aircraft(model, wind, seed=3).backend)
+            aircraft = InProcessAircraft(recorder)
+            aircraft.reset(start)
+            predicted = lib.rollout_one(aircraft.state.vector(), a)
+            if tracked:
+                flown = fly_tracked(aircraft, lib, a)
+                times = [round(t) for t, _ in recorder.commands[1:]]
+                assert times and set(times) <= set(range(2, DURATION_S - 1, 2)), times
+            else:
+                flown = aircraft.fly(lib.setpoint(a, aircraft.state), DURATION_S)
+                assert len(recorder.commands) == 1
+            misses[tracked] = math.hypot(*(flown[-1, :2] - predicted[-1, :2]))
+        assert misses[False] > 60.0 and misses[True] < 0.6 * misses[False], (name, misses)
 
 
 def test_make_aircraft_builds_each_model_and_names_them_on_error() -> None:

@@ -32,7 +32,7 @@ class _Straight:
         assert self._state is not None
         return self._state
 
-    def fly(self, setpoint: Setpoint, duration_s: int) -> np.ndarray:
+    def fly(self, setpoint: Setpoint, duration_s: int, renew: object = None) -> np.ndarray:
         flown = LIB.rollout_one(self.state.vector(), LIB.index("90kt/0fpm/S0"))[:duration_s]
         self._state = AircraftState.from_vector(flown[-1], self.state.time_s + duration_s)
         return flown
@@ -63,6 +63,22 @@ def test_timeout_and_trace_bookkeeping() -> None:
     assert ep.trace.shape == (41, 6) and ep.sim_time_s == 40.0
     np.testing.assert_array_equal(ep.trace[0], airfield.start_state("SW"))
     assert set(ep.robustness) == {"landing"} and ep.robustness["landing"] < 0 and not ep.satisfied
+
+
+def test_each_search_knows_the_primitives_the_flight_has_left() -> None:
+    sc = airfield.Scenario.parse("SW->R26")
+    planner = Planner(sc, HeuristicPolicy(LIB), ProgressValue(), LIB, load_rules().compile_scenario(sc),
+                      SearchConfig(simulations=20), seed=0)
+    told: list[int | None] = []
+    search = planner.search.run
+
+    def run(*args, steps_left=None, **kwargs):  # type: ignore[no-untyped-def]
+        told.append(steps_left)
+        return search(*args, steps_left=steps_left, **kwargs)
+
+    planner.search.run = run  # type: ignore[method-assign]
+    ep = fly_episode(planner, max_steps=4)
+    assert ep.result == RESULT_TIMEOUT and told == [4, 3, 2, 1]
 
 
 def test_a_landing_with_the_heuristic_reaches_the_runway_and_follows_the_pattern() -> None:

@@ -63,11 +63,13 @@ class _Planner:
         self.fail_at = fail_at
         self.before = before  # called with the decision's step before its search
         self.simulations: list[int] = []
+        self.steps_left: list[int | None] = []
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self._inner, name)
 
-    def decide(self, flown: np.ndarray, in_flight: Any = None, stop: Any = None, traffic: Any = None) -> Decision:
+    def decide(self, flown: np.ndarray, in_flight: Any = None, stop: Any = None, traffic: Any = None,
+               steps_left: int | None = None) -> Decision:
         if self.fail_at is not None and self._inner.steps == self.fail_at:
             raise RuntimeError("the prior's weights are NaN")
         if self.before is not None:
@@ -77,7 +79,8 @@ class _Planner:
             time.sleep(self.batch_s)
             return bool(stop is not None and stop())
 
-        decision = self._inner.decide(flown, in_flight, stop=slow_stop, traffic=traffic)
+        decision = self._inner.decide(flown, in_flight, stop=slow_stop, traffic=traffic, steps_left=steps_left)
+        self.steps_left.append(steps_left)
         self.simulations.append(decision.result.simulations)
         return decision
 
@@ -107,6 +110,7 @@ def test_a_search_that_would_overrun_the_boundary_is_cut_and_nothing_is_late(veh
         outcome = loop.run()
     assert outcome.steps == 3 and outcome.late_boundaries == 0
     assert planner.simulations[0] == 600  # decision 0 is made before the flight starts: no boundary to meet
+    assert planner.steps_left == [3, 2, 1]  # each search knows how many primitives the flight has left
     assert all(0 < n < 600 for n in planner.simulations[1:]), planner.simulations
     cut = [e for e in events.events if e.kind == EVENT_DEADLINE]
     assert [e.detail["step"] for e in cut] == [2, 3]

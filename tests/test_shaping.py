@@ -1,6 +1,7 @@
 """The search's shaping of the rules' robustness (planner.shaping, planner.stl.stages): stage prefixes are exact
 STL (rtamt agrees), the credit does not saturate and is continuous, completing a stage raises H, a child that
-meets an event is scored on its samples up to the event, and a violated landing is not a win."""
+meets an event is scored on its samples up to the event, and a violated landing is not a win (but beats running
+out of time)."""
 
 from __future__ import annotations
 
@@ -12,12 +13,13 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from core import airfield
+from core.errors import ConfigError
 from planner.demos import store
 from planner.demos.tracks import read_tracks
 from planner.policy import HeuristicPolicy, ProgressValue
 from planner.primitives import build_library
 from planner.rules import LeafBank, load_rules, parse_rules
-from planner.search import Search, SearchConfig, _up_to_event
+from planner.search import OUT_OF_TIME, Search, SearchConfig, _up_to_event
 from planner.shaping import Shaping, credit
 from planner.stl import compile_formula, parse_formula, rtamt_robustness
 from planner.stl.stages import exact_when_padded, n_stages, stage_prefixes
@@ -229,13 +231,53 @@ formula = "eventually(far)"
 
 
 def test_reaching_the_goal_with_a_rule_violated_is_not_a_win_in_stl_mode() -> None:
-    for c2, expected in ((1.0, -1.0), (0.0, 1.0)):
+    config = SearchConfig()
+    assert config.fail_value < config.violated_goal_value < 0.0  # below any flight still going, above a failure
+    for c2, expected in ((1.0, config.violated_goal_value), (0.0, 1.0)):
         search, start = _landing_search(RULES_NEVER, SearchConfig(simulations=60, c2=c2))
         res = search.run(start[None, :], seed=1)
         goal = np.flatnonzero(res.tree.child_event[0] == airfield.GOAL_R26)
         visited = goal[res.visits[goal] > 0]
         assert visited.size
         np.testing.assert_allclose(res.q[visited], expected)
+        if c2 > 0:  # with time to fly on, the search does not land with the rule open
+            assert not np.isin(res.action, goal)
+
+
+def test_out_of_time_a_violated_landing_beats_ending_the_flight_short_of_the_goal() -> None:
+    """'eventually(far)' cannot be met in time: with the flight's last primitive to choose, every child that meets
+    no event ends the flight without its goal (``OUT_OF_TIME``, the fail value), so the violated landing wins."""
+    search, start = _landing_search(RULES_NEVER, SearchConfig(simulations=60, c2=1.0))
+    res = search.run(start[None, :], seed=1, steps_left=1)
+    events = res.tree.child_event[0]
+    goal = events == airfield.GOAL_R26
+    assert goal.any() and np.all(events[~goal] != airfield.EVENT_NONE)
+    timed_out = events == OUT_OF_TIME
+    assert timed_out.any()
+    visited = res.visits > 0
+    np.testing.assert_allclose(res.q[timed_out & visited], SearchConfig().fail_value)
+    assert goal[res.action]
+    assert res.tree.size == 1  # every child is terminal: no node below the root
+
+
+def test_the_deadline_fails_exactly_the_children_at_the_last_depth() -> None:
+    """steps_left = 3: nodes at depth 0 and 1 have ordinary children, a node at depth 2 has only terminal ones
+    (its children would be primitive 3, the flight's last); without a limit nothing is OUT_OF_TIME."""
+    search, _ = _landing_search(RULES_NEVER, SearchConfig(simulations=400, c2=0.0))
+    start = airfield.start_state("E")[None, :]
+    res = search.run(start, seed=2, steps_left=3)
+    tree = res.tree
+    n = tree.size
+    depth, events = tree.depth[:n], tree.child_event[:n]
+    assert depth.max() == 2  # no node deeper than the last decision's start
+    assert not np.any(events[depth < 2] == OUT_OF_TIME)
+    last = events[depth == 2]
+    assert last.size and np.all(last != airfield.EVENT_NONE) and np.any(last == OUT_OF_TIME)
+    unlimited = search.run(start, seed=2)
+    assert not np.any(unlimited.tree.child_event[: unlimited.tree.size] == OUT_OF_TIME)
+    assert unlimited.tree.depth[: unlimited.tree.size].max() > 2
+    with pytest.raises(ConfigError, match="steps_left"):
+        search.run(start, seed=2, steps_left=0)
 
 
 RULES_BROKEN = """
