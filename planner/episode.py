@@ -60,9 +60,8 @@ class Aircraft(Protocol):
 def fly_tracked(aircraft: Aircraft, library: PrimitiveLibrary, action: int) -> Array:
     """Fly primitive ``action`` of ``library`` from where ``aircraft`` is, as the MAVLink loop flies it
     (``app.loop``): its setpoint, then every TRACK_PERIOD_S the heading and altitude toward the path the planner
-    predicted for it
-    (``planner.primitives.tracking_setpoint``, renewed when they moved by the TRACK_MIN_* steps; a renewed
-    heading carries the tracking's centripetal limit, as its command does). Returns the flown samples."""
+    predicted for it (``planner.primitives.tracking_setpoint``, renewed when they moved by the TRACK_MIN_* steps;
+    a renewed heading carries the tracking's centripetal limit, as its command does). Returns the flown samples."""
     now = aircraft.state
     final = library.setpoint(action, now)
     start = now.vector()

@@ -37,7 +37,7 @@ from numpy.typing import ArrayLike, NDArray
 from core import airfield
 from core.airfield import FIELD_ELEVATION_M, MIN_TARGET_HEIGHT_M, course_to_bearing_deg
 from core.airframe import Airframe
-from core.angles import wrap_course_rad
+from core.angles import wrap_course_rad, wrap_pi
 from core.errors import ConfigError
 from core.kinematic import (
     CHI,
@@ -418,7 +418,7 @@ def moved_targets(sent: Setpoint, target: Setpoint) -> tuple[str, ...]:
     moved = []
     if abs(target.alt_m_msl - sent.alt_m_msl) >= TRACK_MIN_ALT_M:
         moved.append("alt_m_msl")
-    if abs((target.heading_deg - sent.heading_deg + 180.0) % 360.0 - 180.0) >= TRACK_MIN_HEADING_DEG:
+    if abs(math.degrees(wrap_pi(math.radians(target.heading_deg - sent.heading_deg)))) >= TRACK_MIN_HEADING_DEG:
         moved.append("heading_deg")
     return tuple(moved)
 
