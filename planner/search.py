@@ -200,7 +200,10 @@ class Tree:
     child_state (N, A, 6); tiebreak (N, A): tiny seeded noise that breaks ties in U; base (N, A) = Q + c2 * H +
     tiebreak and explore (N, A) = c1 * P / (1 + N(s, a)), both kept up to date by the backup (and the virtual
     loss) so that selection is two vector operations. ``tracks`` keep, per rule, the prefix summary of the trace
-    ending at each node.
+    ending at each node. ``edge_visits``, ``edge_value_sum``, ``edge_h_sum``, ``edge_h_init``, ``edge_prior``,
+    ``edge_tiebreak``, ``edge_base`` and ``edge_explore`` are flat (N * A,) views of those arrays, indexed by
+    ``edges`` (node * A + action): the backup and the virtual loss read and write a path's edges through them,
+    with one index array instead of two (which numpy handles several times faster).
     """
 
     state: Array
@@ -224,6 +227,18 @@ class Tree:
     explore: Array
     tracks: list[RuleTrack] = field(default_factory=list)
     size: int = 0
+    edge_visits: NDArray[np.int64] = field(init=False, repr=False)
+    edge_value_sum: Array = field(init=False, repr=False)
+    edge_h_sum: Array = field(init=False, repr=False)
+    edge_h_init: Array = field(init=False, repr=False)
+    edge_prior: Array = field(init=False, repr=False)
+    edge_tiebreak: Array = field(init=False, repr=False)
+    edge_base: Array = field(init=False, repr=False)
+    edge_explore: Array = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        for name in ("visits", "value_sum", "h_sum", "h_init", "prior", "tiebreak", "base", "explore"):
+            setattr(self, f"edge_{name}", getattr(self, name).reshape(-1))  # a view: the arrays are contiguous
 
     @classmethod
     def allocate(cls, n_nodes: int, n_actions: int) -> Tree:
@@ -249,6 +264,10 @@ class Tree:
             base=np.zeros(na),
             explore=np.zeros(na),
         )
+
+    def edges(self, nodes: NDArray[np.int64], actions: NDArray[np.int64]) -> NDArray[np.int64]:
+        """Flat edge indices (node * A + action) into the ``edge_*`` views."""
+        return nodes * self.visits.shape[1] + actions
 
     def q(self, node: int) -> Array:
         """(A,) mean backed-up value per edge; unvisited edges count as the node's own value."""
@@ -332,8 +351,8 @@ class SearchResult:
         )
 
 
-#: What a virtual loss changed on one path, to undo it: nodes, actions, and the edges' visits, value sums, robustness
-#: sums, selection bases and exploration terms before it.
+#: What a virtual loss changed on one path, to undo it: nodes, edges (``Tree.edges``), and the edges' visits, value
+#: sums, robustness sums, selection bases and exploration terms before it.
 _Undo = tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64], Array, Array, Array, Array]
 
 
@@ -484,40 +503,42 @@ class Search:
                 h: float) -> None:
         """Add one visit with ``value`` and robustness term ``h`` to every edge of a path (its nodes are
         distinct, so the edges can be updated as one vector)."""
-        n = tree.visits[nodes, acts] + 1
-        tree.visits[nodes, acts] = n
-        tree.explore[nodes, acts] = self.config.c1 * tree.prior[nodes, acts] / (1.0 + n)
-        vs = tree.value_sum[nodes, acts] + value
-        hs = tree.h_sum[nodes, acts] + h
-        tree.value_sum[nodes, acts] = vs
-        tree.h_sum[nodes, acts] = hs
-        tree.base[nodes, acts] = vs / n + self.config.c2 * hs / n + tree.tiebreak[nodes, acts]
+        e = tree.edges(nodes, acts)
+        n = tree.edge_visits[e] + 1
+        tree.edge_visits[e] = n
+        tree.edge_explore[e] = self.config.c1 * tree.edge_prior[e] / (1.0 + n)
+        vs = tree.edge_value_sum[e] + value
+        hs = tree.edge_h_sum[e] + h
+        tree.edge_value_sum[e] = vs
+        tree.edge_h_sum[e] = hs
+        tree.edge_base[e] = vs / n + self.config.c2 * hs / n + tree.edge_tiebreak[e]
         tree.node_visits[nodes] += 1
 
     def _virtual_loss(self, tree: Tree, nodes: NDArray[np.int64], acts: NDArray[np.int64], undo: list[_Undo]) -> None:
         """Count a path as visited once more, with its current mean values, until the batch is expanded, so
         that the next selections of the batch see a smaller exploration bonus there; remember how to undo."""
-        n = tree.visits[nodes, acts]
-        vs = tree.value_sum[nodes, acts]
-        hs = tree.h_sum[nodes, acts]
-        undo.append((nodes, acts, n, vs, hs, tree.base[nodes, acts], tree.explore[nodes, acts]))
+        e = tree.edges(nodes, acts)
+        n = tree.edge_visits[e]
+        vs = tree.edge_value_sum[e]
+        hs = tree.edge_h_sum[e]
+        undo.append((nodes, e, n, vs, hs, tree.edge_base[e], tree.edge_explore[e]))
         seen = n > 0
         grow = (n + 1) / np.where(seen, n, 1)
         # an unvisited edge keeps the values it is selected with (node value, own robustness)
-        tree.value_sum[nodes, acts] = np.where(seen, vs * grow, tree.node_value[nodes])
-        tree.h_sum[nodes, acts] = np.where(seen, hs * grow, tree.h_init[nodes, acts])
-        tree.visits[nodes, acts] = n + 1
-        tree.explore[nodes, acts] = self.config.c1 * tree.prior[nodes, acts] / (2.0 + n)
+        tree.edge_value_sum[e] = np.where(seen, vs * grow, tree.node_value[nodes])
+        tree.edge_h_sum[e] = np.where(seen, hs * grow, tree.edge_h_init[e])
+        tree.edge_visits[e] = n + 1
+        tree.edge_explore[e] = self.config.c1 * tree.edge_prior[e] / (2.0 + n)
         tree.node_visits[nodes] += 1
 
     @staticmethod
     def _undo(tree: Tree, undo: list[_Undo]) -> None:
-        for nodes, acts, n, vs, hs, base, explore in reversed(undo):
-            tree.visits[nodes, acts] = n
-            tree.explore[nodes, acts] = explore
-            tree.value_sum[nodes, acts] = vs
-            tree.h_sum[nodes, acts] = hs
-            tree.base[nodes, acts] = base
+        for nodes, e, n, vs, hs, base, explore in reversed(undo):
+            tree.edge_visits[e] = n
+            tree.edge_explore[e] = explore
+            tree.edge_value_sum[e] = vs
+            tree.edge_h_sum[e] = hs
+            tree.edge_base[e] = base
             tree.node_visits[nodes] -= 1
 
     # -- the loop -------------------------------------------------------------------------------------------
