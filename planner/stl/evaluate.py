@@ -184,26 +184,25 @@ def _until_unbounded(c: Array, d: Array, release: bool) -> Array:
 
 def _eval_numeric(node: _Node, leaves: Sequence[Array], out: dict[int, Array] | None = None) -> Array:
     """Signal of ``node`` over the window; records every node's signal in ``out`` (keyed by id) if given."""
-    op = node.op
-    if op == "leaf":
+    if node.op == "leaf":
         val = leaves[node.leaf]
-    elif op in ("and", "or"):
-        vals = [_eval_numeric(c, leaves, out) for c in node.children]
-        val = np.minimum(vals[0], vals[1]) if op == "and" else np.maximum(vals[0], vals[1])
-    elif op in ("F", "G"):
-        c = _eval_numeric(node.children[0], leaves, out)
-        if node.interval is None:
-            val = _rev_cummax(c) if op == "F" else _rev_cummin(c)
-        else:
-            lo, hi = node.interval
-            val = _window(c, lo, hi, -INF if op == "F" else INF, np.maximum if op == "F" else np.minimum)
-    else:  # U, R
-        c = _eval_numeric(node.children[0], leaves, out)
-        d = _eval_numeric(node.children[1], leaves, out)
-        if node.interval is None:
-            val = _until_unbounded(c, d, op == "R")
-        else:
-            val = _until_bounded(c, d, node.interval[0], node.interval[1], op == "R")
+    else:
+        val = _apply(node.op, node.interval, [_eval_numeric(c, leaves, out) for c in node.children])
     if out is not None:
         out[id(node)] = val
     return val
+
+
+def _apply(op: str, interval: tuple[int, int] | None, args: Sequence[Array]) -> Array:
+    """Signal of an operator node (not a leaf) over the window from its children's signals ``args``."""
+    if op in ("and", "or"):
+        return np.minimum(args[0], args[1]) if op == "and" else np.maximum(args[0], args[1])
+    if op in ("F", "G"):
+        if interval is None:
+            return _rev_cummax(args[0]) if op == "F" else _rev_cummin(args[0])
+        lo, hi = interval
+        return _window(args[0], lo, hi, -INF if op == "F" else INF, np.maximum if op == "F" else np.minimum)
+    # U, R
+    if interval is None:
+        return _until_unbounded(args[0], args[1], op == "R")
+    return _until_bounded(args[0], args[1], interval[0], interval[1], op == "R")

@@ -31,6 +31,7 @@ from numpy.typing import NDArray
 from core.errors import RulesError
 from planner.stl.evaluate import (
     INF,
+    _apply,
     _bare_signal,
     _eval_expr,
     _eval_numeric,
@@ -275,19 +276,13 @@ class CompiledFormula:
                 v = np.maximum.accumulate(vals[kids[0]], axis=-1)
             elif interval is None and op == "G":
                 v = np.minimum.accumulate(vals[kids[0]], axis=-1)
-            else:  # bounded operators and until: the general evaluator, in forward time
-                v = _eval_numeric(self._node_at(slot), list(leaves))[..., ::-1]
+            else:  # bounded operators and until: the general evaluator's step, in forward time
+                v = _apply(op, interval, [vals[k][..., ::-1] for k in kids])[..., ::-1]
             vals.append(v)
         out = np.empty(leaves.shape[1:-1] + (len(self._var_slots),))
         for i, slot in enumerate(self._var_slots):
             out[..., i] = root_value if (slot == root_slot and root_value is not None) else vals[slot][..., -1]
         return out
-
-    def _node_at(self, slot: int) -> _Node:
-        for n in self._walk(self.root):
-            if self._slot[id(n)] == slot:
-                return n
-        raise KeyError(slot)
 
     # -- leaf signals -------------------------------------------------------------------------------------------
     def leaf_values(self, signals: Mapping[str, Array]) -> Array:
