@@ -25,7 +25,8 @@ this decision's included): a child that would be the flight's last primitive and
 ``OUT_OF_TIME``, a failure as the ground is, because the flight ends there without its goal. Far from the end the
 tree never reaches that depth and nothing changes; near it, a violated landing (``violated_goal_value``, between
 the fail and the goal value) beats running out of time, so an aircraft that cannot fly another compliant circuit
-in the time it has left lands.
+in the time it has left lands. Because the tree seldom sees that far ahead, a violated landing that would leave
+the flight fewer than ``mend_steps`` primitives is worth the goal value outright: no time is left to mend the rule.
 
 Rules that read a separation signal (``planner.rules.Separation``) are scored against the other traffic's
 positions at each sample's time (``core.traffic.TrafficForecast``, on the history's clock: sample k of the history
@@ -83,7 +84,9 @@ class SearchConfig:
     value_scale: multiplies the value function's [0, 1]; goal_value / fail_value: backed up for the wanted goal
     and for any other goal, leaving the area, the ground or running out of time; violated_goal_value: backed up
     in STL mode for the wanted goal reached with a rule violated (not a win: below any flight still going, whose
-    values are >= 0, above a failure); temperature: 0 takes the most visited primitive (ties:
+    values are >= 0, above a failure); mend_steps: with the flight's endurance known, a violated landing that
+    leaves fewer primitives than this after it is worth the goal value (too little time to fly another circuit and
+    mend the rule; 0: never); temperature: 0 takes the most visited primitive (ties:
     the higher Q), 1 samples in proportion to the root visit counts (the paper); batch: simulations selected one
     after another with a virtual loss and then expanded together in one vectorised call (1 = strictly one at a
     time, the paper's Algorithm 2; larger batches trade a little search quality for a lot of speed).
@@ -98,6 +101,7 @@ class SearchConfig:
     goal_value: float = 1.0
     fail_value: float = -1.0
     violated_goal_value: float = -0.5
+    mend_steps: int = 8
     temperature: float = 0.0
     batch: int = 8
     max_nodes: int = DEFAULT_MAX_NODES
@@ -119,6 +123,8 @@ class SearchConfig:
             raise ConfigError("fail_value must be below goal_value")
         if not self.fail_value <= self.violated_goal_value <= self.goal_value:
             raise ConfigError("violated_goal_value must lie between fail_value and goal_value")
+        if not isinstance(self.mend_steps, int) or self.mend_steps < 0:
+            raise ConfigError(f"mend_steps must be an integer >= 0, got {self.mend_steps!r}")
         if self.temperature not in (0.0, 1.0):
             raise ConfigError(f"temperature must be 0 (most visited) or 1 (proportional), got {self.temperature}")
         if not isinstance(self.batch, int) or self.batch < 1:
@@ -424,14 +430,18 @@ class Search:
         return self._traffic.positions(end[:, None, None] + 1 + offset)
 
     # -- the steps ------------------------------------------------------------------------------------------
-    def _leaf_value(self, event: int, rules_kept: bool, use_stl: bool) -> float:
-        """The value a terminal child backs up: the goal value for the wanted goal (in STL mode only when its trace
-        keeps every rule still open, ``rules_kept``; else ``violated_goal_value``), the fail value for any other
-        event."""
+    def _leaf_value(self, event: int, rules_kept: bool, use_stl: bool, depth: int) -> float:
+        """The value a terminal child at ``depth`` backs up: the goal value for the wanted goal (in STL mode only
+        when its trace keeps every rule still open, ``rules_kept``, or leaves the flight fewer than ``mend_steps``
+        primitives; else ``violated_goal_value``), the fail value for any other event."""
         cfg = self.config
         if event != self.goal_code:
             return cfg.fail_value
-        return cfg.violated_goal_value if use_stl and cfg.c2 > 0 and not rules_kept else cfg.goal_value
+        if not use_stl or cfg.c2 == 0 or rules_kept:
+            return cfg.goal_value
+        if self._steps_left is not None and self._steps_left - depth < cfg.mend_steps:
+            return cfg.goal_value
+        return cfg.violated_goal_value
 
     def _expand(self, tree: Tree, idx: NDArray[np.int64], states: Array, histories: Array,
                 rng: np.random.Generator, use_stl: bool) -> Array | None:
@@ -629,7 +639,7 @@ class Search:
             event = int(tree.child_event[node, a])
             h_leaf = float(tree.h_init[node, a]) if use_stl else 0.0
             if event != airfield.EVENT_NONE:
-                value = self._leaf_value(event, bool(tree.rules_kept[node, a]), use_stl)
+                value = self._leaf_value(event, bool(tree.rules_kept[node, a]), use_stl, int(tree.depth[node]) + 1)
             else:
                 value = float(tree.node_value[tree.child[node, a]])
             self._backup(tree, nodes, acts, value, h_leaf)

@@ -260,6 +260,28 @@ def test_out_of_time_a_violated_landing_beats_ending_the_flight_short_of_the_goa
     assert res.tree.size == 1  # every child is terminal: no node below the root
 
 
+def test_with_no_time_left_to_mend_a_rule_a_violated_landing_is_worth_the_goal() -> None:
+    """A landing that leaves the flight fewer than ``mend_steps`` primitives is worth the goal value with the rule
+    violated (no time for another circuit); with more left, or no limit told, it is not a win."""
+    cfg = SearchConfig(simulations=60, c2=1.0)
+    assert cfg.mend_steps > 1
+    for steps_left, expected in ((None, cfg.violated_goal_value), (cfg.mend_steps + 1, cfg.violated_goal_value),
+                                 (cfg.mend_steps, cfg.goal_value), (2, cfg.goal_value)):
+        search, start = _landing_search(RULES_NEVER, cfg)
+        res = search.run(start[None, :], seed=1, steps_left=steps_left)
+        goal = np.flatnonzero(res.tree.child_event[0] == airfield.GOAL_R26)
+        visited = goal[res.visits[goal] > 0]
+        assert visited.size
+        np.testing.assert_allclose(res.q[visited], expected, err_msg=f"steps_left={steps_left}")
+    search, start = _landing_search(RULES_NEVER, SearchConfig(simulations=60, c2=1.0, mend_steps=0))
+    res = search.run(start[None, :], seed=1, steps_left=1)
+    goal = res.tree.child_event[0] == airfield.GOAL_R26
+    np.testing.assert_allclose(res.q[goal & (res.visits > 0)], cfg.violated_goal_value)  # never mended: still
+    assert goal[res.action]  # not a win, but better than running out of time
+    with pytest.raises(ConfigError, match="mend_steps"):
+        SearchConfig(mend_steps=-1)
+
+
 def test_the_deadline_fails_exactly_the_children_at_the_last_depth() -> None:
     """steps_left = 3: nodes at depth 0 and 1 have ordinary children, a node at depth 2 has only terminal ones
     (its children would be primitive 3, the flight's last); without a limit nothing is OUT_OF_TIME."""
