@@ -83,8 +83,10 @@ def test_each_search_knows_the_primitives_the_flight_has_left() -> None:
 
 def test_a_landing_with_the_heuristic_reaches_the_runway_and_follows_the_pattern() -> None:
     # on the runway's lattice, as fly flies by default: the paper's relative turns end every final 18 degrees off
-    # the runway from this start, which the pattern rule's final (within 12 degrees) refuses
-    ep = _run("SW->R26", sims=150, lattice=True)
+    # the runway from this start, which the pattern rule's final (within 12 degrees) refuses. With fly's 45
+    # decisions: given only 30, this landing (decision 24) falls within the last mend_steps primitives, where a
+    # violated landing is worth the goal too, and the search takes one 3.5 m outside the rule
+    ep = _run("SW->R26", sims=150, lattice=True, max_steps=45)
     assert ep.result == RESULT_GOAL and ep.success
     assert ep.robustness["landing"] > 0
 
