@@ -276,8 +276,10 @@ def test_with_no_time_left_to_mend_a_rule_a_violated_landing_is_worth_the_goal()
     search, start = _landing_search(RULES_NEVER, SearchConfig(simulations=60, c2=1.0, mend_steps=0))
     res = search.run(start[None, :], seed=1, steps_left=1)
     goal = res.tree.child_event[0] == airfield.GOAL_R26
-    np.testing.assert_allclose(res.q[goal & (res.visits > 0)], cfg.violated_goal_value)  # never mended: still
-    assert goal[res.action]  # not a win, but better than running out of time
+    # mend_steps = 0: never worth the goal with the rule violated, even on the last primitive, but still taken
+    # over running out of time
+    np.testing.assert_allclose(res.q[goal & (res.visits > 0)], cfg.violated_goal_value)
+    assert goal[res.action]
     with pytest.raises(ConfigError, match="mend_steps"):
         SearchConfig(mend_steps=-1)
 
