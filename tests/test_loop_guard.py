@@ -249,5 +249,8 @@ def test_a_mode_change_during_a_search_ends_the_flight_as_taken_over_and_nothing
     assert len({e.detail["command"] for e in refusals}) <= 1
     refused = [c for c in events.commands if c.result != "ACCEPTED"]
     assert len(refused) == len(refusals)
-    assert not [c for c in events.commands if c.sim_time_s > switched[0] + 2.0]
+    # The switch may come right after the boundary's setpoints, before the vehicle's HEARTBEAT has shown GUIDED:
+    # then the first renewal (TRACK_PERIOD_S after them) is what finds the vehicle out of GUIDED. Whatever went
+    # out after the switch is that renewal's refusals, and nothing after them.
+    assert [c for c in events.commands if c.sim_time_s > switched[0]] == refused
     assert planner.simulations[1] < 400  # the search stopped on it
