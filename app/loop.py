@@ -53,6 +53,7 @@ from mav.plane import (
     HEADING_COMMAND,
     SETPOINT_COMMANDS,
     PlaneMode,
+    tracking_altitude,
     with_altitude_lead,
 )
 from planner.decision import Decision, InFlight, Planner
@@ -286,7 +287,10 @@ class FlightLoop:
             target = tracking_setpoint(tr.start.vector(), tr.path, elapsed, now.state, tr.final)
         except Exception as exc:
             raise PlannerFailed.of(exc) from exc
-        sp = with_altitude_lead(target, now.state.alt_m_msl)
+        ahead = elapsed + TRACK_PERIOD_S
+        next_alt = float(np.interp(ahead, np.arange(len(tr.path) + 1.0),
+                                   np.concatenate([[tr.start.alt_m_msl], tr.path[:, 2]])))
+        sp = tracking_altitude(target, tr.start.alt_m_msl, tr.final.alt_m_msl, now.state.alt_m_msl, next_alt)
         moved = moved_targets(tr.sent, sp)
         if not moved:
             return

@@ -396,6 +396,29 @@ def with_altitude_lead(sp: Setpoint, current_alt_m: float) -> Setpoint:
     return sp.replace(alt_m_msl=max(target, min(floor, sp.alt_m_msl)))
 
 
+def tracking_altitude(target: Setpoint, start_alt_m: float, end_alt_m: float, current_alt_m: float,
+                      next_alt_m: float) -> Setpoint:
+    """A tracking renewal's ``target`` (``planner.primitives.tracking_setpoint``) as sent to a vehicle that flies
+    an altitude change as fast as allowed (ALTITUDE_RATE_AS_ALLOWED), for a primitive from ``start_alt_m`` to
+    ``end_alt_m`` whose path is at ``next_alt_m`` at the next renewal.
+
+    - Level: the target as it is. With a lead, the autopilot would aim ALTITUDE_LEAD_M past the altitude it
+      holds at each renewal, the other way each time once it overshot: a final flown up and down at 1.4 m/s,
+      climbing where the pattern rule wants it descending.
+    - Descent: paced, no lead. The vehicle sinks at its limit (TECS_SINK_MAX, 3 m/s on the project's vehicle)
+      toward any target below it, so a target further down than the path at the next renewal would make every
+      -500 fpm primitive a 3 m/s one, ending 9 m below its path; and a target above the aircraft (it sank faster
+      than its path) would make it climb back, so it levels off there instead.
+    - Climb: never below the aircraft, with the lead beyond (``tracking_setpoint`` already keeps a climb
+      climbing: a climb-out rule wants it so)."""
+    change = end_alt_m - start_alt_m
+    if abs(change) < 1.0:
+        return target
+    if change < 0:
+        return target.replace(alt_m_msl=min(max(target.alt_m_msl, next_alt_m), current_alt_m))
+    return with_altitude_lead(target.replace(alt_m_msl=max(target.alt_m_msl, current_alt_m)), current_alt_m)
+
+
 def setpoint_commands(target: tuple[int, int], sp: Setpoint) -> list[MAVMessage]:
     """The COMMAND_INTs that fly ``sp`` in GUIDED: MAV_CMD_GUIDED_CHANGE_SPEED (p1 airspeed, p2 m/s),
     _ALTITUDE (frame MAV_FRAME_GLOBAL: MSL, z the target m, p3 ALTITUDE_RATE_AS_ALLOWED) and _HEADING (p1

@@ -21,7 +21,7 @@ from core.angles import wrap_pi
 from core.errors import SimulationError
 from core.state import AircraftState, Setpoint
 from core.units import KT_TO_M_S
-from mav.plane import ALTITUDE_LEAD_M, with_altitude_lead
+from mav.plane import ALTITUDE_LEAD_M, tracking_altitude, with_altitude_lead
 from planner.primitives import paper_library, primitive_setpoint
 from sim.autopilot import AutopilotLimits, bank_command, vs_command
 from sim.backend import AircraftBackend
@@ -297,6 +297,28 @@ def test_kinematic_rejects_bad_configuration() -> None:
         KinematicBackend(substep_s=0.0)
     with pytest.raises(ValueError):
         KinematicBackend().reset(level_start().replace(airspeed_m_s=0.0), hold(level_start()))
+
+
+def test_a_tracking_renewal_paces_a_descent_leads_a_climb_and_leaves_a_level_hold_alone() -> None:
+    at = primitive_setpoint(level_start(V70), V70, 0.0, 0.0)
+    start = at.alt_m_msl
+    # a level primitive: the path's altitude as it is, whichever side of it the aircraft has drifted to
+    for here in (start - 2.0, start + 2.0):
+        assert tracking_altitude(at, start, start, here, start) == at
+    # a descent, its target 5 s ahead 20 m down: no further than the path at the next renewal (12 m down), no
+    # lead; and never above the aircraft (it sank faster than its path: it levels off, no climb back)
+    down = at.replace(alt_m_msl=start - 20.0)
+    assert tracking_altitude(down, start, start - 50.8, start - 10.0, start - 12.0).alt_m_msl == start - 12.0
+    assert tracking_altitude(down, start, start - 50.8, start - 13.0, start - 12.0).alt_m_msl == start - 13.0
+    assert tracking_altitude(down, start, start - 50.8, start - 25.0, start - 12.0).alt_m_msl == start - 25.0
+    assert tracking_altitude(down.replace(alt_m_msl=start - 8.0), start, start - 50.8, start - 5.0,
+                             start - 7.0).alt_m_msl == start - 7.0
+    # a climb: never below the aircraft, the lead beyond
+    up = at.replace(alt_m_msl=start + 20.0)
+    assert tracking_altitude(up, start, start + 50.8, start + 10.0, start + 12.0).alt_m_msl == pytest.approx(
+        start + 20.0 + ALTITUDE_LEAD_M)
+    assert tracking_altitude(up, start, start + 50.8, start + 25.0, start + 12.0).alt_m_msl == pytest.approx(
+        start + 25.0)
 
 
 def test_a_climb_or_descent_is_commanded_a_little_beyond_its_end() -> None:
