@@ -15,12 +15,14 @@ wind the course over ground differs. Wind is a constant runway-frame vector (m/s
 towards) plus optional seeded gusts (first-order Gauss-Markov noise per axis, off by default).
 
 Autopilot tracking error (``TrackingError``, off by default): a real autopilot never holds its targets exactly.
-When it is on, every new set of targets (the setpoint of ``reset`` and of each ``command``) draws one bias per
-target (heading, altitude, airspeed: normal, zero mean, the given standard deviations) and the autopilot tracks
-the biased targets until the next set; ``setpoint`` still reports what was commanded. The gusts and the tracking
-error share the backend's seed but draw from separate generators (``default_rng(seed)`` for the gusts,
-``default_rng([seed, 1])`` for the tracking error), so turning one on never changes the other's draws, and
-``reset`` restarts both sequences.
+When it is on, each target (heading, altitude, airspeed) is flown with an error added that drifts in time, a
+first-order Gauss-Markov process (zero mean, the given standard deviation, correlation time
+``TrackingError.correlation_s``) started from its stationary distribution at ``reset``: the error of a real
+autopilot (trim, sensor and control errors) wanders over tens of seconds whenever commands come, so how often
+the targets are renewed (every 2 s while a primitive is tracked) does not change how noisy the flight is.
+``setpoint`` still reports what was commanded. The gusts and the tracking error share the backend's seed but draw
+from separate generators (``default_rng(seed)`` for the gusts, ``default_rng([seed, 1])`` for the tracking
+error), so turning one on never changes the other's draws, and ``reset`` restarts both sequences.
 """
 
 from __future__ import annotations
@@ -58,21 +60,26 @@ _TRACKING_STREAM = 1
 
 @dataclass(frozen=True)
 class TrackingError:
-    """Standard deviations of the autopilot's tracking error, one bias per target drawn at every new setpoint.
+    """Standard deviations of the autopilot's tracking error, one drifting error per target (module docstring).
 
     heading_deg: added to the heading target (deg); altitude_m: added to the altitude target (m);
     airspeed_m_s: added to the airspeed target (m/s). All finite and >= 0 (0 = that target is held exactly).
+    correlation_s: the errors' correlation time (s, finite and > 0).
     """
 
     heading_deg: float
     altitude_m: float
     airspeed_m_s: float
+    correlation_s: float = 20.0
 
     def __post_init__(self) -> None:
         for name in ("heading_deg", "altitude_m", "airspeed_m_s"):
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"tracking error {name} must be a finite number >= 0, got {value!r}")
+        c = self.correlation_s
+        if not (isinstance(c, int | float) and math.isfinite(c) and c > 0):
+            raise ValueError(f"tracking error correlation_s must be a finite number > 0, got {c!r}")
 
     @property
     def std(self) -> np.ndarray:
@@ -81,7 +88,8 @@ class TrackingError:
 
 
 #: What a light aircraft's autopilot holds in smooth air: heading within a few degrees, altitude within about
-#: 10 ft (3 m) and airspeed within about 1 kt (0.5 m/s): one standard deviation each.
+#: 10 ft (3 m) and airspeed within about 1 kt (0.5 m/s): one standard deviation each, drifting over about a
+#: primitive's 20 s.
 DEFAULT_TRACKING_ERROR: Final = TrackingError(heading_deg=3.0, altitude_m=3.0, airspeed_m_s=0.5)
 
 
@@ -129,6 +137,7 @@ class KinematicBackend:
         self._target_course = 0.0
         self._target_alt_m = 0.0
         self._target_airspeed_m_s = 0.0
+        self._bias = np.zeros(3)  # the tracking error now: heading (deg), altitude (m), airspeed (m/s)
         self._state: AircraftState | None = None
 
     # -- protocol -------------------------------------------------------------------------------------------
@@ -155,14 +164,15 @@ class KinematicBackend:
         self._time = 0.0
         self._rng = np.random.default_rng(self._seed)
         self._tracking_rng = self._new_tracking_rng()
+        self._bias = (self._tracking_rng.standard_normal(3) * self.tracking.std if self.tracking is not None
+                      else np.zeros(3))
         self._gust = np.zeros(2)
         self._set_targets(setpoint)
         self._state = self._make_state()
         return self._state
 
     def command(self, setpoint: Setpoint) -> None:
-        """Replace the targets (drawing new tracking biases when the tracking error is on); they take effect at
-        the next ``step``."""
+        """Replace the targets; they take effect at the next ``step``."""
         self._require_reset()
         self._set_targets(setpoint)
 
@@ -188,7 +198,7 @@ class KinematicBackend:
 
     @property
     def setpoint(self) -> Setpoint:
-        """The targets being flown, as commanded (without the tracking biases)."""
+        """The targets being flown, as commanded (without the tracking error)."""
         self._require_reset()
         assert self._setpoint is not None
         return self._setpoint
@@ -207,7 +217,7 @@ class KinematicBackend:
         self._setpoint = setpoint
         heading_deg, alt_m, airspeed_m_s = setpoint.heading_deg, setpoint.alt_m_msl, setpoint.airspeed_m_s
         if self.tracking is not None:
-            bias = self._tracking_rng.standard_normal(3) * self.tracking.std
+            bias = self._bias
             heading_deg = heading_deg + float(bias[0])
             alt_m = alt_m + float(bias[1])
             airspeed_m_s = max(airspeed_m_s + float(bias[2]), _MIN_AIRSPEED_TARGET_FRACTION * airspeed_m_s)
@@ -233,6 +243,11 @@ class KinematicBackend:
         return np.array([v, vs, self._phi])
 
     def _substep_once(self, h: float) -> None:
+        if self.tracking is not None and self._setpoint is not None:  # the tracking error drifts (exact step)
+            decay = math.exp(-h / self.tracking.correlation_s)
+            noise = self._tracking_rng.standard_normal(3) * self.tracking.std
+            self._bias = self._bias * decay + math.sqrt(1.0 - decay * decay) * noise
+            self._set_targets(self._setpoint)
         control = self._control(h)
         wind = self._wind
         if self._gust_std > 0:

@@ -79,10 +79,10 @@ def test_tracking_error_is_validated() -> None:
 
 
 def test_tracking_error_biases_the_flown_targets_by_its_standard_deviations() -> None:
-    """Over many commands, what the autopilot settles on differs from the command by the tracking error: zero
-    mean, the configured spread (each command flown 25 s, long enough to capture every biased target). The
-    product's default (``make_aircraft`` flies it) is what a real autopilot holds: a few degrees of heading, a few
-    metres of altitude, about a knot of airspeed."""
+    """Over many commands, what the autopilot flies differs from the command by the tracking error: zero mean,
+    the configured spread (each command flown 25 s, long enough to capture its target). The product's default
+    (``make_aircraft`` flies it) is what a real autopilot holds: a few degrees of heading, a few metres of
+    altitude, about a knot of airspeed, drifting over about 20 s."""
     tracking = DEFAULT_TRACKING_ERROR
     backend = KinematicBackend(tracking=tracking, seed=42)
     init = level_start()
@@ -99,16 +99,42 @@ def test_tracking_error_biases_the_flown_targets_by_its_standard_deviations() ->
         ))
     e = np.array(errors)
     std = np.array([tracking.heading_deg, tracking.altitude_m, tracking.airspeed_m_s])
-    n = len(e)
-    # Sample spread within ~4 standard errors (1/sqrt(2n) = 5.6 %) of the configured one; mean within ~4 / sqrt(n).
+    # Errors 25 s apart are correlated by exp(-25 / 20) = 0.29, which leaves about n (1 - r) / (1 + r) = 88 of
+    # the 160 samples independent: spread within 25 % (about 3 standard errors of 1 / sqrt(2 x 88)), mean within
+    # 4 / sqrt(88) standard deviations.
+    r = math.exp(-25.0 / tracking.correlation_s)
+    n_eff = len(e) * (1.0 - r) / (1.0 + r)
     assert np.all(np.abs(e.std(axis=0) / std - 1.0) < 0.25), e.std(axis=0)
-    assert np.all(np.abs(e.mean(axis=0)) < 4.0 * std / math.sqrt(n)), e.mean(axis=0)
+    assert np.all(np.abs(e.mean(axis=0)) < 4.0 * std / math.sqrt(n_eff)), e.mean(axis=0)
     rms = np.sqrt(np.mean(e**2, axis=0))
     # Autopilot-sized, and on: 0.5-5 deg of heading, 0.5-10 m of altitude, 0.1-1 m/s (up to 2 kt) of airspeed.
     assert 0.5 < rms[0] < 5.0 and 0.5 < rms[1] < 10.0 and 0.1 < rms[2] < 1.0, rms
-    # One bias per command, held until the next: the settled error hardly moves within a command.
-    s1 = backend.step(5.0)
-    assert abs(s1.alt_m_msl - (e[-1, 1] + backend.setpoint.alt_m_msl)) < 0.05
+    # It drifts: the heading errors of consecutive commands are correlated about as exp(-25 / 20) says (a sample
+    # correlation of 160 pairs: within about 3 of its standard errors, 0.08)
+    lag1 = float(np.corrcoef(e[:-1, 0], e[1:, 0])[0, 1])
+    assert abs(lag1 - r) < 0.25, lag1
+
+
+def test_renewing_the_same_targets_changes_nothing_the_tracking_error_is_in_time_not_per_command() -> None:
+    # A tracked primitive renews its targets every 2 s: the error the autopilot flies must not depend on how often
+    # commands come (a fresh error per command would make a tracked flight noisier than an untracked one).
+    init = level_start()
+    sp = some_setpoints(1)[0]
+
+    def fly(renew_every: int | None) -> list[AircraftState]:
+        backend = KinematicBackend(wind_m_s=WIND, gust_std_m_s=1.0, tracking=DEFAULT_TRACKING_ERROR, seed=11)
+        backend.reset(init, sp)
+        out = []
+        for k in range(60):
+            if renew_every is not None and k % renew_every == 0:
+                backend.command(sp)
+            out.append(backend.step(1.0))
+        return out
+
+    once = fly(None)
+    assert fly(2) == once and fly(1) == once
+    with pytest.raises(ValueError, match="correlation_s"):
+        TrackingError(3.0, 3.0, 0.5, correlation_s=0.0)
 
 
 def test_tracking_error_off_is_today_s_exact_behaviour() -> None:
