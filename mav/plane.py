@@ -408,14 +408,17 @@ def tracking_altitude(target: Setpoint, start_alt_m: float, end_alt_m: float, cu
     - Descent: paced, no lead. The vehicle sinks at its limit (TECS_SINK_MAX, 3 m/s on the project's vehicle)
       toward any target below it, so a target further down than the path at the next renewal would make every
       -500 fpm primitive a 3 m/s one, ending 9 m below its path; and a target above the aircraft (it sank faster
-      than its path) would make it climb back, so it levels off there instead.
+      than its path) would make it climb back, so it levels off there instead; never below
+      airfield.MIN_TARGET_HEIGHT_M above the field, as ``with_altitude_lead``.
     - Climb: never below the aircraft, with the lead beyond (``tracking_setpoint`` already keeps a climb
       climbing: a climb-out rule wants it so)."""
     change = end_alt_m - start_alt_m
     if abs(change) < 1.0:
         return target
     if change < 0:
-        return target.replace(alt_m_msl=min(max(target.alt_m_msl, next_alt_m), current_alt_m))
+        floor = airfield.FIELD_ELEVATION_M + airfield.MIN_TARGET_HEIGHT_M
+        paced = min(max(target.alt_m_msl, next_alt_m), current_alt_m)
+        return target.replace(alt_m_msl=max(paced, min(floor, target.alt_m_msl)))
     return with_altitude_lead(target.replace(alt_m_msl=max(target.alt_m_msl, current_alt_m)), current_alt_m)
 
 

@@ -313,6 +313,10 @@ def test_a_tracking_renewal_paces_a_descent_leads_a_climb_and_leaves_a_level_hol
     assert tracking_altitude(down, start, start - 50.8, start - 25.0, start - 12.0).alt_m_msl == start - 25.0
     assert tracking_altitude(down.replace(alt_m_msl=start - 8.0), start, start - 50.8, start - 5.0,
                              start - 7.0).alt_m_msl == start - 7.0
+    # nor below the safe height, where an aircraft that sank below it is sent back up
+    floor = FIELD_ELEVATION_M + MIN_TARGET_HEIGHT_M
+    to_floor = at.replace(alt_m_msl=floor)
+    assert tracking_altitude(to_floor, floor + 50.8, floor, floor - 5.0, floor - 8.0).alt_m_msl == floor
     # a climb: never below the aircraft, the lead beyond
     up = at.replace(alt_m_msl=start + 20.0)
     assert tracking_altitude(up, start, start + 50.8, start + 10.0, start + 12.0).alt_m_msl == pytest.approx(
