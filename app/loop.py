@@ -78,7 +78,7 @@ from planner.flight import (
     FlownHistory,
     episode_of,
 )
-from planner.primitives import DURATION_S, TRACK_PERIOD_S, moved_targets, tracking_setpoint
+from planner.primitives import DURATION_S, TRACK_PERIOD_S, moved_targets, path_at, tracking_setpoint
 
 log = logging.getLogger(__name__)
 
@@ -287,9 +287,7 @@ class FlightLoop:
             target = tracking_setpoint(tr.start.vector(), tr.path, elapsed, now.state, tr.final)
         except Exception as exc:
             raise PlannerFailed.of(exc) from exc
-        ahead = elapsed + TRACK_PERIOD_S
-        next_alt = float(np.interp(ahead, np.arange(len(tr.path) + 1.0),
-                                   np.concatenate([[tr.start.alt_m_msl], tr.path[:, 2]])))
+        next_alt = float(path_at(tr.start.vector(), tr.path, np.array([elapsed + TRACK_PERIOD_S]))[0, 2])
         sp = tracking_altitude(target, tr.start.alt_m_msl, tr.final.alt_m_msl, now.state.alt_m_msl, next_alt)
         moved = moved_targets(tr.sent, sp)
         if not moved:

@@ -423,7 +423,7 @@ def moved_targets(sent: Setpoint, target: Setpoint) -> tuple[str, ...]:
     return tuple(moved)
 
 
-def _path_at(start: FloatArray, path: FloatArray, t: FloatArray) -> FloatArray:
+def path_at(start: FloatArray, path: FloatArray, t: FloatArray) -> FloatArray:
     """Points (len(t), 3) x, y, z of the path ``start`` (6,) then ``path`` (N, 6) at 1 s spacing, at times ``t``
     (s from the start); past its end the last second's ground track goes on, level."""
     pts = np.vstack([start[None, :3], path[:, :3]])
@@ -465,10 +465,10 @@ def tracking_setpoint(start: ArrayLike, path: ArrayLike, elapsed_s: float, state
         raise ValueError(f"tracking_setpoint: elapsed_s and lookahead_s > 0 must be finite, got {elapsed_s!r}, "
                          f"{lookahead_s!r}")
     grid = np.arange(0.0, len(pts) + 2.0 * lookahead_s + _TRACK_GRID_S, _TRACK_GRID_S)
-    line = _path_at(s0, pts, grid)
+    line = path_at(s0, pts, grid)
     nearest = float(grid[np.argmin(np.hypot(line[:, 0] - state.x_m, line[:, 1] - state.y_m))])
     aim_t = max(elapsed_s, nearest) + lookahead_s
-    aim = _path_at(s0, pts, np.array([aim_t, elapsed_s + lookahead_s]))
+    aim = path_at(s0, pts, np.array([aim_t, elapsed_s + lookahead_s]))
     course = math.atan2(aim[0, 1] - state.y_m, aim[0, 0] - state.x_m)
     crab = float(wrap_course_rad(state.heading_rad - state.course_rad))
     lo, hi = sorted((float(s0[Z]), final.alt_m_msl))
