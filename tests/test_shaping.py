@@ -35,7 +35,16 @@ def test_stage_prefixes_of_a_sequenced_eventuality() -> None:
     assert texts[0] == "eventually(((a >= 0.0) and always((d >= 0.0))))"
     assert texts[1] == "eventually((((a >= 0.0) and always((d >= 0.0))) and eventually((b >= 0.0))))"
     assert texts[2] == str(f)
-    for text in ("always(a and eventually(b))", "eventually(a) or eventually(b)", "(a -> eventually(b))", "a"):
+    # a guard beside the chain is part of every prefix
+    g = parse_formula("always(a -> always(d)) and eventually(a and eventually(b and eventually(c)))", SIGNALS)
+    assert n_stages(g) == 3
+    texts = [str(p) for p in stage_prefixes(g)]
+    assert texts[0] == "(always(((a >= 0.0) -> always((d >= 0.0)))) and eventually((a >= 0.0)))"
+    assert texts[1] == ("(always(((a >= 0.0) -> always((d >= 0.0)))) and "
+                        "eventually(((a >= 0.0) and eventually((b >= 0.0)))))")
+    assert texts[2] == str(g)
+    for text in ("always(a and eventually(b))", "eventually(a) and eventually(b)", "eventually(a) or eventually(b)",
+                 "(a -> eventually(b))", "a"):
         one = parse_formula(text, SIGNALS)
         assert n_stages(one) == 1 and [str(p) for p in stage_prefixes(one)] == [str(one)]
     assert exact_when_padded(f) and exact_when_padded(parse_formula("eventually(always[0,5](a))", SIGNALS))
@@ -44,7 +53,8 @@ def test_stage_prefixes_of_a_sequenced_eventuality() -> None:
 
 @st.composite
 def chains(draw: st.DrawFn) -> str:
-    """Random sequenced eventualities: eventually(atom [and always(atom)] [and eventually(...)]), 1-4 deep."""
+    """Random sequenced eventualities: eventually(atom [and always(atom)] [and eventually(...)]), 1-4 deep, with or
+    without a guard always(atom -> ...) beside them."""
     def atom() -> str:
         sig = draw(st.sampled_from(SIGNALS))
         return draw(st.sampled_from([sig, f"({sig} >= 0.5)", f"({sig} <= -1)", f"(abs({sig}) <= 2)"]))
@@ -55,6 +65,8 @@ def chains(draw: st.DrawFn) -> str:
     for _ in range(depth - 1):
         guard = f" and always({atom()})" if draw(st.booleans()) else ""
         text = f"eventually({atom()}{guard} and {text})"
+    if draw(st.booleans()):  # a guard beside the chain, at the top
+        text = f"always({atom()} -> always[0,{draw(st.integers(0, 3))}]({atom()})) and {text}"
     return text
 
 

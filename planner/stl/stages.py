@@ -12,8 +12,11 @@ prefixes* say that too: prefix k is the formula with every continuation below de
 
 Each prefix is an ordinary STL formula (robustness exactly rtamt's); prefix k holds on a trace that has flown
 the first k stages in order. A continuation is a conjunct that is itself an ``eventually`` (bounded or not)
-directly under an ``eventually``; ``and`` nests are flattened. Anything else (a rule that is ``always(...)``, a
-disjunction, an implication at the top) is one stage.
+directly under an ``eventually``; ``and`` nests are flattened. A conjunction at the top has the stages of its
+conjuncts side by side: its prefix k is the conjunction of each conjunct's prefix k (or the conjunct itself when it
+has fewer stages), so a guard beside a chain, ``always(dw -> G(no_loop)) and eventually(dw and eventually(...))``,
+is part of every prefix. Anything else (a rule that is ``always(...)``, a disjunction, an implication at the top)
+is one stage.
 """
 
 from __future__ import annotations
@@ -36,6 +39,8 @@ def _conjunction(parts: list[Formula]) -> Formula:
 
 def n_stages(f: Formula) -> int:
     """How many stages the formula's sequenced eventualities have (1 for a formula that has none)."""
+    if f.op == "and":
+        return max(n_stages(c) for c in _conjuncts(f))
     if f.op != "eventually":
         return 1
     continuations = [c for c in _conjuncts(f.children[0]) if c.op == "eventually"]
@@ -44,6 +49,9 @@ def n_stages(f: Formula) -> int:
 
 def _truncate(f: Formula, k: int) -> Formula | None:
     """``f`` with its continuations below depth ``k`` dropped; None when nothing of it is left (true)."""
+    if f.op == "and":
+        parts = [t for c in _conjuncts(f) if (t := _truncate(c, k)) is not None]
+        return _conjunction(parts) if parts else None
     if f.op != "eventually":
         return f
     kept: list[Formula] = []
