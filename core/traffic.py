@@ -34,6 +34,7 @@ from typing import Final
 import numpy as np
 
 from core import airfield
+from core.errors import ConfigError
 from core.units import FT_TO_M, KT_TO_M_S
 
 #: At most this many other aircraft (TrajAir's busiest scenes hold 8 aircraft in all).
@@ -229,14 +230,30 @@ class TrafficPicture:
 
 #: Prediction models of ``TrafficForecast``: "cv" flies each aircraft's last report straight on (constant
 #: velocity); "pattern" goes on with the turn it is in (its turn rate over the last two reports) until it flies along
-#: or across the runway (a multiple of 90 degrees in the runway frame: the next leg of a circuit), then straight.
-PREDICTIONS: Final = ("pattern", "cv")
+#: or across the runway (a multiple of 90 degrees in the runway frame: the next leg of a circuit), then straight;
+#: "circuit" knows the runway in use and flies an aircraft in its left-traffic circuit around it, leg after leg,
+#: under each of CIRCUIT_SIZES (the aircraft may fly any of them: one prediction per size), and is "pattern" for
+#: an aircraft that does not fly that circuit (``_circuit_path``).
+PREDICTIONS: Final = ("circuit", "pattern", "cv")
+#: The circuit sizes "circuit" predicts with, m: (upwind leg past the runway's far end, width abeam, base leg past
+#: the threshold), the middle one first. The span of light-aircraft circuits at a field like KBTP's (0.4-0.8 NM
+#: abeam, the base turn 0.8-1.4 NM past the threshold; the simulator's traffic draws its own from the same span).
+CIRCUIT_SIZES: Final = ((1000.0, 1125.0, 2050.0), (600.0, 800.0, 1500.0), (1400.0, 1450.0, 2600.0))
+#: An aircraft flies the circuit when it is within this of the runway's midpoint (m), its course within
+#: CIRCUIT_COURSE_TOLERANCE_RAD of a leg's (or it is turning left) and it is on its circuit's side of the runway
+#: (beyond CIRCUIT_SIDE_SLACK_M on the other side only on the upwind or final).
+CIRCUIT_AREA_M: Final = 6000.0
+CIRCUIT_COURSE_TOLERANCE_RAD: Final = math.radians(25.0)
+CIRCUIT_SIDE_SLACK_M: Final = 300.0
 #: A turn slower than this (rad/s) is flown straight on.
 TURN_MIN_RAD_S: Final = math.radians(1.0)
 #: The predicted horizontal position is uncertain by this much per second of lead time (m/s), up to
 #: UNCERTAINTY_MAX_M: an aircraft may start a turn at any moment, which no prediction from its reports knows.
 UNCERTAINTY_M_S: Final = 10.0
 UNCERTAINTY_MAX_M: Final = 300.0
+#: The same for the circuit prediction, whose nearest size knows the next corners (README, "Other traffic").
+CIRCUIT_UNCERTAINTY_M_S: Final = 5.0
+CIRCUIT_UNCERTAINTY_MAX_M: Final = 150.0
 #: Predictions are tabulated every second this far ahead (s); beyond it they go straight on.
 _TABLE_S: Final = 900
 
@@ -261,29 +278,104 @@ def _predicted_path(x: float, y: float, alt: float, vx: float, vy: float, vz: fl
     return np.stack([px, py, alt + vz * lead], axis=1)
 
 
+def _circuit_path(x: float, y: float, alt: float, vx: float, vy: float, vz: float, turn_rad_s: float,
+                  runway: str, sizes: tuple[float, float, float]) -> np.ndarray | None:
+    """(_TABLE_S + 1, 3) positions 0, 1, ... s after a report of an aircraft flying the left-traffic circuit of
+    ``runway`` ("08" / "26") with ``sizes`` (CIRCUIT_SIZES), or None when it is not flying that circuit
+    (PREDICTIONS). Legs as ``Circuit`` flies them, in runway 26's frame (landing toward -x, traffic south):
+    upwind/final along -x, crosswind -y, downwind +x, base +y. From the report the aircraft goes on with its left
+    turn to the next leg, or straight on its leg, and turns left (at 30 degrees of bank) onto the next leg where the
+    circuit's corner begins; a corner it is already past is turned at once. Altitude: the reported vertical speed,
+    held between the threshold height and the higher of the aircraft's and the pattern's altitude plus 100 ft."""
+    speed = math.hypot(vx, vy)
+    if speed < 1.0:
+        return None
+    chi = math.atan2(vy, vx)
+    if runway == "08":  # into runway 26's frame: turned by 180 degrees about the midpoint
+        x, y, chi = airfield.RUNWAY_LENGTH_M - x, -y, chi + math.pi
+    if math.hypot(x - airfield.RUNWAY_LENGTH_M / 2.0, y) > CIRCUIT_AREA_M or turn_rad_s < -TURN_MIN_RAD_S:
+        return None
+    quarter = math.pi / 2
+    turning = turn_rad_s > TURN_MIN_RAD_S
+    q = (chi - math.pi) / quarter  # 0 upwind / final, 1 crosswind, 2 downwind, 3 base
+    if turning:
+        leg = math.floor(q + 1e-9) + 1  # the leg the turn goes to
+    else:
+        leg = round(q)
+        if abs(math.remainder(chi - math.pi - leg * quarter, math.tau)) > CIRCUIT_COURSE_TOLERANCE_RAD:
+            return None
+    target = math.pi + leg * quarter
+    if leg % 4 != 0 and y > CIRCUIT_SIDE_SLACK_M:
+        return None
+    rate = _G * math.tan(BANK_RAD) / speed
+    radius = speed / rate
+    upwind, width, base = sizes
+    width = max(width, 2 * radius + MIN_SIDE_LEG_M)
+    corner = (lambda px, py: px - (radius - upwind),  # metres to go on each leg to its corner's start
+              lambda px, py: py - (radius - width),
+              lambda px, py: airfield.RUNWAY_LENGTH_M + base - radius - px,
+              lambda px, py: -radius - py)
+    out = np.empty((_TABLE_S + 1, 2))
+    out[0] = x, y
+    for k in range(1, _TABLE_S + 1):
+        left = 1.0  # seconds of this step still to fly
+        while left > 1e-9:
+            if turning:
+                dchi = min(rate * left, target - chi)
+                cx, cy = x - radius * math.sin(chi), y + radius * math.cos(chi)
+                chi += dchi
+                x, y = cx + radius * math.sin(chi), cy - radius * math.cos(chi)
+                left -= dchi / rate
+                if target - chi <= 1e-12:
+                    turning, chi = False, target
+            else:
+                to_go = corner[leg % 4](x, y)
+                d = min(max(to_go, 0.0), speed * left)
+                x, y = x + d * math.cos(chi), y + d * math.sin(chi)
+                left -= d / speed
+                if left > 1e-9:  # at the corner: the left turn onto the next leg
+                    leg += 1
+                    target, turning = math.pi + leg * quarter, True
+        out[k] = x, y
+    if runway == "08":
+        out = np.stack([airfield.RUNWAY_LENGTH_M - out[:, 0], -out[:, 1]], axis=1)
+    lead = np.arange(_TABLE_S + 1, dtype=float)
+    low = airfield.FIELD_ELEVATION_M + THRESHOLD_HEIGHT_M
+    high = max(alt, airfield.PATTERN_ALTITUDE_M_MSL + 100.0 * FT_TO_M)
+    return np.column_stack([out, np.clip(alt + vz * lead, min(low, alt), high)])
+
+
 class TrafficForecast:
     """Where the other aircraft were and will be, on one flight's clock (seconds since its start: the index of a
     sample of its 1 Hz history), as known at ``now_s``. ``positions(times)`` gives, per aircraft and time, x, y,
     alt MSL and the uncertainty of the horizontal position (m): up to now, dead-reckoned from the latest report at
     or before that time (the reports come every second), uncertainty 0; after now, predicted from the last report
-    at or before now by ``model`` (``PREDICTIONS``), uncertain by ``uncertainty_m_s`` per second since that report
-    up to ``uncertainty_max_m``. Nothing (nan) before an aircraft's first report or once its report is more than
-    ``stale_s`` older than min(t, now). Immutable: a search reads it while the flight records more.
+    at or before now by ``model`` (``PREDICTIONS``; "circuit" flies the circuit of ``runway``, "08" or "26"),
+    uncertain by ``uncertainty_m_s`` per second since that report up to ``uncertainty_max_m`` (by default
+    UNCERTAINTY_M_S and UNCERTAINTY_MAX_M; CIRCUIT_UNCERTAINTY_M_S and CIRCUIT_UNCERTAINTY_MAX_M for an aircraft
+    "circuit" flies around its circuit). A model may predict
+    an aircraft ``hypotheses`` ways (where it may be, each as likely): ``positions`` gives every aircraft once per
+    hypothesis (identical up to now). Nothing (nan) before an aircraft's first report or once its report is more
+    than ``stale_s`` older than min(t, now). Immutable: a search reads it while the flight records more.
     """
 
     def __init__(self, reports: list[np.ndarray], now_s: float, stale_s: float = STALE_S, model: str = "pattern",
-                 uncertainty_m_s: float = UNCERTAINTY_M_S, uncertainty_max_m: float = UNCERTAINTY_MAX_M) -> None:
+                 uncertainty_m_s: float | None = None, uncertainty_max_m: float | None = None,
+                 runway: str | None = None) -> None:
         if model not in PREDICTIONS:
             raise ValueError(f"prediction must be one of {', '.join(PREDICTIONS)}, got {model!r}")
+        if model == "circuit" and runway not in ("08", "26"):
+            raise ValueError(f"the circuit prediction needs the runway in use, 08 or 26, got {runway!r}")
         #: per aircraft, (n, 7) reports sorted by time: t, x, y, alt, vx, vy, vz
         self._reports = [np.array(r, dtype=float) for r in reports]
         self.now_s = float(now_s)
         self.stale_s = float(stale_s)
         self.model = model
-        self.uncertainty_m_s = float(uncertainty_m_s)
-        self.uncertainty_max_m = float(uncertainty_max_m)
-        #: per aircraft, the time of its last report at or before now and its predicted path from there
-        self._paths: list[tuple[float, np.ndarray] | None] = []
+        self.runway = runway
+        self.hypotheses = len(CIRCUIT_SIZES) if model == "circuit" else 1
+        #: per aircraft, the time of its last report at or before now, its predicted paths from there
+        #: (hypotheses, _TABLE_S + 1, 3) and their uncertainty (m/s, up to m)
+        self._paths: list[tuple[float, np.ndarray, float, float] | None] = []
         for r in self._reports:
             r.setflags(write=False)
             last = r[-1]
@@ -296,16 +388,28 @@ class TrafficForecast:
                 before = math.atan2(r[-2, 5], r[-2, 4])
                 turn = math.remainder(math.atan2(last[5], last[4]) - before, math.tau) / (last[0] - r[-2, 0])
             x, y, alt, vx, vy, vz = (float(v) for v in last[1:7])
-            self._paths.append((float(last[0]), _predicted_path(x, y, alt, vx, vy, vz, turn, model)))
+            found = ([_circuit_path(x, y, alt, vx, vy, vz, turn, runway, sizes) for sizes in CIRCUIT_SIZES]
+                     if model == "circuit" and runway is not None else [None])
+            circuits = [c for c in found if c is not None]
+            rate, cap = CIRCUIT_UNCERTAINTY_M_S, CIRCUIT_UNCERTAINTY_MAX_M
+            if len(circuits) < len(found):
+                simple = _predicted_path(x, y, alt, vx, vy, vz, turn, "cv" if model == "cv" else "pattern")
+                circuits = [simple] * self.hypotheses
+                rate, cap = UNCERTAINTY_M_S, UNCERTAINTY_MAX_M
+            self._paths.append((float(last[0]), np.stack(circuits),
+                                rate if uncertainty_m_s is None else float(uncertainty_m_s),
+                                cap if uncertainty_max_m is None else float(uncertainty_max_m)))
 
     def __len__(self) -> int:
         return len(self._reports)
 
-    def positions(self, times_s: np.ndarray) -> np.ndarray:
-        """(K, *times.shape, 4) x, y, alt MSL and the horizontal uncertainty (m) of each aircraft at ``times_s``
-        (flight clock), nan where it is not known."""
+    def positions(self, times_s: np.ndarray, hypotheses: bool = True) -> np.ndarray:
+        """(K * hypotheses, *times.shape, 4) x, y, alt MSL and the horizontal uncertainty (m) of each aircraft at
+        ``times_s`` (flight clock), aircraft by aircraft and each by hypothesis, nan where it is not known.
+        ``hypotheses=False``: (K, ...), each aircraft by its first (likeliest) prediction only."""
         t = np.asarray(times_s, dtype=float)
-        out = np.full((len(self._reports),) + t.shape + (4,), np.nan)
+        h = self.hypotheses if hypotheses else 1
+        out = np.full((len(self._reports), h) + t.shape + (4,), np.nan)
         known = np.minimum(t, self.now_s)
         ahead = t > self.now_s
         for k, (r, path) in enumerate(zip(self._reports, self._paths, strict=True)):
@@ -313,21 +417,33 @@ class TrafficForecast:
             ok = (i >= 0) & (known - r[np.maximum(i, 0), 0] <= self.stale_s)
             rep = r[np.maximum(i, 0)]  # (*times, 7)
             dt = (t - rep[..., 0])[..., None]
-            pos = rep[..., 1:4] + rep[..., 4:7] * dt
+            pos = np.broadcast_to(rep[..., 1:4] + rep[..., 4:7] * dt, (h,) + t.shape + (3,))
             radius = np.zeros(t.shape)
             if path is not None and np.any(ahead):
-                t_last, table = path
+                t_last, tables, rate, cap = path
                 lead = np.clip(t - t_last, 0.0, _TABLE_S - 1e-9)
                 j = lead.astype(np.int64)
                 frac = (lead - j)[..., None]
-                predicted = table[j] * (1.0 - frac) + table[j + 1] * frac
-                beyond = np.maximum(t - t_last - _TABLE_S, 0.0)[..., None] * (table[-1] - table[-2])
-                pos = np.where(ahead[..., None], predicted + beyond, pos)
-                radius = np.where(ahead, np.minimum(self.uncertainty_m_s * (t - t_last),
-                                                    self.uncertainty_max_m), 0.0)
-            out[k, ..., :3] = np.where(ok[..., None], pos, np.nan)
-            out[k, ..., 3] = np.where(ok, radius, np.nan)
-        return out
+                for a in range(h):
+                    table = tables[a]
+                    predicted = table[j] * (1.0 - frac) + table[j + 1] * frac
+                    beyond = np.maximum(t - t_last - _TABLE_S, 0.0)[..., None] * (table[-1] - table[-2])
+                    out[k, a, ..., :3] = np.where(ahead[..., None], predicted + beyond, pos[a])
+                radius = np.where(ahead, np.minimum(rate * (t - t_last), cap), 0.0)
+            else:
+                out[k, :, ..., :3] = pos
+            out[k, :, ..., :3] = np.where(ok[..., None], out[k, :, ..., :3], np.nan)
+            out[k, :, ..., 3] = np.where(ok, radius, np.nan)
+        return out.reshape((len(self._reports) * h,) + t.shape + (4,))
+
+
+def circuit_runway(scenario: airfield.Scenario) -> str | None:
+    """The runway ("08" / "26") whose circuit the other traffic flies during ``scenario``: the one it uses (the
+    traffic flies the runway in use); None for a flight that uses none."""
+    try:
+        return airfield.runway_in_use(scenario)
+    except ConfigError:
+        return None
 
 
 class TrafficHistory:
@@ -365,11 +481,14 @@ class TrafficHistory:
             vz = s.vs_m_s if math.isfinite(s.vs_m_s) else 0.0
             kept.append((t, s.x_m, s.y_m, s.alt_m_msl, vx, vy, vz))
 
-    def forecast(self, now_s: float, model: str = "pattern") -> TrafficForecast:
-        """What is known at ``now_s`` (flight clock): every report up to then, predicted by ``model``."""
+    def forecast(self, now_s: float, model: str | None = None, runway: str | None = None) -> TrafficForecast:
+        """What is known at ``now_s`` (flight clock): every report up to then, predicted by ``model`` (on
+        ``runway``'s circuit for "circuit"; by default "circuit" when a runway is in use, else "pattern")."""
+        if model is None:
+            model = "pattern" if runway is None else "circuit"
         reports = []
         for icao in sorted(self._reports):
             rows = [r for r in self._reports[icao] if r[0] <= now_s + 1e-9]
             if rows:
                 reports.append(np.array(rows))
-        return TrafficForecast(reports, now_s, self.stale_s, model)
+        return TrafficForecast(reports, now_s, self.stale_s, model, runway=runway)

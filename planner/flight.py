@@ -158,7 +158,7 @@ def judge(scenario_rules: ScenarioRules, trace: Array, traffic: TrafficForecast 
         return {}
     past = None
     if traffic is not None and any(r.reads_traffic for r in scenario_rules.rules):
-        past = traffic.positions(np.arange(trace.shape[0]))
+        past = traffic.positions(np.arange(trace.shape[0]), False)
     return {r.name: float(r.robustness(trace, past if r.reads_traffic else None)) for r in scenario_rules.rules}
 
 
@@ -280,6 +280,6 @@ def episode_of(scenario: airfield.Scenario, history: FlownHistory, steps: int, r
         result, message = stopped
     else:
         result, message = RESULT_TIMEOUT, ""
-    along = None if traffic is None else traffic.positions(np.arange(trace.shape[0]))[..., :3]
+    along = None if traffic is None else traffic.positions(np.arange(trace.shape[0]), False)[..., :3]
     return Episode(scenario, result, steps, np.array(trace), event, judge(rules, trace, traffic), list(decisions),
                    message, along)

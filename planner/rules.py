@@ -11,6 +11,7 @@ File format (see ``planner/data/kbtp_rules.toml``, the default)::
     description = "..."
     robustness_scale = 200           # optional: a meaningful margin in the robustness' units (m here)
     hard = false                     # optional: true ends a search path that violates it, as a failure
+    hard_margin = 0                  # optional, with hard: the search ends a path already at this robustness
     applies_to = "landing"           # "landing", "takeoff", "all", or a list of scenarios like ["W->R26", "*->R08"]
     formula = "eventually(downwind_{runway} and eventually(base_{runway} and eventually(always(final_{runway}))))"
 
@@ -168,6 +169,10 @@ class Rule:
     robustness_scale: float | None = None
     #: A hard rule: in the search, a path whose trace violates it ends there as a failure (``planner.search``).
     hard: bool = False
+    #: A hard rule's planning margin, in its robustness' units: the search ends a path whose robustness under it
+    #: is at most this, so that the flight, off its predicted path by the wind and the autopilot, still keeps the
+    #: rule itself (by which the flown trace is judged).
+    hard_margin: float = 0.0
 
     def applies(self, scenario: airfield.Scenario) -> bool:
         for pattern in self.applies_to:
@@ -227,7 +232,7 @@ class RuleSet:
         if rule.hard and not _is_sample_safety(compiled.formula):
             raise RulesError(f"{where}: 'hard' needs a rule of the form always(...) whose inside reads one sample at "
                              "a time (no temporal operator in it), as a separation rule is")
-        return CompiledRule(rule.name, text, compiled, self, rule.robustness_scale, rule.hard)
+        return CompiledRule(rule.name, text, compiled, self, rule.robustness_scale, rule.hard, rule.hard_margin)
 
     def compile_formula_text(self, text: str, name: str = "formula") -> CompiledRule:
         """A user's formula over the state signals and this file's regions."""
@@ -364,6 +369,7 @@ class CompiledRule:
     ruleset: RuleSet
     robustness_scale: float | None = None
     hard: bool = False
+    hard_margin: float = 0.0
 
     @cached_property
     def stages(self) -> tuple[CompiledRule, ...]:
@@ -571,13 +577,19 @@ def _parse_rule(source: str, name: str, table: Any) -> Rule:
     where = f"{source}, rule '{name}'"
     if not isinstance(table, dict):
         raise RulesError(f"{where}: must be a table with 'formula' and 'applies_to'")
-    unknown = set(table) - {"formula", "applies_to", "description", "robustness_scale", "hard"}
+    unknown = set(table) - {"formula", "applies_to", "description", "robustness_scale", "hard", "hard_margin"}
     if unknown:
         raise RulesError(f"{where}: unknown key(s) {', '.join(_short(k, 30) for k in sorted(unknown)[:5])} "
-                         "(use formula, applies_to, description, robustness_scale, hard)")
+                         "(use formula, applies_to, description, robustness_scale, hard, hard_margin)")
     hard = table.get("hard", False)
     if not isinstance(hard, bool):
         raise RulesError(f"{where}: 'hard' must be true or false, got {_short(hard)}")
+    raw_margin = table.get("hard_margin", 0.0)
+    margin = _number(raw_margin)
+    if margin is None or not math.isfinite(margin) or margin < 0:
+        raise RulesError(f"{where}: 'hard_margin' must be a number of at least 0, got {_short(raw_margin)}")
+    if margin > 0 and not hard:
+        raise RulesError(f"{where}: 'hard_margin' is the margin of a hard rule: give it with hard = true")
     raw_scale = table.get("robustness_scale")
     scale = _number(raw_scale)
     if raw_scale is not None and (scale is None or not math.isfinite(scale) or scale <= 0):
@@ -611,7 +623,7 @@ def _parse_rule(source: str, name: str, table: Any) -> Rule:
     description = table.get("description", "")
     if not isinstance(description, str):
         raise RulesError(f"{where}: 'description' must be a string")
-    return Rule(name, formula, tuple(patterns), description, scale, hard)
+    return Rule(name, formula, tuple(patterns), description, scale, hard, margin)
 
 
 def parse_rules(text: str, source: str) -> RuleSet:

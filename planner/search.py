@@ -18,7 +18,9 @@ goal is worth its full value again, so a planner that broke a rule still lands i
 traffic) is more than a term: in STL mode a child whose own samples violate it is a terminal failure,
 ``BROKE_HARD_RULE``, backing up the fail value as the ground does, so the search treats a predicted loss of
 separation as it treats a crash; judged on the child's samples alone, so neither a loss already flown nor one
-predicted on the primitive in flight switches it off (a path to a node kept it on every primitive before).
+predicted on the primitive in flight switches it off (a path to a node kept it on every primitive before). A
+child fails already when its robustness under the hard rule is at most the rule's ``hard_margin`` (0 unless the
+file gives one): the flight, off its predicted path by the wind and the autopilot, must still keep the rule.
 
 The search knows the flight's endurance when told it (``steps_left``, the primitives the flight may still fly,
 this decision's included): a child that would be the flight's last primitive and meets no event is
@@ -411,7 +413,7 @@ class Search:
         #: (R,) rules still open at the root of the current search (not decided violated by the history).
         self._open = np.ones(len(self.rules), dtype=bool)
         #: The shaping terms of the hard rules (``CompiledRule.hard``: each is its rule's only term).
-        self._hard_terms = [int(self.shaping.full[k]) for k, r in enumerate(self.rules) if r.hard]
+        self._hard_terms = [(int(self.shaping.full[k]), r.hard_margin) for k, r in enumerate(self.rules) if r.hard]
         self._reads_traffic = self._bank.reads_traffic
         #: The other traffic of the current search (when a rule reads it), and the time the root's history ends at.
         self._traffic: TrafficForecast | None = None
@@ -466,8 +468,8 @@ class Search:
             by_rule = by_term[self.shaping.full]
             if self.config.c2 > 0 and self._hard_terms:
                 broke = np.zeros(events.shape, dtype=bool)
-                for k in self._hard_terms:  # always(phi) on the child's own samples
-                    broke |= self.shaping.terms[k].compiled.robustness_leaves(bank[k]) <= 0
+                for k, margin in self._hard_terms:  # always(phi) on the child's own samples
+                    broke |= self.shaping.terms[k].compiled.robustness_leaves(bank[k]) <= margin
                 tree.child_event[idx] = np.where(broke & (events == airfield.EVENT_NONE), BROKE_HARD_RULE, events)
             tree.rho[idx] = by_rule.min(axis=0)
             tree.rules_kept[idx] = np.all((by_rule > 0) | ~self._open[:, None, None], axis=0)
@@ -575,7 +577,7 @@ class Search:
         use_stl_inside = cfg.c2 > 0 and bool(self.rules)
         self._traffic = traffic if self._reads_traffic else None
         self._t_root = history.shape[0] - 1
-        past = None if self._traffic is None else self._traffic.positions(np.arange(history.shape[0]))
+        past = None if self._traffic is None else self._traffic.positions(np.arange(history.shape[0]), False)
         tree.tracks = [RuleTrack(term, history, cfg.n_nodes, past if term.reads_traffic else None)
                        for term in self.shaping.terms]
         self._open = np.array([tree.tracks[i].best_case > 0 for i in self.shaping.full], dtype=bool)

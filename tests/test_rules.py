@@ -77,6 +77,12 @@ def test_default_rules_compile_for_every_scenario() -> None:
         (GOOD + SEP.replace("horizontal_m", "horizontal_km"), r"separation 'sep': unknown key 'horizontal_km'"),
         (GOOD + SEP.replace("[separation.sep]", "[separation.box]"), r"'box' names both a region and a separation"),
         (GOOD.replace('applies_to = "all"', 'applies_to = "all"\nhard = "yes"'), r"'hard' must be true or false"),
+        (GOOD.replace('applies_to = "all"', 'applies_to = "all"\nhard = true\nhard_margin = -5'),
+         r"'hard_margin' must be a number of at least 0, got -5"),
+        (GOOD.replace('applies_to = "all"', 'applies_to = "all"\nhard = true\nhard_margin = "50 m"'),
+         r"'hard_margin' must be a number"),
+        (GOOD.replace('applies_to = "all"', 'applies_to = "all"\nhard_margin = 50'),
+         r"'hard_margin' is the margin of a hard rule: give it with hard = true"),
     ],
 )
 def test_broken_rules_files_name_file_rule_and_cause(tmp_path: Path, text: str, message: str) -> None:

@@ -372,6 +372,28 @@ def test_a_hard_rule_ends_a_violating_path_as_a_failure() -> None:
     assert hard.visits[lost].sum() < results["soft"].visits[lost].sum()
 
 
+def test_a_hard_rules_margin_ends_paths_that_keep_the_rule_by_less() -> None:
+    """``hard_margin`` fails every child whose robustness under the hard rule is at most the margin, also those
+    that keep the rule itself by less; the robustness reported is the rule's own, unchanged."""
+    sc = airfield.Scenario("SW", "R26")
+    state = _state(-3000.0, 0.0, 700.0, 0.0)
+    traffic = _traffic_ahead(state[None], offset_m=1800.0)
+    hard_text = SEPARATION_RULES.replace("robustness_scale = 300", "robustness_scale = 300\nhard = true")
+    results = {}
+    for margin in (0, 12):
+        text = hard_text.replace("hard = true", f"hard = true\nhard_margin = {margin}")
+        rules = parse_rules(text, "sep.toml").compile_scenario(sc, traffic=True).rules
+        assert rules[1].hard_margin == margin
+        results[margin] = Search(sc, UniformPolicy(LIB), ConstantValue(), LIB, rules,
+                                 SearchConfig(simulations=300, c2=0.3)).run(state[None], seed=4, traffic=traffic)
+    rho = results[0].rho_by_rule["apart"]
+    np.testing.assert_array_equal(results[12].rho_by_rule["apart"], rho)
+    close = (rho > 0) & (rho <= 12)
+    assert close.any() and (rho > 12).any()
+    for margin, result in results.items():
+        np.testing.assert_array_equal(result.tree.child_event[ROOT_INDEX] == BROKE_HARD_RULE, rho <= margin)
+
+
 def test_a_hard_rule_is_judged_on_each_childs_own_samples() -> None:
     """A loss of separation already in the history (here: the primitive in flight, predicted into a conflict, as
     the closed loop plans) does not switch the hard rule off: children that keep separation on their own samples

@@ -22,6 +22,9 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from app.simproc import SimulatorProcess
 from core import airfield
 from core.traffic import (
+    CIRCUIT_SIZES,
+    CIRCUIT_UNCERTAINTY_M_S,
+    CIRCUIT_UNCERTAINTY_MAX_M,
     ICAO_BASE,
     MAX_TRACKED,
     MAX_TRAFFIC,
@@ -345,6 +348,58 @@ def test_the_pattern_prediction_finishes_a_turn_on_the_next_leg() -> None:
                     p = history.forecast(float(t), model).positions(np.array([t + 20.0]))[:, 0, :2]
                     got.extend(np.hypot(*(p - truth).T))
     assert np.mean(errors["pattern"]) < 0.85 * np.mean(errors["cv"])
+
+
+@pytest.mark.parametrize("runway", ["R26", "R08"])
+def test_the_circuit_prediction_flies_each_aircraft_around_the_runway_in_use(runway: str) -> None:
+    """With the runway in use the default prediction is "circuit": each aircraft once per circuit size, all equal
+    up to now; ahead, every one on its circuit, with the circuit's uncertainty. Over many simulated circuits its
+    first prediction 60 s ahead is within a third of the pattern prediction's mean error and the nearest of its
+    sizes within a fifth (the pattern prediction does not see the next corner: a downwind's base turn, a base's
+    turn onto final)."""
+    errors: dict[str, list[float]] = {"pattern": [], "first": [], "nearest": []}
+    for seed in range(4):
+        traffic = PatternTraffic(3, seed, runway)
+        history = TrafficHistory()
+        for t in range(400):
+            history.add(traffic.states(float(t)))
+            if t % 13 != 6:
+                continue
+            forecast = history.forecast(float(t), runway=runway[1:])
+            assert forecast.model == "circuit" and forecast.hypotheses == len(CIRCUIT_SIZES)
+            truth = np.array([[s.x_m, s.y_m] for s in traffic.states(t + 60.0)])
+            got = forecast.positions(np.array([t - 3.0, t + 60.0]))  # (3 * H, 2, 4)
+            by_size = got.reshape(3, forecast.hypotheses, 2, 4)
+            assert np.all(by_size[:, :, 0] == by_size[:, :1, 0])  # the past: one per aircraft
+            np.testing.assert_allclose(by_size[:, :, 1, 3], min(60 * CIRCUIT_UNCERTAINTY_M_S,
+                                                                CIRCUIT_UNCERTAINTY_MAX_M))  # all on the circuit
+            np.testing.assert_array_equal(forecast.positions(np.array([t + 60.0]), False)[:, 0], by_size[:, 0, 1])
+            miss = np.hypot(*(by_size[:, :, 1, :2] - truth[:, None]).transpose(2, 0, 1))  # (3, H)
+            errors["first"].extend(miss[:, 0])
+            errors["nearest"].extend(miss.min(axis=1))
+            pattern = history.forecast(float(t), "pattern").positions(np.array([t + 60.0]))[:, 0, :2]
+            errors["pattern"].extend(np.hypot(*(pattern - truth).T))
+    mean = {k: float(np.mean(v)) for k, v in errors.items()}
+    assert mean["first"] < mean["pattern"] / 3 and mean["nearest"] < mean["pattern"] / 5, mean
+
+
+def test_the_circuit_prediction_leaves_an_aircraft_off_the_circuit_to_the_pattern_prediction() -> None:
+    """An aircraft turning right, one flying 45 degrees off every leg, one far from the field and one on the far
+    side of the runway crossing it are not flying the left-traffic circuit of runway 26: each is predicted as
+    the pattern prediction predicts it (with its uncertainty), once per circuit size; a circuit forecast without a
+    runway is refused."""
+    cases = [(3000.0, -1000.0, 0.0, -0.05), (3000.0, -1000.0, math.pi / 4, 0.0), (3000.0, -9000.0, 0.0, 0.0),
+             (1000.0, 1500.0, math.pi / 2, 0.0)]
+    for k, (x, y, course, rate) in enumerate(cases):
+        seen = TrafficHistory()
+        for t in (0.0, 1.0):
+            seen.add([TrafficState(k, "T", t, x, y, 600.0, course + rate * t, 40.0, 0.0)])
+        times = np.array([5.0, 30.0, 90.0])
+        circuit = seen.forecast(1.0, runway="26").positions(times)
+        pattern = seen.forecast(1.0, "pattern").positions(times)
+        np.testing.assert_allclose(circuit, np.repeat(pattern, len(CIRCUIT_SIZES), axis=0))
+    with pytest.raises(ValueError, match="runway in use"):
+        seen.forecast(1.0, "circuit")
 
 
 def test_fly_separation_keeps_the_rule_with_no_traffic_heard(tmp_path: Path) -> None:
