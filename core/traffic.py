@@ -353,10 +353,10 @@ class TrafficForecast:
     at or before now by ``model`` (``PREDICTIONS``; "circuit" flies the circuit of ``runway``, "08" or "26"),
     uncertain by ``uncertainty_m_s`` per second since that report up to ``uncertainty_max_m`` (by default
     UNCERTAINTY_M_S and UNCERTAINTY_MAX_M; CIRCUIT_UNCERTAINTY_M_S and CIRCUIT_UNCERTAINTY_MAX_M for an aircraft
-    "circuit" flies around its circuit). A model may predict
-    an aircraft ``hypotheses`` ways (where it may be, each as likely): ``positions`` gives every aircraft once per
-    hypothesis (identical up to now). Nothing (nan) before an aircraft's first report or once its report is more
-    than ``stale_s`` older than min(t, now). Immutable: a search reads it while the flight records more.
+    "circuit" flies around its circuit). A model may predict an aircraft ``hypotheses`` ways (where it may be):
+    ``positions`` gives every aircraft once per hypothesis (identical up to now). Nothing (nan) before an
+    aircraft's first report or once its report is more than ``stale_s`` older than min(t, now). Immutable: a
+    search reads it while the flight records more.
     """
 
     def __init__(self, reports: list[np.ndarray], now_s: float, stale_s: float = STALE_S, model: str = "pattern",
@@ -406,7 +406,7 @@ class TrafficForecast:
     def positions(self, times_s: np.ndarray, hypotheses: bool = True) -> np.ndarray:
         """(K * hypotheses, *times.shape, 4) x, y, alt MSL and the horizontal uncertainty (m) of each aircraft at
         ``times_s`` (flight clock), aircraft by aircraft and each by hypothesis, nan where it is not known.
-        ``hypotheses=False``: (K, ...), each aircraft by its first (likeliest) prediction only."""
+        ``hypotheses=False``: (K, ...), each aircraft by its first (for "circuit" the middle size's) prediction."""
         t = np.asarray(times_s, dtype=float)
         h = self.hypotheses if hypotheses else 1
         out = np.full((len(self._reports), h) + t.shape + (4,), np.nan)
