@@ -42,10 +42,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from core import airfield
 from core.errors import LinkError
 from core.kinematic import STATE_DIM
 from core.state import DEFAULT_CLIMB_RATE_M_S, AircraftState, Setpoint, Telemetry
-from core.traffic import TrafficForecast, TrafficHistory, circuit_runway
+from core.traffic import TrafficForecast, TrafficHistory
 from mav.link import CommandResult, Link
 from mav.plane import (
     ALTITUDE_COMMAND,
@@ -396,7 +397,7 @@ class FlightLoop:
         if self.history is None or not len(self.seen_traffic) or self.latest is None:
             return None
         return self.seen_traffic.forecast(self.latest.sim_time_s - self.history.t0_s,
-                                          runway=circuit_runway(self.planner.scenario))
+                                          runway=airfield.runway_used(self.planner.scenario))
 
     def _hold(self, reason: str) -> None:
         """Leave the aircraft flying its current heading, altitude and airspeed, and say why. Nothing here may

@@ -424,6 +424,11 @@ def threshold_x_m(runway: str) -> float:
     return 0.0 if _runway_name(runway) == "08" else RUNWAY_LENGTH_M
 
 
+def runway_used(scenario: Scenario) -> str | None:
+    """The runway ("08" or "26") ``scenario`` uses (``runway_in_use``), None for one that uses none."""
+    return runway_in_use(scenario) if scenario.is_landing or scenario.is_takeoff else None
+
+
 def runway_in_use(item: Scenario | str) -> str:
     """The runway ("08" or "26") a scenario uses: its landing runway, else its departure runway.
 

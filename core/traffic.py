@@ -34,7 +34,6 @@ from typing import Final
 import numpy as np
 
 from core import airfield
-from core.errors import ConfigError
 from core.units import FT_TO_M, KT_TO_M_S
 
 #: At most this many other aircraft (TrajAir's busiest scenes hold 8 aircraft in all).
@@ -435,15 +434,6 @@ class TrafficForecast:
             out[k, :, ..., :3] = np.where(ok[..., None], out[k, :, ..., :3], np.nan)
             out[k, :, ..., 3] = np.where(ok, radius, np.nan)
         return out.reshape((len(self._reports) * h,) + t.shape + (4,))
-
-
-def circuit_runway(scenario: airfield.Scenario) -> str | None:
-    """The runway ("08" / "26") whose circuit the other traffic flies during ``scenario``: the one it uses (the
-    traffic flies the runway in use); None for a flight that uses none."""
-    try:
-        return airfield.runway_in_use(scenario)
-    except ConfigError:
-        return None
 
 
 class TrafficHistory:

@@ -217,11 +217,7 @@ class CostMapValue:
     def value(self, states: Array, scenario: airfield.Scenario) -> Array:
         """(B,) in [0, 1]: the visit frequency of demonstrations near each state (B, 6) for the scenario's runway
         and phase."""
-        try:
-            runway: str | None = airfield.runway_in_use(scenario)
-        except ConfigError:
-            runway = None
-        return self.lookup(states, runway, "arrival" if scenario.is_landing else "departure")
+        return self.lookup(states, airfield.runway_used(scenario), "arrival" if scenario.is_landing else "departure")
 
     # -- files ----------------------------------------------------------------------------------------------
     def save(self, path: str | Path) -> None:

@@ -19,7 +19,7 @@ from numpy.typing import NDArray
 from core import airfield
 from core.errors import ConfigError
 from core.state import AircraftState, Setpoint
-from core.traffic import PatternTraffic, TrafficForecast, TrafficHistory, circuit_runway
+from core.traffic import PatternTraffic, TrafficForecast, TrafficHistory
 from planner.decision import Planner
 from planner.flight import (
     DEFAULT_MAX_STEPS,
@@ -95,7 +95,7 @@ def fly_episode(planner: Planner, max_steps: int = DEFAULT_MAX_STEPS, aircraft: 
     if max_steps < 1:
         raise ConfigError(f"max_steps must be at least 1, got {max_steps}")
     scenario = planner.scenario
-    runway = circuit_runway(scenario)
+    runway = airfield.runway_used(scenario)  # the traffic flies the circuit of the runway in use
     start = airfield.start_state(scenario.start)
     if aircraft is not None:
         start = aircraft.reset(AircraftState.from_vector(start)).vector()

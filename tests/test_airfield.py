@@ -489,6 +489,15 @@ def test_runway_in_use() -> None:
         af.runway_in_use("N->S")
     with pytest.raises(ConfigError):
         af.runway_in_use("N")
+    # runway_used: the same for every scenario, None where runway_in_use refuses
+    for start in af.START_NAMES:
+        for goal in af.GOAL_NAMES:
+            sc = af.Scenario(start, goal)
+            try:
+                expected: str | None = af.runway_in_use(sc)
+            except ConfigError:
+                expected = None
+            assert af.runway_used(sc) == expected
 
 
 def test_each_runways_landing_course_threshold_and_heading_by_either_name() -> None:
